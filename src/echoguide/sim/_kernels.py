@@ -1,0 +1,396 @@
+"""numba kernels of the ultrasound simulator (plain-numpy reference in ``_reference.py``).
+
+All kernels work on an axis-aligned voxel grid given by ``origin`` (3,) and
+``spacing`` (3,) in mm, accumulate a complex64 echo field ``echo`` of shape
+(nz, ny, nx), and sample a periodic complex speckle ``field`` whose axis
+lengths are powers of two (indices wrap with a bit mask). Kernels trust their
+inputs; :mod:`echoguide.sim.simulator` validates and packs them.
+
+Packed layouts are documented in ``simulator.py`` next to the packing code.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import prange
+
+_OPTS = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
+
+
+@numba.njit(inline="always", **_OPTS)
+def _trilinear(field, fk, fj, fi):
+    """Trilinear sample of the periodic complex field at fractional index (fk, fj, fi)."""
+    mz, my, mx = field.shape[0] - 1, field.shape[1] - 1, field.shape[2] - 1
+    k0f = math.floor(fk)
+    j0f = math.floor(fj)
+    i0f = math.floor(fi)
+    wk = fk - k0f
+    wj = fj - j0f
+    wi = fi - i0f
+    k0 = int(k0f) & mz
+    j0 = int(j0f) & my
+    i0 = int(i0f) & mx
+    k1 = (k0 + 1) & mz
+    j1 = (j0 + 1) & my
+    i1 = (i0 + 1) & mx
+    c00 = field[k0, j0, i0] * (1 - wi) + field[k0, j0, i1] * wi
+    c01 = field[k0, j1, i0] * (1 - wi) + field[k0, j1, i1] * wi
+    c10 = field[k1, j0, i0] * (1 - wi) + field[k1, j0, i1] * wi
+    c11 = field[k1, j1, i0] * (1 - wi) + field[k1, j1, i1] * wi
+    c0 = c00 * (1 - wj) + c01 * wj
+    c1 = c10 * (1 - wj) + c11 * wj
+    return c0 * (1 - wk) + c1 * wk
+
+
+@numba.njit(inline="always", **_OPTS)
+def _smoothstep(x):
+    """0 for x <= 0, 1 for x >= 1, C1-smooth between."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    return x * x * (3.0 - 2.0 * x)
+
+
+@numba.njit(inline="always", **_OPTS)
+def _primitive_sdf(ptype, qx, qy, qz, a, b, c, thick):
+    """Signed distance (mm, negative inside) of a tissue primitive in local coordinates."""
+    if ptype == 0 or ptype == 4:  # ellipsoid of semi-axes (a, b, c); shell of wall `thick`
+        rho = math.sqrt((qx / a) ** 2 + (qy / b) ** 2 + (qz / c) ** 2)
+        grad = math.sqrt((qx / (a * a)) ** 2 + (qy / (b * b)) ** 2 + (qz / (c * c)) ** 2)
+        d = (rho - 1.0) * rho / max(grad, 1e-9)
+        if ptype == 4:
+            return d
+        return abs(d) - 0.5 * thick
+    if ptype == 1:  # torus in the local xy-plane: major radius a, minor radius b
+        rxy = math.sqrt(qx * qx + qy * qy)
+        return math.sqrt((rxy - a) ** 2 + qz * qz) - b
+    if ptype == 2:  # box of half sizes (a, b, c)
+        dx = abs(qx) - a
+        dy = abs(qy) - b
+        dz = abs(qz) - c
+        out = math.sqrt(max(dx, 0.0) ** 2 + max(dy, 0.0) ** 2 + max(dz, 0.0) ** 2)
+        return out + min(max(dx, max(dy, dz)), 0.0)
+    # ptype 3: half-space below the local plane z = 0 (z > 0 inside)
+    return -qz
+
+
+# Tissue primitive rows (float64, length PRIM_LEN):
+#   0 type (0 ellipsoidal shell, 1 torus, 2 box, 3 half-space z > 0, 4 solid ellipsoid)
+#   1-3 centre (mm, us)   4-12 local_from_us rotation, row-major
+#   13-15 size (a, b, c)  16 thickness  17 echogenicity  18 edge width (mm)
+#   19-21 material scale  22-24 field anchor (mm)  25-27 field index offset
+#   28 clip: only local z below this counts (soft over the edge width); +inf for none
+PRIM_LEN = 29
+
+
+@numba.njit(parallel=True, **_OPTS)
+def tissue_pass(echo, prims, boxes, field, origin, spacing):
+    """Add the speckle echo of each tissue primitive within its voxel bounding box.
+
+    The speckle is sampled at the material point ``q * scale + anchor`` (q the
+    local coordinates), so it moves, turns and stretches with the primitive.
+    ``boxes`` (n, 6) int64 rows: k0, k1, j0, j1, i0, i1 (half-open).
+    """
+    nz = echo.shape[0]
+    for k in prange(nz):
+        z = origin[2] + k * spacing[2]
+        for p in range(prims.shape[0]):
+            if k < boxes[p, 0] or k >= boxes[p, 1]:
+                continue
+            pr = prims[p]
+            ptype = int(pr[0])
+            amp = pr[17]
+            edge = pr[18]
+            for j in range(boxes[p, 2], boxes[p, 3]):
+                y = origin[1] + j * spacing[1]
+                for i in range(boxes[p, 4], boxes[p, 5]):
+                    x = origin[0] + i * spacing[0]
+                    vx = x - pr[1]
+                    vy = y - pr[2]
+                    vz = z - pr[3]
+                    qx = pr[4] * vx + pr[5] * vy + pr[6] * vz
+                    qy = pr[7] * vx + pr[8] * vy + pr[9] * vz
+                    qz = pr[10] * vx + pr[11] * vy + pr[12] * vz
+                    d = _primitive_sdf(ptype, qx, qy, qz, pr[13], pr[14], pr[15], pr[16])
+                    w = amp * _smoothstep(0.5 - d / edge) * _smoothstep(0.5 + (pr[28] - qz) / edge)
+                    if w <= 1e-6:
+                        continue
+                    fi = (qx * pr[19] + pr[22] - origin[0]) / spacing[0] + pr[25]
+                    fj = (qy * pr[20] + pr[23] - origin[1]) / spacing[1] + pr[26]
+                    fk = (qz * pr[21] + pr[24] - origin[2]) / spacing[2] + pr[27]
+                    echo[k, j, i] += w * _trilinear(field, fk, fj, fi)
+
+
+@numba.njit(parallel=True, **_OPTS)
+def decorrelated_pass(echo, field, amplitude, offsets):
+    """Add ``amplitude[k]`` times the field shifted by integer ``offsets`` (3,) (k, j, i).
+
+    Used for echoes that decorrelate from frame to frame (flowing blood).
+    """
+    nz, ny, nx = echo.shape
+    mz, my, mx = field.shape[0] - 1, field.shape[1] - 1, field.shape[2] - 1
+    for k in prange(nz):
+        a = amplitude[k]
+        if a == 0.0:
+            continue
+        kk = (k + offsets[0]) & mz
+        for j in range(ny):
+            jj = (j + offsets[1]) & my
+            for i in range(nx):
+                echo[k, j, i] += a * field[kk, jj, (i + offsets[2]) & mx]
+
+
+# Instrument parameter vector (float64, length INSTR_LEN):
+#   0-2 tip  3-5 direction d (tip -> handle)  6-8 instrument x axis  9-11 y axis
+#   12 radius  13 length  14-21 material (Material.as_array)
+#   22 has markers  23 ring 1 offset  24 ring 2 offset  25 helix start  26 helix pitch
+#   27 marker band width  28 marker height  29 marker amplitude (lambert)
+#   30-32 texture field index offset
+INSTR_LEN = 33
+
+
+@numba.njit(inline="always", **_OPTS)
+def _beam(x, y, z, radial):
+    """Unit beam direction (away from the transducer) at a point."""
+    if radial:
+        n = math.sqrt(x * x + y * y + z * z)
+        if n < 1e-9:
+            return 0.0, 0.0, 1.0
+        return x / n, y / n, z / n
+    return 0.0, 0.0, 1.0
+
+
+@numba.njit(inline="always", **_OPTS)
+def _lobe_response(m, cosang):
+    """Material surface response split into (coherent, speckled) amplitudes."""
+    c = min(max(cosang, 0.0), 1.0)
+    ang = math.acos(c)
+    coh = m[0] * math.exp(-0.5 * (ang / m[1]) ** 2)
+    spk = m[2] * math.exp(-0.5 * (ang / m[3]) ** 2) + m[4] * c
+    return coh, spk
+
+
+@numba.njit(inline="always", **_OPTS)
+def _marker_bump(s, alpha, ip):
+    """Marker coverage in [0, 1] at shaft offset s (mm) and azimuth alpha (rad, in [0, 2 pi))."""
+    if ip[22] == 0.0:
+        return 0.0
+    hw = 0.5 * ip[27]
+    b = 0.0
+    for r in (ip[23], ip[24]):
+        u = (s - r) / hw
+        if abs(u) < 1.0:
+            b = max(b, 1.0 - u * u)
+    sh = ip[25] + ip[26] * alpha / (2.0 * math.pi)
+    u = (s - sh) / hw
+    if abs(u) < 1.0:
+        b = max(b, 1.0 - u * u)
+    return b
+
+
+@numba.njit(parallel=True, **_OPTS)
+def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radial):
+    """Shadow the echo behind the shaft, then add the shaft's own echo and its comet tail.
+
+    For every voxel of ``box`` (k0, k1, j0, j1, i0, i1):
+    - the beam from the transducer (radial from the origin, or vertical) is
+      intersected with the shaft cylinder; deeper voxels are multiplied by the
+      material's transmission (soft edge over the lateral PSF width), and
+      metals add reverberation echoes spaced by the chord through the shaft;
+    - the leading (front-facing) surface returns the material's angular
+      response, spread across the surface by the PSF width along its normal,
+      coherent for the specular lobe and speckled for the diffuse lobes;
+      marker bumps (rings and helix) raise the radius and add foam echoes.
+    ``sig_lat`` (nz,) is the lateral PSF sigma per depth slice.
+    """
+    tx, ty, tz = ip[0], ip[1], ip[2]
+    dx, dy, dz = ip[3], ip[4], ip[5]
+    R = ip[12]
+    L = ip[13]
+    mat = ip[14:22]
+    trans = mat[5]
+    rev = mat[6]
+    rdecay = mat[7]
+    height = ip[28]
+    mamp = ip[29]
+    for k in prange(box[0], box[1]):
+        z = origin[2] + k * spacing[2]
+        sl = sig_lat[k]
+        for j in range(box[2], box[3]):
+            y = origin[1] + j * spacing[1]
+            for i in range(box[4], box[5]):
+                x = origin[0] + i * spacing[0]
+                bx, by, bz = _beam(x, y, z, radial)
+                # --- shadow and reverberation: beam ray o + t b (o = apex or column top)
+                if radial:
+                    ox, oy, oz = 0.0, 0.0, 0.0
+                else:
+                    ox, oy, oz = x, y, 0.0
+                tp = (x - ox) * bx + (y - oy) * by + (z - oz) * bz  # voxel's distance along ray
+                wx, wy, wz = ox - tx, oy - ty, oz - tz
+                bd = bx * dx + by * dy + bz * dz
+                den = 1.0 - bd * bd
+                wb = wx * bx + wy * by + wz * bz
+                wd = wx * dx + wy * dy + wz * dz
+                if den > 1e-9:
+                    tr = (bd * wd - wb) / den
+                    sa = (wd - bd * wb) / den
+                else:
+                    tr = -wb
+                    sa = wd
+                cx = ox + tr * bx - (tx + sa * dx)
+                cy = oy + tr * by - (ty + sa * dy)
+                cz = oz + tr * bz - (tz + sa * dz)
+                delta = math.sqrt(cx * cx + cy * cy + cz * cz)
+                cur = echo[k, j, i]
+                if delta < R + 2.0 * sl and sa >= 0.0 and sa <= L:
+                    half = math.sqrt(max(R * R - delta * delta, 0.0)) / math.sqrt(max(den, 1e-6))
+                    t_in = tr - half
+                    if tp > t_in:
+                        lateral = _smoothstep((R + 2.0 * sl - delta) / (2.0 * sl))
+                        depthw = _smoothstep((tp - t_in) / (2.0 * sig_ax) + 0.5)
+                        cur = cur * (1.0 - (1.0 - trans) * lateral * depthw)
+                        if rev > 0.0 and delta < R:
+                            chord = max(2.0 * half, 2.0 * sig_ax)
+                            # strength of the echo at the entry point sets the energy in the tail
+                            ex = ox + t_in * bx - tx
+                            ey = oy + t_in * by - ty
+                            ez = oz + t_in * bz - tz
+                            es = ex * dx + ey * dy + ez * dz
+                            nx_ = ex - es * dx
+                            ny_ = ey - es * dy
+                            nz_ = ez - es * dz
+                            nn = math.sqrt(nx_ * nx_ + ny_ * ny_ + nz_ * nz_)
+                            if nn > 1e-9:
+                                ce = -(nx_ * bx + ny_ * by + nz_ * bz) / nn
+                                coh, spk = _lobe_response(mat, ce)
+                                tail = 0.0
+                                a = rev
+                                dt = tp - t_in
+                                for n in range(1, 7):
+                                    u = (dt - n * chord) / sig_ax
+                                    if abs(u) < 4.0:
+                                        tail += a * math.exp(-0.5 * u * u)
+                                    a *= rdecay
+                                cur += (coh + spk) * tail
+                # --- the shaft's leading surface
+                vx, vy, vz = x - tx, y - ty, z - tz
+                s = vx * dx + vy * dy + vz * dz
+                rx, ry, rz = vx - s * dx, vy - s * dy, vz - s * dz
+                rho = math.sqrt(rx * rx + ry * ry + rz * rz)
+                if s > -4.0 * sl and s < L and rho < R + height + 4.0 * sl:
+                    lx = rx * ip[6] + ry * ip[7] + rz * ip[8]
+                    ly = rx * ip[9] + ry * ip[10] + rz * ip[11]
+                    alpha = math.atan2(ly, lx)
+                    if alpha < 0.0:
+                        alpha += 2.0 * math.pi
+                    bump = _marker_bump(s, alpha, ip)
+                    rs = R + height * bump
+                    if s >= 0.0:
+                        dist = rho - rs
+                        if rho > 1e-9:
+                            cn = -(rx * bx + ry * by + rz * bz) / rho
+                        else:
+                            cn = 0.0
+                    else:  # beyond the tip: distance to the flat end disc, normal -d
+                        dist = math.sqrt(s * s + max(rho - rs, 0.0) ** 2)
+                        cn = bx * dx + by * dy + bz * dz
+                    if cn > 0.0:
+                        sn2 = (sig_ax * cn) ** 2 + sl * sl * (1.0 - cn * cn)
+                        g = math.exp(-0.5 * dist * dist / sn2)
+                        if g > 1e-4:
+                            coh, spk = _lobe_response(mat, cn)
+                            spk += mamp * bump * cn
+                            tex = _trilinear(field, s / spacing[2] + ip[32], ly / spacing[1] + ip[31],
+                                             lx / spacing[0] + ip[30])
+                            cur += g * (coh + spk * tex)
+                echo[k, j, i] = cur
+
+
+# String rows (float64, length STRING_LEN): 0-2 centre, 3-5 unit direction, 6 half length,
+#   7 radius, 8 echogenicity, 9-11 texture field index offset
+STRING_LEN = 12
+
+
+@numba.njit(parallel=True, **_OPTS)
+def strings_pass(echo, strings, boxes, field, origin, spacing, sig_ax, sig_lat, sig_el, radial):
+    """Add the echo of thin strings (the X target): the PSF cross-section around each segment.
+
+    A string thinner than the PSF returns the PSF's cross-section: Gaussian in
+    the axial distance (sigma_ax) and the lateral / elevation distances
+    (sigma_lat, sigma_el), widened by the string radius, with speckle along
+    the string (a line of rough scatterers).
+    """
+    nz = echo.shape[0]
+    for k in prange(nz):
+        z = origin[2] + k * spacing[2]
+        sl2 = sig_lat[k] ** 2
+        se2 = sig_el[k] ** 2
+        for p in range(strings.shape[0]):
+            if k < boxes[p, 0] or k >= boxes[p, 1]:
+                continue
+            st = strings[p]
+            r2 = st[7] ** 2
+            for j in range(boxes[p, 2], boxes[p, 3]):
+                y = origin[1] + j * spacing[1]
+                for i in range(boxes[p, 4], boxes[p, 5]):
+                    x = origin[0] + i * spacing[0]
+                    vx, vy, vz = x - st[0], y - st[1], z - st[2]
+                    t = vx * st[3] + vy * st[4] + vz * st[5]
+                    t = min(max(t, -st[6]), st[6])
+                    wx, wy, wz = vx - t * st[3], vy - t * st[4], vz - t * st[5]
+                    bx, by, bz = _beam(x, y, z, radial)
+                    wa = wx * bx + wy * by + wz * bz
+                    lx, ly = wx - wa * bx, wy - wa * by
+                    e = 0.5 * (wa * wa / (sig_ax * sig_ax + r2) + lx * lx / (sl2 + r2) + ly * ly / (se2 + r2))
+                    if e > 9.0:
+                        continue
+                    tex = _trilinear(field, st[11], st[10], t / spacing[0] + st[9])
+                    echo[k, j, i] += st[8] * math.exp(-e) * (0.5 + tex)
+
+
+@numba.njit(inline="always", **_OPTS)
+def _lut_index(power):
+    """16-bit table index of a power value: 8 bits of binary exponent, 8 of mantissa."""
+    if power <= 0.0:
+        return 0
+    m, e = math.frexp(power)  # power = m * 2**e, m in [0.5, 1)
+    e = min(max(e + 126, 0), 255)
+    return (e << 8) | min(int((2.0 * m - 1.0) * 256.0), 255)
+
+
+@numba.njit(parallel=True, **_OPTS)
+def finish_pass(out, envelope, echo, field, att, tgc, noise_level, noise_offsets, lut, fov, gain_range_db):
+    """Attenuate, add electronic noise, apply TGC and log-compress to uint8.
+
+    ``lut`` (65536,) maps :func:`_lut_index` of the echo *power* to a grey level
+    (a log10 per voxel costs more than the rest of this pass). ``envelope``
+    receives the amplitude when it has the volume's shape (else it is skipped).
+    ``fov`` (nz, ny, nx) bool, or shape (1, 1, 1) for "everything". ``gain_range_db``
+    is used by the exact numpy reference only (the table already encodes it).
+    """
+    nz, ny, nx = echo.shape
+    mz, my, mx = field.shape[0] - 1, field.shape[1] - 1, field.shape[2] - 1
+    keep_env = envelope.shape[0] == nz
+    use_fov = fov.shape[0] == nz
+    for k in prange(nz):
+        a = att[k]
+        g = tgc[k]
+        kk = (k + noise_offsets[0]) & mz
+        for j in range(ny):
+            jj = (j + noise_offsets[1]) & my
+            for i in range(nx):
+                if use_fov and not fov[k, j, i]:
+                    out[k, j, i] = 0
+                    if keep_env:
+                        envelope[k, j, i] = 0.0
+                    continue
+                v = echo[k, j, i] * a + noise_level * field[kk, jj, (i + noise_offsets[2]) & mx]
+                pw = np.float32((v.real * v.real + v.imag * v.imag) * (g * g))
+                if keep_env:
+                    envelope[k, j, i] = math.sqrt(pw)
+                out[k, j, i] = lut[_lut_index(pw)]

@@ -1,0 +1,232 @@
+"""Things in the scanned field: instrument materials, instruments with passive markers, X target.
+
+Material angular responses reproduce thesis Table 3.2 / Fig. 3.6 and the
+observation of Huang et al. quoted in section 3.3: bare metal reflects
+specularly and returns almost nothing beyond ~20 degrees from
+perpendicular incidence; a tape coating scatters diffusely and stays
+visible to 60 degrees; acrylic-coated steel, acetyl and wood lie between.
+The echo amplitude of the leading surface at incidence angle ``a`` (between
+the surface normal and the direction back to the transducer) is::
+
+    A(a) = specular * exp(-a^2 / (2 w_s^2)) + rough * exp(-a^2 / (2 w_r^2)) + lambert * cos(a)
+
+where the specular lobe is coherent (smooth) and the other two carry speckle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from echoguide import geometry
+
+__all__ = ["Material", "MATERIALS", "MarkerLayout", "Instrument", "InstrumentPose", "XTarget"]
+
+
+@dataclass(frozen=True)
+class Material:
+    """Acoustic behaviour of an instrument surface (amplitudes relative to a perfect specular echo)."""
+
+    name: str
+    specular: float
+    specular_width_deg: float
+    rough: float
+    rough_width_deg: float
+    lambert: float
+    transmission: float
+    """Amplitude fraction passing through the shaft (acoustic shadow behind it)."""
+    reverberation: float
+    """Amplitude of the first comet-tail echo below the shaft, relative to the surface echo."""
+    reverberation_decay: float = 0.6
+
+    def response(self, incidence_rad: np.ndarray | float) -> np.ndarray:
+        """Surface echo amplitude at the given incidence angle(s) (rad)."""
+        a = np.asarray(incidence_rad, dtype=float)
+        ws, wr = math.radians(self.specular_width_deg), math.radians(self.rough_width_deg)
+        return (self.specular * np.exp(-0.5 * (a / ws) ** 2) + self.rough * np.exp(-0.5 * (a / wr) ** 2)
+                + self.lambert * np.maximum(np.cos(a), 0.0))
+
+    def as_array(self) -> np.ndarray:
+        """Packed parameters for the render kernel (angles in rad)."""
+        return np.array([self.specular, math.radians(self.specular_width_deg), self.rough,
+                         math.radians(self.rough_width_deg), self.lambert, self.transmission,
+                         self.reverberation, self.reverberation_decay], dtype=np.float64)
+
+
+MATERIALS: dict[str, Material] = {m.name: m for m in (
+    Material("bare_steel", 1.0, 4.0, 0.0, 10.0, 0.004, 0.03, 0.5),
+    Material("acrylic_steel", 0.6, 6.0, 0.15, 11.0, 0.012, 0.05, 0.35),
+    Material("wood", 0.15, 8.0, 0.25, 17.0, 0.015, 0.10, 0.0),
+    Material("acetyl", 0.3, 6.0, 0.3, 24.0, 0.02, 0.25, 0.08),
+    Material("tape_steel", 0.05, 6.0, 0.0, 10.0, 0.35, 0.04, 0.25),
+    # Chapter 3 anchor driver: 80 um fibreglass-embedded PTFE coating over steel.
+    Material("ptfe_steel", 0.3, 5.0, 0.1, 15.0, 0.3, 0.04, 0.25),
+    # Chapter 4 anchor driver: 0.3 mm heat-shrink tubing over a 1.5 mm steel tube.
+    Material("heatshrink_steel", 0.2, 5.0, 0.1, 15.0, 0.3, 0.05, 0.2),
+    # Passive markers: 800 um polyurethane foam (or wound wire), strongly diffuse.
+    Material("foam", 0.0, 5.0, 0.0, 10.0, 0.9, 0.3, 0.0),
+)}
+
+
+@dataclass(frozen=True)
+class MarkerLayout:
+    """Passive markers of thesis Fig. 3.3: two rings near the tip and a helical third marker.
+
+    Offsets are distances along the shaft from the tip (mm). The helix makes
+    one turn over ``helix_pitch_mm`` starting at ``helix_start_mm``; in the
+    instrument frame (z along the shaft, x at roll 0) it sits at azimuth
+    ``alpha`` at offset ``helix_start_mm + helix_pitch_mm * alpha / (2 pi)``.
+    The part seen by the probe is the one facing it, at azimuth ``-roll``, so
+    its offset, and the ratio x2/x1 of the thesis, is linear in the roll angle
+    (:meth:`helix_visible_offset_mm`, :meth:`roll_from_helix_offset`).
+    """
+
+    ring_offsets_mm: tuple[float, float] = (3.0, 8.0)
+    helix_start_mm: float = 11.0
+    helix_pitch_mm: float = 10.0
+    band_width_mm: float = 1.2
+    height_mm: float = 0.8
+    material: str = "foam"
+
+    def __post_init__(self) -> None:
+        r1, r2 = (float(v) for v in self.ring_offsets_mm)
+        if not (0 <= r1 < r2 < self.helix_start_mm):
+            raise ValueError("marker offsets must satisfy 0 <= ring1 < ring2 < helix_start_mm")
+        if not (self.helix_pitch_mm > 0 and self.band_width_mm > 0 and self.height_mm >= 0):
+            raise ValueError("helix_pitch_mm and band_width_mm must be > 0, height_mm >= 0")
+        if self.material not in MATERIALS:
+            raise ValueError(f"unknown marker material {self.material!r}")
+
+    @property
+    def tip_offset_mm(self) -> float:
+        """Distance from the tip to the nearest ring (thesis: 3 mm)."""
+        return float(self.ring_offsets_mm[0])
+
+    def helix_visible_offset_mm(self, roll_rad: float) -> float:
+        """Offset from the tip of the helix point facing the probe, for ``roll_rad``."""
+        alpha = (-roll_rad) % (2 * math.pi)
+        return self.helix_start_mm + self.helix_pitch_mm * alpha / (2 * math.pi)
+
+    def roll_from_helix_offset(self, offset_mm: float) -> float:
+        """Inverse of :meth:`helix_visible_offset_mm`: roll in [0, 2 pi)."""
+        alpha = 2 * math.pi * (offset_mm - self.helix_start_mm) / self.helix_pitch_mm
+        return (-alpha) % (2 * math.pi)
+
+    def marker_offsets_mm(self, roll_rad: float) -> np.ndarray:
+        """Offsets (3,) from the tip of ring 1, ring 2 and the visible helix point."""
+        return np.array([*self.ring_offsets_mm, self.helix_visible_offset_mm(roll_rad)], dtype=float)
+
+
+@dataclass(frozen=True)
+class Instrument:
+    """A straight cylindrical instrument shaft, optionally with passive markers."""
+
+    diameter_mm: float = 5.2
+    material: str = "tape_steel"
+    length_mm: float = 250.0
+    markers: MarkerLayout | None = None
+
+    def __post_init__(self) -> None:
+        if not (1.0 <= self.diameter_mm <= 12.0):
+            raise ValueError(f"diameter_mm must be in [1, 12], got {self.diameter_mm}")
+        if self.material not in MATERIALS:
+            raise ValueError(f"unknown material {self.material!r}; choose from {sorted(MATERIALS)}")
+        if not self.length_mm > 0:
+            raise ValueError(f"length_mm must be positive, got {self.length_mm}")
+
+    @property
+    def radius_mm(self) -> float:
+        return self.diameter_mm / 2.0
+
+    @classmethod
+    def anchor_driver(cls) -> "Instrument":
+        """Chapter 3 anchor driver: 14 gauge needle (2.1 mm) with PTFE coating and foam markers."""
+        return cls(diameter_mm=2.1, material="ptfe_steel", markers=MarkerLayout())
+
+    @classmethod
+    def servo_anchor_driver(cls) -> "Instrument":
+        """Chapter 4 anchor driver: 1.5 mm steel tube in heat-shrink, wire markers."""
+        return cls(diameter_mm=1.5, material="heatshrink_steel",
+                   markers=MarkerLayout(ring_offsets_mm=(3.0, 7.0), helix_start_mm=10.0, helix_pitch_mm=8.0,
+                                        band_width_mm=1.0, height_mm=0.5))
+
+
+@dataclass(frozen=True)
+class InstrumentPose:
+    """Pose of an instrument in the us frame.
+
+    ``direction`` is the unit shaft axis from the tip back toward the handle;
+    ``roll_rad`` follows :func:`echoguide.geometry.frame_from_axis`.
+    """
+
+    tip_mm: np.ndarray
+    direction: np.ndarray
+    roll_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        tip = np.asarray(self.tip_mm, dtype=float).reshape(-1)
+        d = np.asarray(self.direction, dtype=float).reshape(-1)
+        if tip.shape != (3,) or not np.all(np.isfinite(tip)):
+            raise ValueError(f"tip_mm must be 3 finite numbers, got {self.tip_mm!r}")
+        n = float(np.linalg.norm(d)) if d.shape == (3,) else 0.0
+        if not (math.isfinite(n) and n > 1e-9):
+            raise ValueError(f"direction must be a non-zero 3-vector, got {self.direction!r}")
+        if not math.isfinite(self.roll_rad):
+            raise ValueError("roll_rad must be finite")
+        object.__setattr__(self, "tip_mm", tip)
+        object.__setattr__(self, "direction", d / n)
+        object.__setattr__(self, "roll_rad", float(self.roll_rad) % (2 * math.pi))
+
+    @property
+    def us_from_instr(self) -> np.ndarray:
+        return geometry.frame_from_axis(self.tip_mm, self.direction, self.roll_rad)
+
+    @classmethod
+    def from_angles(cls, tip_mm, theta_rad: float, phi_rad: float, roll_rad: float = 0.0) -> "InstrumentPose":
+        """Pose whose shaft direction is Eq. 3.10's (theta, phi)."""
+        return cls(tip_mm, geometry.direction_from_angles(theta_rad, phi_rad), roll_rad)
+
+
+@dataclass(frozen=True)
+class XTarget:
+    """Thesis chapter 4 target: two perpendicular strings crossing at ``center_mm``."""
+
+    center_mm: np.ndarray
+    direction1: np.ndarray
+    direction2: np.ndarray
+    string_length_mm: float = 14.0
+    string_diameter_mm: float = 0.6
+    echogenicity: float = 0.25
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.center_mm, dtype=float).reshape(-1)
+        d1 = np.asarray(self.direction1, dtype=float).reshape(-1)
+        d2 = np.asarray(self.direction2, dtype=float).reshape(-1)
+        if c.shape != (3,) or d1.shape != (3,) or d2.shape != (3,):
+            raise ValueError("center_mm, direction1 and direction2 must be 3-vectors")
+        d1 = d1 / np.linalg.norm(d1)
+        d2 = d2 - np.dot(d2, d1) * d1  # make exactly perpendicular
+        d2 = d2 / np.linalg.norm(d2)
+        object.__setattr__(self, "center_mm", c)
+        object.__setattr__(self, "direction1", d1)
+        object.__setattr__(self, "direction2", d2)
+
+    @property
+    def normal(self) -> np.ndarray:
+        return np.cross(self.direction1, self.direction2)
+
+    @property
+    def us_from_target(self) -> np.ndarray:
+        """Right-handed frame: x = string 1, z = normal (d1 x d2), origin at the crossing."""
+        m = np.eye(4)
+        m[:3, 0] = self.direction1
+        m[:3, 1] = np.cross(self.normal, self.direction1)
+        m[:3, 2] = self.normal
+        m[:3, 3] = self.center_mm
+        return m
+
+    def moved(self, displacement_mm) -> "XTarget":
+        return XTarget(self.center_mm + np.asarray(displacement_mm, dtype=float), self.direction1,
+                       self.direction2, self.string_length_mm, self.string_diameter_mm, self.echogenicity)

@@ -87,6 +87,9 @@ def _primitive_sdf(ptype, qx, qy, qz, a, b, c, thick):
 PRIM_LEN = 29
 
 
+_BLOCK = 4  # tissue voxels are visited in blocks of _BLOCK**3, skipped when provably empty
+
+
 @numba.njit(parallel=True, **_OPTS)
 def tissue_pass(echo, prims, boxes, field, origin, spacing):
     """Add the speckle echo of each tissue primitive within its voxel bounding box.
@@ -94,35 +97,60 @@ def tissue_pass(echo, prims, boxes, field, origin, spacing):
     The speckle is sampled at the material point ``q * scale + anchor`` (q the
     local coordinates), so it moves, turns and stretches with the primitive.
     ``boxes`` (n, 6) int64 rows: k0, k1, j0, j1, i0, i1 (half-open).
+
+    The box is walked in blocks of ``_BLOCK`` voxels per axis; a block whose
+    centre is farther from the primitive's surface than 1.5 times its
+    half-diagonal plus the soft edge contributes nothing and is skipped (the
+    signed distances are 1-Lipschitz, or nearly so for the ellipsoid
+    approximation, hence the 1.5 margin).
     """
+    half_diag = 0.5 * _BLOCK * math.sqrt(spacing[0] ** 2 + spacing[1] ** 2 + spacing[2] ** 2)
     nz = echo.shape[0]
-    for k in prange(nz):
-        z = origin[2] + k * spacing[2]
+    nbk = (nz + _BLOCK - 1) // _BLOCK
+    for bk in prange(nbk):
+        kb0 = bk * _BLOCK
         for p in range(prims.shape[0]):
-            if k < boxes[p, 0] or k >= boxes[p, 1]:
+            k0 = max(kb0, boxes[p, 0])
+            k1 = min(kb0 + _BLOCK, boxes[p, 1])
+            if k0 >= k1:
                 continue
             pr = prims[p]
             ptype = int(pr[0])
             amp = pr[17]
             edge = pr[18]
-            for j in range(boxes[p, 2], boxes[p, 3]):
-                y = origin[1] + j * spacing[1]
-                for i in range(boxes[p, 4], boxes[p, 5]):
-                    x = origin[0] + i * spacing[0]
-                    vx = x - pr[1]
-                    vy = y - pr[2]
-                    vz = z - pr[3]
-                    qx = pr[4] * vx + pr[5] * vy + pr[6] * vz
-                    qy = pr[7] * vx + pr[8] * vy + pr[9] * vz
-                    qz = pr[10] * vx + pr[11] * vy + pr[12] * vz
-                    d = _primitive_sdf(ptype, qx, qy, qz, pr[13], pr[14], pr[15], pr[16])
-                    w = amp * _smoothstep(0.5 - d / edge) * _smoothstep(0.5 + (pr[28] - qz) / edge)
-                    if w <= 1e-6:
+            for jb0 in range(boxes[p, 2], boxes[p, 3], _BLOCK):
+                j1 = min(jb0 + _BLOCK, boxes[p, 3])
+                for ib0 in range(boxes[p, 4], boxes[p, 5], _BLOCK):
+                    i1 = min(ib0 + _BLOCK, boxes[p, 5])
+                    # block centre test
+                    x = origin[0] + 0.5 * (ib0 + i1 - 1) * spacing[0] - pr[1]
+                    y = origin[1] + 0.5 * (jb0 + j1 - 1) * spacing[1] - pr[2]
+                    z = origin[2] + 0.5 * (k0 + k1 - 1) * spacing[2] - pr[3]
+                    qx = pr[4] * x + pr[5] * y + pr[6] * z
+                    qy = pr[7] * x + pr[8] * y + pr[9] * z
+                    qz = pr[10] * x + pr[11] * y + pr[12] * z
+                    dc = _primitive_sdf(ptype, qx, qy, qz, pr[13], pr[14], pr[15], pr[16])
+                    if dc - 1.5 * half_diag > 0.5 * edge:
                         continue
-                    fi = (qx * pr[19] + pr[22] - origin[0]) / spacing[0] + pr[25]
-                    fj = (qy * pr[20] + pr[23] - origin[1]) / spacing[1] + pr[26]
-                    fk = (qz * pr[21] + pr[24] - origin[2]) / spacing[2] + pr[27]
-                    echo[k, j, i] += w * _trilinear(field, fk, fj, fi)
+                    if qz - 1.5 * half_diag > pr[28] + 0.5 * edge:
+                        continue
+                    for k in range(k0, k1):
+                        vz = origin[2] + k * spacing[2] - pr[3]
+                        for j in range(jb0, j1):
+                            vy = origin[1] + j * spacing[1] - pr[2]
+                            for i in range(ib0, i1):
+                                vx = origin[0] + i * spacing[0] - pr[1]
+                                qx = pr[4] * vx + pr[5] * vy + pr[6] * vz
+                                qy = pr[7] * vx + pr[8] * vy + pr[9] * vz
+                                qz = pr[10] * vx + pr[11] * vy + pr[12] * vz
+                                d = _primitive_sdf(ptype, qx, qy, qz, pr[13], pr[14], pr[15], pr[16])
+                                w = amp * _smoothstep(0.5 - d / edge) * _smoothstep(0.5 + (pr[28] - qz) / edge)
+                                if w <= 1e-6:
+                                    continue
+                                fi = (qx * pr[19] + pr[22] - origin[0]) / spacing[0] + pr[25]
+                                fj = (qy * pr[20] + pr[23] - origin[1]) / spacing[1] + pr[26]
+                                fk = (qz * pr[21] + pr[24] - origin[2]) / spacing[2] + pr[27]
+                                echo[k, j, i] += w * _trilinear(field, fk, fj, fi)
 
 
 @numba.njit(parallel=True, **_OPTS)
@@ -353,25 +381,17 @@ def strings_pass(echo, strings, boxes, field, origin, spacing, sig_ax, sig_lat, 
                     echo[k, j, i] += st[8] * math.exp(-e) * (0.5 + tex)
 
 
-@numba.njit(inline="always", **_OPTS)
-def _lut_index(power):
-    """16-bit table index of a power value: 8 bits of binary exponent, 8 of mantissa."""
-    if power <= 0.0:
-        return 0
-    m, e = math.frexp(power)  # power = m * 2**e, m in [0.5, 1)
-    e = min(max(e + 126, 0), 255)
-    return (e << 8) | min(int((2.0 * m - 1.0) * 256.0), 255)
-
-
 @numba.njit(parallel=True, **_OPTS)
 def finish_pass(out, envelope, echo, field, att, tgc, noise_level, noise_offsets, lut, fov, gain_range_db):
     """Attenuate, add electronic noise, apply TGC and log-compress to uint8.
 
-    ``lut`` (65536,) maps :func:`_lut_index` of the echo *power* to a grey level
-    (a log10 per voxel costs more than the rest of this pass). ``envelope``
-    receives the amplitude when it has the volume's shape (else it is skipped).
-    ``fov`` (nz, ny, nx) bool, or shape (1, 1, 1) for "everything". ``gain_range_db``
-    is used by the exact numpy reference only (the table already encodes it).
+    ``lut`` (65536,) maps the top 16 bits of the float32 echo *power* (sign
+    bit 0, 8 exponent bits, 7 mantissa bits) to a grey level: a log10 per
+    voxel would cost more than the rest of this pass. ``envelope`` receives
+    the amplitude when it has the volume's shape (else it is skipped).
+    ``fov`` (nz, ny, nx) bool, or shape (1, 1, 1) for "everything".
+    ``gain_range_db`` is used by the exact numpy reference only (the table
+    already encodes it).
     """
     nz, ny, nx = echo.shape
     mz, my, mx = field.shape[0] - 1, field.shape[1] - 1, field.shape[2] - 1
@@ -379,18 +399,23 @@ def finish_pass(out, envelope, echo, field, att, tgc, noise_level, noise_offsets
     use_fov = fov.shape[0] == nz
     for k in prange(nz):
         a = att[k]
-        g = tgc[k]
+        g2 = tgc[k] * tgc[k]
         kk = (k + noise_offsets[0]) & mz
+        row = np.empty(nx, dtype=np.float32)
+        bits = row.view(np.uint32)
         for j in range(ny):
             jj = (j + noise_offsets[1]) & my
             for i in range(nx):
-                if use_fov and not fov[k, j, i]:
-                    out[k, j, i] = 0
-                    if keep_env:
-                        envelope[k, j, i] = 0.0
-                    continue
                 v = echo[k, j, i] * a + noise_level * field[kk, jj, (i + noise_offsets[2]) & mx]
-                pw = np.float32((v.real * v.real + v.imag * v.imag) * (g * g))
-                if keep_env:
-                    envelope[k, j, i] = math.sqrt(pw)
-                out[k, j, i] = lut[_lut_index(pw)]
+                row[i] = (v.real * v.real + v.imag * v.imag) * g2
+            for i in range(nx):
+                out[k, j, i] = lut[bits[i] >> 15]
+            if keep_env:
+                for i in range(nx):
+                    envelope[k, j, i] = math.sqrt(row[i])
+            if use_fov:
+                for i in range(nx):
+                    if not fov[k, j, i]:
+                        out[k, j, i] = 0
+                        if keep_env:
+                            envelope[k, j, i] = 0.0

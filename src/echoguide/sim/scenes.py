@@ -357,7 +357,7 @@ class BeatingHeartScene(Scene):
         ds = self.depth_scale
         tissue = []
         # Left ventricle: shell from the apex (near the probe) to the annulus, open at the base.
-        lv_rest = np.array([26.0, 20.0, 0.5 * self.annulus_rest[2] + 3.0 * ds])
+        lv_rest = np.array([26.0, 24.0, 0.5 * self.annulus_rest[2] + 3.0 * ds])
         lv_c = np.array([0.0, 0.0, 0.5 * (self.annulus_rest[2] + 4.0 * ds)])
         base_shift = ann[2] - self.annulus_rest[2]
         semi = lv_rest * np.array([1 - 0.12 * squeeze, 1 - 0.12 * squeeze, 1.0])

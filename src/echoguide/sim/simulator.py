@@ -334,13 +334,16 @@ def _clip_segment(p: np.ndarray, d: np.ndarray, length: float, lo: np.ndarray, h
 
 
 def _grey_lut(acoustics: Acoustics) -> np.ndarray:
-    """Grey level for each 16-bit power index of ``_kernels._lut_index`` (centre of each bin)."""
-    idx = np.arange(65536)
-    e = (idx >> 8) - 126
-    m = 0.5 * (1.0 + ((idx & 255) + 0.5) / 256.0)
-    power = np.ldexp(m, e)
-    db = 10.0 * np.log10(power) + acoustics.gain_db
+    """Grey level for each top-16-bit pattern of a float32 power (``_kernels.finish_pass``).
+
+    Each entry is evaluated at the centre of its bin (relative error of the
+    power within a bin < 2**-8, i.e. < 0.02 dB of amplitude).
+    """
+    bits = (np.arange(65536, dtype=np.uint32) << 15) | np.uint32(1 << 14)
+    with np.errstate(invalid="ignore"):
+        power = bits.view(np.float32).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        db = 10.0 * np.log10(power) + acoustics.gain_db
     v = 255.0 * (db + acoustics.dynamic_range_db) / acoustics.dynamic_range_db
-    lut = np.clip(np.rint(v), 0, 255).astype(np.uint8)
-    lut[0] = 0
-    return lut
+    v = np.nan_to_num(v, nan=0.0, neginf=0.0, posinf=255.0)
+    return np.clip(np.rint(v), 0, 255).astype(np.uint8)

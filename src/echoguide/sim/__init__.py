@@ -1,0 +1,27 @@
+"""Real-time 3D ultrasound simulator: probe geometry, image formation, scenes, motion, sources.
+
+Quick start::
+
+    from echoguide.sim import BeatingHeartScene, SimulatedSource
+    for frame in SimulatedSource(BeatingHeartScene(seed=1), n_frames=25):
+        frame.volume, frame.truth
+"""
+
+from echoguide.sim.acoustics import Acoustics
+from echoguide.sim.cardiac import CardiacRhythm, contraction, leaflet_opening
+from echoguide.sim.motion import CamProfile, MitralMotion
+from echoguide.sim.objects import MATERIALS, Instrument, InstrumentPose, MarkerLayout, Material, XTarget
+from echoguide.sim.probe import MODERN_PROBE, THESIS_PROBE, ProbeGeometry, probe_preset
+from echoguide.sim.scenes import (SCENES, BeatingHeartScene, FrameTruth, Scene, ServoTankScene, SimulatedVolume,
+                                  TankScene, TankTrial, make_scene, tank_protocol)
+from echoguide.sim.simulator import SceneFrame, Simulator, TissuePrimitive
+from echoguide.sim.source import SimulatedSource, SourceFrame, VolumeSource
+
+__all__ = [
+    "Acoustics", "CardiacRhythm", "contraction", "leaflet_opening", "CamProfile", "MitralMotion",
+    "MATERIALS", "Instrument", "InstrumentPose", "MarkerLayout", "Material", "XTarget",
+    "MODERN_PROBE", "THESIS_PROBE", "ProbeGeometry", "probe_preset",
+    "SCENES", "BeatingHeartScene", "FrameTruth", "Scene", "ServoTankScene", "SimulatedVolume", "TankScene",
+    "TankTrial", "make_scene", "tank_protocol", "SceneFrame", "Simulator", "TissuePrimitive",
+    "SimulatedSource", "SourceFrame", "VolumeSource",
+]

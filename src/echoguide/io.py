@@ -674,7 +674,8 @@ def _read_header(fh, path, max_voxels):
     fh.seek(0)
     lines = _HeaderLines(fh, path, _MAX_HEADER_BYTES)
     try:
-        header = nrrd.read_header(lines)
+        with np.errstate(invalid="ignore", over="ignore"):  # pynrrd casts e.g. 'sizes: 1e30' to int
+            header = nrrd.read_header(lines)
     except RecordingError:
         raise
     except (nrrd.NRRDError, ValueError, TypeError, KeyError, IndexError, StopIteration, OverflowError) as exc:

@@ -332,7 +332,9 @@ def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radi
                         g = math.exp(-0.5 * dist * dist / sn2)
                         if g > 1e-4:
                             coh, spk = _lobe_response(mat, cn)
-                            spk += mamp * bump * cn
+                            # markers: a strong echo, partly coherent (the bumps' crests)
+                            coh += 0.6 * mamp * bump * cn
+                            spk += 0.4 * mamp * bump * cn
                             tex = _trilinear(field, s / spacing[2] + ip[32], ly / spacing[1] + ip[31],
                                              lx / spacing[0] + ip[30])
                             cur += g * (coh + spk * tex)
@@ -382,40 +384,36 @@ def strings_pass(echo, strings, boxes, field, origin, spacing, sig_ax, sig_lat, 
 
 
 @numba.njit(parallel=True, **_OPTS)
-def finish_pass(out, envelope, echo, field, att, tgc, noise_level, noise_offsets, lut, fov, gain_range_db):
-    """Attenuate, add electronic noise, apply TGC and log-compress to uint8.
-
-    ``lut`` (65536,) maps the top 16 bits of the float32 echo *power* (sign
-    bit 0, 8 exponent bits, 7 mantissa bits) to a grey level: a log10 per
-    voxel would cost more than the rest of this pass. ``envelope`` receives
-    the amplitude when it has the volume's shape (else it is skipped).
-    ``fov`` (nz, ny, nx) bool, or shape (1, 1, 1) for "everything".
-    ``gain_range_db`` is used by the exact numpy reference only (the table
-    already encodes it).
-    """
+def power_pass(power, echo, field, att, tgc, noise_level, noise_offsets):
+    """Echo power after attenuation, electronic noise (added before TGC) and TGC, as float32."""
     nz, ny, nx = echo.shape
     mz, my, mx = field.shape[0] - 1, field.shape[1] - 1, field.shape[2] - 1
-    keep_env = envelope.shape[0] == nz
-    use_fov = fov.shape[0] == nz
     for k in prange(nz):
         a = att[k]
         g2 = tgc[k] * tgc[k]
         kk = (k + noise_offsets[0]) & mz
-        row = np.empty(nx, dtype=np.float32)
-        bits = row.view(np.uint32)
         for j in range(ny):
             jj = (j + noise_offsets[1]) & my
             for i in range(nx):
                 v = echo[k, j, i] * a + noise_level * field[kk, jj, (i + noise_offsets[2]) & mx]
-                row[i] = (v.real * v.real + v.imag * v.imag) * g2
+                power[k, j, i] = (v.real * v.real + v.imag * v.imag) * g2
+
+
+@numba.njit(parallel=True, **_OPTS)
+def compress_pass(out, power_bits, lut, fov):
+    """Log compression by table: ``out = lut[bits >> 15]`` (``power_bits``: the float32 power as uint32).
+
+    The top 16 bits of a non-negative float32 are its exponent and 7 mantissa
+    bits, so the table resolves the power to 2**-8 relative (< 0.02 dB); a
+    log10 per voxel would cost more than all the rest. ``fov`` (nz, ny, nx)
+    bool zeroes voxels outside the scanned pyramid, or has shape (1, 1, 1).
+    """
+    nz, ny, nx = out.shape
+    use_fov = fov.shape[0] == nz
+    for k in prange(nz):
+        for j in range(ny):
             for i in range(nx):
-                out[k, j, i] = lut[bits[i] >> 15]
-            if keep_env:
-                for i in range(nx):
-                    envelope[k, j, i] = math.sqrt(row[i])
-            if use_fov:
-                for i in range(nx):
-                    if not fov[k, j, i]:
-                        out[k, j, i] = 0
-                        if keep_env:
-                            envelope[k, j, i] = 0.0
+                if use_fov and not fov[k, j, i]:
+                    out[k, j, i] = 0
+                else:
+                    out[k, j, i] = lut[power_bits[k, j, i] >> 15]

@@ -182,7 +182,8 @@ def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radi
     sn2 = (sig_ax * cn) ** 2 + slat**2 * (1.0 - cn * cn)
     g = np.exp(-0.5 * dist**2 / sn2)
     coh, spk = lobe_response(mat, cn)
-    spk = spk + ip[29] * bump * cn
+    coh = coh + 0.6 * ip[29] * bump * cn
+    spk = spk + 0.4 * ip[29] * bump * cn
     tex = trilinear(field, s / spacing[2] + ip[32], ly / spacing[1] + ip[31], lx / spacing[0] + ip[30])
     add = near & (cn > 0.0) & (g > 1e-4)
     cur = cur + np.where(add, g * (coh + spk * tex), 0.0)
@@ -209,20 +210,21 @@ def strings_pass(echo, strings, boxes, field, origin, spacing, sig_ax, sig_lat, 
         echo[sl] += np.where(e > 9.0, 0.0, st[8] * np.exp(-e) * (0.5 + tex)).astype(np.complex64)
 
 
-def finish_pass(out, envelope, echo, field, att, tgc, noise_level, noise_offsets, lut, fov, gain_range_db):
-    """Exact log compression with ``gain_range_db`` = (gain, dynamic range); ``lut`` is unused."""
+def power_pass(power, echo, field, att, tgc, noise_level, noise_offsets):
     nz, ny, nx = echo.shape
     kk = (np.arange(nz) + noise_offsets[0]) % field.shape[0]
     jj = (np.arange(ny) + noise_offsets[1]) % field.shape[1]
     ii = (np.arange(nx) + noise_offsets[2]) % field.shape[2]
     v = echo.astype(np.complex128) * att[:, None, None] + noise_level * field[np.ix_(kk, jj, ii)]
-    amp = np.abs(v) * tgc[:, None, None]
-    gain, dr = gain_range_db
-    db = 20.0 * np.log10(np.maximum(amp, 1e-30)) + gain
-    grey = np.clip(np.rint(255.0 * (db + dr) / dr), 0, 255).astype(np.uint8)
-    if fov.shape[0] == nz:
-        grey = np.where(fov, grey, 0).astype(np.uint8)
-        amp = np.where(fov, amp, 0.0)
-    out[...] = grey
-    if envelope.shape[0] == nz:
-        envelope[...] = amp
+    power[...] = np.abs(v) ** 2 * (tgc.astype(np.float64) ** 2)[:, None, None]
+
+
+def compress(power, fov, gain_db, range_db):
+    """Exact log compression of the power (the kernel's table bins it)."""
+    with np.errstate(divide="ignore"):
+        db = 10.0 * np.log10(power.astype(np.float64)) + gain_db
+    grey = np.clip(np.rint(255.0 * (db + range_db) / range_db), 0, 255)
+    grey = np.nan_to_num(grey, nan=0.0).astype(np.uint8)
+    if fov.shape[0] == power.shape[0]:
+        grey[~fov] = 0
+    return grey

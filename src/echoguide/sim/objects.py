@@ -16,7 +16,7 @@ where the specular lobe is coherent (smooth) and the other two carry speckle.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -62,11 +62,11 @@ MATERIALS: dict[str, Material] = {m.name: m for m in (
     Material("acetyl", 0.3, 6.0, 0.3, 24.0, 0.02, 0.25, 0.08),
     Material("tape_steel", 0.05, 6.0, 0.0, 10.0, 0.35, 0.04, 0.25),
     # Chapter 3 anchor driver: 80 um fibreglass-embedded PTFE coating over steel.
-    Material("ptfe_steel", 0.3, 5.0, 0.1, 15.0, 0.3, 0.04, 0.25),
+    Material("ptfe_steel", 0.15, 5.0, 0.05, 15.0, 0.15, 0.04, 0.25),
     # Chapter 4 anchor driver: 0.3 mm heat-shrink tubing over a 1.5 mm steel tube.
     Material("heatshrink_steel", 0.2, 5.0, 0.1, 15.0, 0.3, 0.05, 0.2),
     # Passive markers: 800 um polyurethane foam (or wound wire), strongly diffuse.
-    Material("foam", 0.0, 5.0, 0.0, 10.0, 0.9, 0.3, 0.0),
+    Material("foam", 0.0, 5.0, 0.0, 10.0, 1.0, 0.3, 0.0),
 )}
 
 

@@ -222,11 +222,18 @@ class Simulator:
             if box[1] > box[0] and box[3] > box[2] and box[5] > box[4]:
                 impl.instrument_pass(echo, ip, box, self.field, self._origin, self._spacing,
                                      k.sigma_axial_mm, k.sigma_lateral_mm, self.probe.pyramidal)
-        out = np.empty(shape, dtype=np.uint8)
-        env = np.empty(shape if return_envelope else (1, 1, 1), dtype=np.float32)
-        impl.finish_pass(out, env, echo, self.field, self.attenuation, self.tgc,
-                         np.float32(self.acoustics.noise_level), offsets[1], self.lut, self._fov,
-                         np.array([self.acoustics.gain_db, self.acoustics.dynamic_range_db]))
+        power = np.empty(shape, dtype=np.float32)
+        impl.power_pass(power, echo, self.field, self.attenuation, self.tgc,
+                        np.float32(self.acoustics.noise_level), offsets[1])
+        if self.backend == "numba":
+            out = np.empty(shape, dtype=np.uint8)
+            _kernels.compress_pass(out, power.view(np.uint32), self.lut, self._fov)
+        else:
+            out = _reference.compress(power, self._fov, self.acoustics.gain_db, self.acoustics.dynamic_range_db)
+        if return_envelope:
+            env = np.sqrt(power)
+            if self.probe.pyramidal:
+                env[~self._fov] = 0.0
         vol = Volume(out, self.probe.us_from_ijk, timestamp_s=float(t_s), frame_index=int(frame_index))
         return (vol, env) if return_envelope else vol
 
@@ -334,10 +341,10 @@ def _clip_segment(p: np.ndarray, d: np.ndarray, length: float, lo: np.ndarray, h
 
 
 def _grey_lut(acoustics: Acoustics) -> np.ndarray:
-    """Grey level for each top-16-bit pattern of a float32 power (``_kernels.finish_pass``).
+    """Grey level for each top-16-bit pattern of a float32 power (``_kernels.compress_pass``).
 
     Each entry is evaluated at the centre of its bin (relative error of the
-    power within a bin < 2**-8, i.e. < 0.02 dB of amplitude).
+    power within a bin < 2**-8, under 0.02 dB of amplitude).
     """
     bits = (np.arange(65536, dtype=np.uint32) << 15) | np.uint32(1 << 14)
     with np.errstate(invalid="ignore"):
@@ -345,5 +352,5 @@ def _grey_lut(acoustics: Acoustics) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         db = 10.0 * np.log10(power) + acoustics.gain_db
     v = 255.0 * (db + acoustics.dynamic_range_db) / acoustics.dynamic_range_db
-    v = np.nan_to_num(v, nan=0.0, neginf=0.0, posinf=255.0)
+    v = np.nan_to_num(v, nan=0.0, neginf=0.0, posinf=255.0)  # NaN patterns never occur for powers >= 0
     return np.clip(np.rint(v), 0, 255).astype(np.uint8)

@@ -1,6 +1,8 @@
 """Tests for echoguide.volume.Volume: validation, derived geometry, immutability."""
 
+import copy
 import dataclasses
+import pickle
 
 import numpy as np
 import pytest
@@ -44,7 +46,8 @@ def test_voxels_validation_errors():
         Volume(np.zeros((4, 5), np.uint8), np.eye(4))
     with pytest.raises(ValueError, match=r"voxels must not be empty, got shape \(0, 5, 6\)"):
         Volume(np.zeros((0, 5, 6), np.uint8), np.eye(4))
-    with pytest.raises(ValueError, match="dtype int32 is not supported; allowed dtypes are uint8, uint16, int16, float32"):
+    with pytest.raises(ValueError,
+                       match="dtype int32 is not supported; allowed dtypes are uint8, uint16, int16, float32"):
         Volume(np.zeros((2, 2, 2), np.int32), np.eye(4))
     with pytest.raises(ValueError, match="dtype float64 is not supported"):
         Volume(np.zeros((2, 2, 2)), np.eye(4))
@@ -219,6 +222,16 @@ def test_with_voxels_keeps_geometry():
     assert (u.timestamp_s, u.frame_index) == (1.0, 4)
     with pytest.raises(ValueError, match=r"new_voxels must have shape \(4, 5, 6\)"):
         v.with_voxels(np.zeros((4, 5, 7), np.uint8))
+
+
+def test_pickle_and_copy_keep_validation_and_read_only():
+    A, _ = oblique_affine()
+    v = Volume(voxels(), A, timestamp_s=0.25, frame_index=9)
+    for clone in (pickle.loads(pickle.dumps(v)), copy.deepcopy(v)):
+        np.testing.assert_array_equal(clone.voxels, v.voxels)
+        assert np.array_equal(clone.us_from_ijk, v.us_from_ijk)
+        assert (clone.timestamp_s, clone.frame_index) == (0.25, 9)
+        assert not clone.voxels.flags.writeable and not clone.us_from_ijk.flags.writeable
 
 
 def test_repr_is_compact():

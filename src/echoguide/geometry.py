@@ -284,14 +284,14 @@ def apply_transform(b_from_a, points_a):
     return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
 
 
-def apply_rotation(b_from_a, vectors_a):
+def apply_rotation(b_from_a, vectors):
     """Rotate direction vectors from frame a to frame b (no translation).
 
     Parameters
     ----------
     b_from_a : (4, 4) or (..., 4, 4) array_like
         Homogeneous transform; only its upper-left 3x3 block is used.
-    vectors_a : (3,) or (..., 3) array_like
+    vectors : (3,) or (..., 3) array_like
         Directions in frame a.
 
     Returns
@@ -299,7 +299,7 @@ def apply_rotation(b_from_a, vectors_a):
     (..., 3) ndarray of float64
     """
     T = _as_float_array(b_from_a, "b_from_a", (4, 4))
-    v = _as_float_array(vectors_a, "vectors_a", (3,))
+    v = _as_float_array(vectors, "vectors", (3,))
     return np.einsum("...ij,...j->...i", T[..., :3, :3], v)
 
 

@@ -165,6 +165,10 @@ class Volume:
         object.__setattr__(self, "timestamp_s", _validate_timestamp(self.timestamp_s))
         object.__setattr__(self, "frame_index", _validate_frame_index(self.frame_index))
 
+    def __reduce__(self):
+        # Re-run validation on unpickling so the arrays are read-only again.
+        return (type(self), (np.asarray(self.voxels), self.us_from_ijk, self.timestamp_s, self.frame_index))
+
     def __repr__(self):
         sx, sy, sz = self.spacing_mm
         return (f"Volume(shape_xyz={self.shape_xyz}, dtype={self.voxels.dtype}, "

@@ -1,0 +1,190 @@
+"""The ``echoguide`` command: demo, simulate, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["main"]
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return v
+
+
+def _seq_path(text: str) -> Path:
+    p = Path(text)
+    if not p.name.endswith(".seq.nrrd"):
+        raise argparse.ArgumentTypeError(f"output must end in .seq.nrrd, got {text}")
+    return p
+
+
+def _scene_kwargs(args) -> dict:
+    from echoguide.sim import probe_preset
+    from echoguide.sim.probe import ProbeGeometry
+
+    probe = probe_preset(args.probe)
+    if args.pyramidal and not probe.pyramidal:
+        probe = ProbeGeometry(probe.shape_xyz, probe.extent_mm, pyramidal=True, rate_hz=probe.rate_hz)
+    kw = {"probe": probe, "seed": args.seed}
+    if args.scene in ("beating-heart", "servo-tank"):
+        kw["bpm"] = args.bpm
+    if args.scene == "beating-heart":
+        kw["variability"] = args.variability
+        kw["duration_s"] = args.frames / probe.rate_hz + 5.0
+    return kw
+
+
+def simulate_to_file(scene, n_frames: int, out: Path, *, preview: bool, progress: bool = True,
+                     metadata: dict | None = None) -> dict:
+    """Simulate ``n_frames`` volumes of ``scene`` into ``out`` (.seq.nrrd + .seq.json [+ preview PNG])."""
+    from tqdm import tqdm
+
+    from echoguide import io
+    from echoguide.sim import SimulatedSource
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    volumes, truths = [], []
+    t0 = time.perf_counter()
+    source = SimulatedSource(scene, n_frames=n_frames)
+    for frame in tqdm(source, total=n_frames, desc=f"simulating {scene.name}", unit="vol",
+                      disable=not progress, file=sys.stderr):
+        volumes.append(frame.volume)
+        truths.append(frame.truth.to_dict())
+    elapsed = time.perf_counter() - t0
+    meta = {"scene": scene.name, "seed": scene.seed, "probe": _probe_dict(scene.probe),
+            "rate_hz": scene.probe.rate_hz, **(metadata or {})}
+    io.write_sequence(out, volumes, frames=truths, metadata=meta)
+    result = {"recording": str(out), "sidecar": str(io.sidecar_path(out)), "frames": n_frames,
+              "shape_xyz": list(scene.probe.shape_xyz), "simulate_s": round(elapsed, 3)}
+    if preview:
+        result["preview"] = str(write_preview(out, volumes, truths, scene.name))
+    return result
+
+
+def _probe_dict(probe) -> dict:
+    return {"shape_xyz": list(probe.shape_xyz), "extent_mm": list(probe.extent_mm), "pyramidal": probe.pyramidal}
+
+
+def write_preview(out: Path, volumes, truths, title: str) -> Path:
+    """Montage (slices + MIPs) of the first and middle frames, next to ``out``."""
+    import numpy as np
+
+    from echoguide.preview import montage, save_montage_grid
+
+    picks = sorted({0, len(volumes) // 2})
+    images = []
+    for n in picks:
+        tr = truths[n]
+        marks = [np.asarray(tr[k]) for k in ("instrument_tip_mm", "target_position_mm") if tr.get(k) is not None]
+        point = marks[0] if marks else None
+        images.append(montage(volumes[n], point_mm=point, marks_mm=marks,
+                              title=f"{title}  frame {n}  t={volumes[n].timestamp_s:.2f}s  "
+                                    "(red: instrument tip, green: target)"))
+    path = out.with_name(out.name[: -len(".seq.nrrd")] + "-preview.png")
+    save_montage_grid(path, images, columns=1)
+    return path
+
+
+def _cmd_simulate(args) -> int:
+    from echoguide.sim import make_scene
+
+    scene = make_scene(args.scene, **_scene_kwargs(args))
+    result = simulate_to_file(scene, args.frames, args.out, preview=args.preview, progress=not args.quiet)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"wrote {result['frames']} volumes to {result['recording']} (ground truth: {result['sidecar']})")
+        if "preview" in result:
+            print(f"preview: {result['preview']}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from echoguide.sim import BeatingHeartScene
+
+    out_dir = Path(args.out)
+    n = max(1, int(round(args.seconds * 25)))
+    scene = BeatingHeartScene(seed=args.seed, bpm=args.bpm, duration_s=args.seconds + 5.0)
+    print(f"echoguide demo: simulating {args.seconds:g} s of a beating heart at {args.bpm:g} bpm "
+          f"({n} volumes of {'x'.join(map(str, scene.probe.shape_xyz))} voxels)")
+    result = simulate_to_file(scene, n, out_dir / "demo.seq.nrrd", preview=True, progress=not args.quiet)
+    print(f"  recording : {Path(result['recording']).resolve()}  (open in 3D Slicer: File > Add Data)")
+    print(f"  truth     : {Path(result['sidecar']).resolve()}")
+    print(f"  preview   : {Path(result['preview']).resolve()}")
+    print(f"  simulated in {result['simulate_s']:.2f} s ({n / max(result['simulate_s'], 1e-9):.0f} volumes/s)")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from echoguide.benchmarks import BENCHMARKS
+
+    fn = BENCHMARKS[args.name]
+    result = fn(quick=args.quick)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(json.dumps(result, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from echoguide import __version__
+    from echoguide.benchmarks import BENCHMARKS
+    from echoguide.sim import SCENES
+
+    p = argparse.ArgumentParser(prog="echoguide", description="Real-time 3D ultrasound guidance toolkit.")
+    p.add_argument("--version", action="version", version=f"echoguide {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="simulate a short beating-heart sequence and write it with a preview")
+    d.add_argument("--out", default="echoguide-out", help="output folder (default: ./echoguide-out)")
+    d.add_argument("--seconds", type=float, default=2.0, help="length of the sequence (default 2 s)")
+    d.add_argument("--bpm", type=float, default=60.0)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=_cmd_demo)
+
+    s = sub.add_parser("simulate", help="simulate a scene into a Slicer .seq.nrrd recording")
+    s.add_argument("--scene", choices=sorted(SCENES), required=True)
+    s.add_argument("--frames", type=_positive_int, required=True)
+    s.add_argument("--out", type=_seq_path, required=True, help="FILE.seq.nrrd")
+    s.add_argument("--preview", action="store_true", help="also write FILE-preview.png (slices + MIPs)")
+    s.add_argument("--probe", choices=("thesis", "modern"), default="thesis")
+    s.add_argument("--pyramidal", action="store_true", help="zero voxels outside the scanned pyramid")
+    s.add_argument("--bpm", type=float, default=60.0)
+    s.add_argument("--variability", type=float, default=0.0, help="beat-to-beat RR variability (fraction)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_simulate)
+
+    b = sub.add_parser("bench", help="run a benchmark and print one JSON object")
+    b.add_argument("name", choices=sorted(BENCHMARKS))
+    b.add_argument("--json", action="store_true", help="compact one-line JSON")
+    b.add_argument("--quick", action="store_true", help="few repetitions (smoke test)")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, TypeError, OSError) as exc:
+        print(f"echoguide {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""CLI tests: the demo, simulate and bench commands run end to end and write what they say."""
+
+from __future__ import annotations
+
+import json
+
+import nrrd
+import numpy as np
+import pytest
+
+from echoguide import io
+from echoguide.cli import main
+
+
+def test_simulate_writes_recording_sidecar_and_preview(tmp_path, capsys):
+    out = tmp_path / "tank.seq.nrrd"
+    rc = main(["simulate", "--scene", "tank", "--frames", "3", "--out", str(out), "--preview", "--json", "--quiet"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["frames"] == 3
+    rec = io.read_sequence(out)
+    assert len(rec.volumes) == 3
+    np.testing.assert_allclose(rec.timestamps_s, [0.0, 0.04, 0.08])
+    assert rec.frames[0]["instrument_tip_mm"] is not None
+    assert rec.metadata["scene"] == "tank"
+    data, header = nrrd.read(str(out))  # plain pynrrd reads it
+    assert data.shape == (128, 48, 204, 3)
+    png = tmp_path / "tank-preview.png"
+    assert png.exists() and png.stat().st_size > 10_000
+
+
+def test_simulate_rejects_bad_output_name(capsys):
+    with pytest.raises(SystemExit):
+        main(["simulate", "--scene", "tank", "--frames", "1", "--out", "x.nrrd"])
+    assert "seq.nrrd" in capsys.readouterr().err
+
+
+def test_demo_runs(tmp_path, capsys):
+    rc = main(["demo", "--out", str(tmp_path), "--seconds", "0.2", "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "demo.seq.nrrd" in text and "preview" in text
+    rec = io.read_sequence(tmp_path / "demo.seq.nrrd")
+    assert len(rec.volumes) == 5
+    assert all(f["cardiac_phase"] is not None for f in rec.frames)
+
+
+def test_bench_sim_quick_prints_one_json_object(capsys):
+    rc = main(["bench", "sim", "--json", "--quick"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["benchmark"] == "sim"
+    assert result["volumes_per_s"] > 0 and result["modern"]["volumes_per_s"] > 0
+    assert result["baseline_numpy_reference"]["volumes_per_s"] > 0

@@ -95,10 +95,33 @@ def write_preview(out: Path, volumes, truths, title: str) -> Path:
     return path
 
 
-def _cmd_simulate(args) -> int:
-    from echoguide.sim import make_scene
+def _instrument(name: str | None, material: str | None):
+    from echoguide.sim import Instrument
 
-    scene = make_scene(args.scene, **_scene_kwargs(args))
+    if name == "anchor-driver":
+        inst = Instrument.anchor_driver()
+    elif name == "servo-anchor-driver":
+        inst = Instrument.servo_anchor_driver()
+    elif name == "rod" or (name is None and material is not None):
+        inst = Instrument()
+    else:
+        return None
+    if material is not None:
+        inst = Instrument(inst.diameter_mm, material, inst.length_mm, inst.markers)
+    return inst
+
+
+def _cmd_simulate(args) -> int:
+    from echoguide.sim import TankScene, make_scene
+
+    kw = _scene_kwargs(args)
+    inst = _instrument(args.instrument, args.material)
+    if inst is not None:
+        kw["instrument"] = inst
+    if args.scene == "tank":
+        scene = TankScene.protocol_sweep(**kw)  # one Fig. 3.5 stage position per volume
+    else:
+        scene = make_scene(args.scene, **kw)
     result = simulate_to_file(scene, args.frames, args.out, preview=args.preview, progress=not args.quiet)
     if args.json:
         print(json.dumps(result))
@@ -140,7 +163,7 @@ def _cmd_bench(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from echoguide import __version__
     from echoguide.benchmarks import BENCHMARKS
-    from echoguide.sim import SCENES
+    from echoguide.sim import MATERIALS, SCENES
 
     p = argparse.ArgumentParser(prog="echoguide", description="Real-time 3D ultrasound guidance toolkit.")
     p.add_argument("--version", action="version", version=f"echoguide {__version__}")
@@ -154,7 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_cmd_demo)
 
-    s = sub.add_parser("simulate", help="simulate a scene into a Slicer .seq.nrrd recording")
+    s = sub.add_parser("simulate", help="simulate a scene into a Slicer .seq.nrrd recording",
+                       description="Simulate a scene. tank: the stage steps through the Fig. 3.5 protocol "
+                                   "(phi 0-60 deg x 5 positions), one position per volume; beating-heart: "
+                                   "instrument and X target in a beating left heart; servo-tank: the X "
+                                   "target on a 1-D cam with the chapter 4 anchor driver.")
     s.add_argument("--scene", choices=sorted(SCENES), required=True)
     s.add_argument("--frames", type=_positive_int, required=True)
     s.add_argument("--out", type=_seq_path, required=True, help="FILE.seq.nrrd")
@@ -163,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pyramidal", action="store_true", help="zero voxels outside the scanned pyramid")
     s.add_argument("--bpm", type=float, default=60.0)
     s.add_argument("--variability", type=float, default=0.0, help="beat-to-beat RR variability (fraction)")
+    s.add_argument("--instrument", choices=("rod", "anchor-driver", "servo-anchor-driver"),
+                   help="instrument (default: the scene's; tank: 5.2 mm tape-coated rod)")
+    s.add_argument("--material", choices=sorted(MATERIALS), help="instrument surface material")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -65,7 +65,7 @@ class Acoustics:
     min_width_elevation_mm: float = 1.0
     attenuation_db_cm_mhz: float = 0.5
     tgc_compensation: float = 0.9
-    noise_level: float = 0.002
+    noise_level: float = 0.0007
     dynamic_range_db: float = 55.0
     gain_db: float = 0.0
 

@@ -191,6 +191,20 @@ class TankScene(_WaterTank):
         self.pose = pose
         super().__init__(**kw)
 
+    @classmethod
+    def protocol_sweep(cls, instrument: Instrument | None = None, **kw) -> "TankScene":
+        """A tank whose stage steps through :func:`tank_protocol` (7 angles x 5 positions), one trial per volume."""
+        probe = kw.get("probe", THESIS_PROBE)
+        trials = tank_protocol(probe=probe)
+        rate = probe.rate_hz
+
+        def pose_at(t_s: float) -> InstrumentPose:
+            return trials[int(math.floor(t_s * rate + 1e-6)) % len(trials)].pose
+
+        scene = cls(instrument, pose_at, **kw)
+        scene.trials = trials
+        return scene
+
     def frame_at(self, t_s: float) -> SceneFrame:
         pose = _resolve_pose(self.pose, t_s)
         return SceneFrame(instrument=self.instrument if pose is not None else None, instrument_pose=pose)
@@ -394,7 +408,7 @@ class BeatingHeartScene(Scene):
                                           echogenicity=0.12, rotation=rot, edge_mm=0.8,
                                           field_offset=(off, 13.0, 0.0)))
         pose = _resolve_pose(self.instrument_pose, t_s)
-        return SceneFrame(tissue=tuple(tissue), blood_echogenicity=0.004,
+        return SceneFrame(tissue=tuple(tissue), blood_echogenicity=0.003,
                           instrument=self.instrument if pose is not None else None, instrument_pose=pose,
                           target=self.target_at(t_s))
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from echoguide.sim import (Acoustics, BeatingHeartScene, Instrument, InstrumentPose, MarkerLayout, ProbeGeometry,
+from echoguide.sim import (Acoustics, BeatingHeartScene, Instrument, InstrumentPlacement, MarkerLayout, ProbeGeometry,
                            SceneFrame, ServoTankScene, SimulatedSource, Simulator, TankScene, TissuePrimitive,
                            XTarget, tank_protocol)
 from echoguide.sim import _kernels, _reference
@@ -29,7 +29,7 @@ def _busy_frame():
         TissuePrimitive("halfspace", np.array([0.0, 0.0, 21.0]), (0, 0, 0), 0.03),
     )
     inst = Instrument(diameter_mm=2.1, material="bare_steel", markers=MarkerLayout())
-    pose = InstrumentPose(np.array([-3.0, 0.5, 10.0]), np.array([-0.9, 0.1, -0.3]), 1.0)
+    pose = InstrumentPlacement(np.array([-3.0, 0.5, 10.0]), np.array([-0.9, 0.1, -0.3]), 1.0)
     target = XTarget(np.array([2.0, 0.0, 14.0]), np.array([1.0, 0.2, 0.0]), np.array([0.0, 1.0, 0.1]))
     return SceneFrame(tissue=tissue, blood_echogenicity=0.004, instrument=inst, instrument_pose=pose, target=target)
 
@@ -168,7 +168,7 @@ def test_markers_visible_and_roll_encoded():
     mk = inst.markers
     for roll in (0.3, 2.0, 5.5):
         assert math.isclose(mk.roll_from_helix_offset(mk.helix_visible_offset_mm(roll)), roll, abs_tol=1e-9)
-    pose = InstrumentPose(np.array([0.0, 0.0, 40.0]), np.array([-1.0, 0.0, -0.1]), 2.0)
+    pose = InstrumentPlacement(np.array([0.0, 0.0, 40.0]), np.array([-1.0, 0.0, -0.1]), 2.0)
     scene = TankScene(inst, pose, seed=1)
     sim = scene.simulate(0.0)
     markers = sim.truth.instrument_markers_mm
@@ -228,7 +228,7 @@ def test_servo_tank_uses_pose_callback_and_cam():
 
     def pose_at(t):
         calls.append(t)
-        return InstrumentPose(np.array([0.0, 0.0, 40.0 + t]), np.array([-0.5, 0.0, -0.866]))
+        return InstrumentPlacement(np.array([0.0, 0.0, 40.0 + t]), np.array([-0.5, 0.0, -0.866]))
 
     scene = ServoTankScene(pose_at, bpm=60.0, seed=0)
     s0, s1 = scene.simulate(0.0, 0), scene.simulate(0.3, 1)
@@ -252,6 +252,6 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="instrument and instrument_pose"):
         SceneFrame(instrument=Instrument())
     with pytest.raises(ValueError, match="direction"):
-        InstrumentPose(np.zeros(3), np.zeros(3))
+        InstrumentPlacement(np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError, match="frame_index"):
         TankScene(seed=0).simulate(0.0, -1)

@@ -10,7 +10,7 @@ Quick start::
 from echoguide.sim.acoustics import Acoustics
 from echoguide.sim.cardiac import CardiacRhythm, contraction, leaflet_opening
 from echoguide.sim.motion import CamProfile, MitralMotion
-from echoguide.sim.objects import MATERIALS, Instrument, InstrumentPose, MarkerLayout, Material, XTarget
+from echoguide.sim.objects import MATERIALS, Instrument, InstrumentPlacement, MarkerLayout, Material, XTarget
 from echoguide.sim.probe import MODERN_PROBE, THESIS_PROBE, ProbeGeometry, probe_preset
 from echoguide.sim.scenes import (SCENES, BeatingHeartScene, FrameTruth, Scene, ServoTankScene, SimulatedVolume,
                                   TankScene, TankTrial, make_scene, tank_protocol)
@@ -19,7 +19,7 @@ from echoguide.sim.source import SimulatedSource, SourceFrame, VolumeSource
 
 __all__ = [
     "Acoustics", "CardiacRhythm", "contraction", "leaflet_opening", "CamProfile", "MitralMotion",
-    "MATERIALS", "Instrument", "InstrumentPose", "MarkerLayout", "Material", "XTarget",
+    "MATERIALS", "Instrument", "InstrumentPlacement", "MarkerLayout", "Material", "XTarget",
     "MODERN_PROBE", "THESIS_PROBE", "ProbeGeometry", "probe_preset",
     "SCENES", "BeatingHeartScene", "FrameTruth", "Scene", "ServoTankScene", "SimulatedVolume", "TankScene",
     "TankTrial", "make_scene", "tank_protocol", "SceneFrame", "Simulator", "TissuePrimitive",

@@ -22,7 +22,7 @@ import numpy as np
 
 from echoguide import geometry
 
-__all__ = ["Material", "MATERIALS", "MarkerLayout", "Instrument", "InstrumentPose", "XTarget"]
+__all__ = ["Material", "MATERIALS", "MarkerLayout", "Instrument", "InstrumentPlacement", "XTarget"]
 
 
 @dataclass(frozen=True)
@@ -154,7 +154,7 @@ class Instrument:
 
 
 @dataclass(frozen=True)
-class InstrumentPose:
+class InstrumentPlacement:
     """Pose of an instrument in the us frame.
 
     ``direction`` is the unit shaft axis from the tip back toward the handle;
@@ -184,7 +184,7 @@ class InstrumentPose:
         return geometry.frame_from_axis(self.tip_mm, self.direction, self.roll_rad)
 
     @classmethod
-    def from_angles(cls, tip_mm, theta_rad: float, phi_rad: float, roll_rad: float = 0.0) -> "InstrumentPose":
+    def from_angles(cls, tip_mm, theta_rad: float, phi_rad: float, roll_rad: float = 0.0) -> "InstrumentPlacement":
         """Pose whose shaft direction is Eq. 3.10's (theta, phi)."""
         return cls(tip_mm, geometry.direction_from_angles(theta_rad, phi_rad), roll_rad)
 

@@ -18,7 +18,7 @@ from echoguide import geometry
 from echoguide.sim.acoustics import Acoustics
 from echoguide.sim.cardiac import CardiacRhythm, contraction, leaflet_opening
 from echoguide.sim.motion import CamProfile, MitralMotion
-from echoguide.sim.objects import Instrument, InstrumentPose, XTarget
+from echoguide.sim.objects import Instrument, InstrumentPlacement, XTarget
 from echoguide.sim.probe import THESIS_PROBE, ProbeGeometry
 from echoguide.sim.simulator import SceneFrame, Simulator, TissuePrimitive
 from echoguide.volume import Volume
@@ -26,7 +26,7 @@ from echoguide.volume import Volume
 __all__ = ["FrameTruth", "SimulatedVolume", "Scene", "TankScene", "BeatingHeartScene", "ServoTankScene",
            "TankTrial", "tank_protocol", "SCENES", "make_scene"]
 
-PoseSpec = InstrumentPose | Callable[[float], InstrumentPose] | None
+PoseSpec = InstrumentPlacement | Callable[[float], InstrumentPlacement] | None
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ class SimulatedVolume:
     truth: FrameTruth
 
 
-def _instrument_truth(instrument: Instrument | None, pose: InstrumentPose | None) -> dict:
+def _instrument_truth(instrument: Instrument | None, pose: InstrumentPlacement | None) -> dict:
     if instrument is None or pose is None:
         return {}
     markers = None
@@ -140,12 +140,12 @@ class Scene(ABC):
         return (out, env) if return_envelope else out
 
 
-def _resolve_pose(spec: PoseSpec, t_s: float) -> InstrumentPose | None:
-    if spec is None or isinstance(spec, InstrumentPose):
+def _resolve_pose(spec: PoseSpec, t_s: float) -> InstrumentPlacement | None:
+    if spec is None or isinstance(spec, InstrumentPlacement):
         return spec
     pose = spec(t_s)
-    if pose is not None and not isinstance(pose, InstrumentPose):
-        raise TypeError(f"instrument pose callback must return InstrumentPose or None, got {type(pose).__name__}")
+    if pose is not None and not isinstance(pose, InstrumentPlacement):
+        raise TypeError(f"instrument pose callback must return InstrumentPlacement or None, got {type(pose).__name__}")
     return pose
 
 
@@ -177,7 +177,7 @@ class TankScene(_WaterTank):
     Parameters
     ----------
     instrument : Instrument
-    pose : InstrumentPose or callable t_s -> InstrumentPose or None
+    pose : InstrumentPlacement or callable t_s -> InstrumentPlacement or None
     probe, acoustics, seed, backend : see :class:`Scene`.
     mat_depth_mm : depth of the absorptive mat's surface (default 90 % of the depth).
     """
@@ -198,7 +198,7 @@ class TankScene(_WaterTank):
         trials = tank_protocol(probe=probe)
         rate = probe.rate_hz
 
-        def pose_at(t_s: float) -> InstrumentPose:
+        def pose_at(t_s: float) -> InstrumentPlacement:
             return trials[int(math.floor(t_s * rate + 1e-6)) % len(trials)].pose
 
         scene = cls(instrument, pose_at, **kw)
@@ -219,7 +219,7 @@ class TankTrial:
 
     phi_deg: float
     position_index: int
-    pose: InstrumentPose
+    pose: InstrumentPlacement
 
 
 def tank_protocol(*, phis_deg=(0, 10, 20, 30, 40, 50, 60), n_positions: int = 5, step_mm: float = 10.0,
@@ -240,7 +240,7 @@ def tank_protocol(*, phis_deg=(0, 10, 20, 30, 40, 50, 60), n_positions: int = 5,
         p = math.radians(float(phi))
         d = np.array([-math.cos(p), 0.0, -math.sin(p)])
         for n in range(n_positions):
-            pose = InstrumentPose(center + np.asarray(offsets[n], dtype=float), d,
+            pose = InstrumentPlacement(center + np.asarray(offsets[n], dtype=float), d,
                                   math.radians(roll_step_deg * n + 10.0))
             trials.append(TankTrial(float(phi), n, pose))
     return trials
@@ -251,7 +251,7 @@ class ServoTankScene(_WaterTank):
 
     Parameters
     ----------
-    instrument_pose : InstrumentPose, callable t_s -> InstrumentPose, or None
+    instrument_pose : InstrumentPlacement, callable t_s -> InstrumentPlacement, or None
         The pose the (simulated) robot holds at acquisition time. Default: a
         fixed pose with the tip 6 mm above the target's mean position.
     bpm : float
@@ -278,7 +278,7 @@ class ServoTankScene(_WaterTank):
         self.instrument = instrument if instrument is not None else Instrument.servo_anchor_driver()
         if instrument_pose is None:
             d = np.array([-0.5, 0.0, -0.866])
-            instrument_pose = InstrumentPose(c + np.array([0.0, 0.0, -6.0]), d, 0.3)
+            instrument_pose = InstrumentPlacement(c + np.array([0.0, 0.0, -6.0]), d, 0.3)
         self.instrument_pose = instrument_pose
         super().__init__(**kw)
 
@@ -339,14 +339,14 @@ class BeatingHeartScene(Scene):
         self.with_target = bool(with_target)
         super().__init__(**kw)
 
-    def _default_pose(self, t_s: float) -> InstrumentPose:
+    def _default_pose(self, t_s: float) -> InstrumentPlacement:
         """Tip drifting slowly (+-3 mm, 0.1-0.2 Hz) near the target, shaft out through the atrium."""
         base = self.annulus_rest + np.array([-4.0, 0.0, -10.0])
         wob = np.array([3.0 * math.sin(2 * math.pi * 0.13 * t_s), 2.0 * math.sin(2 * math.pi * 0.07 * t_s + 1.0),
                         3.0 * math.sin(2 * math.pi * 0.11 * t_s + 2.0)])
         ang = math.radians(45.0 + 6.0 * math.sin(2 * math.pi * 0.05 * t_s))
         d = np.array([math.sin(ang), 0.15 * math.sin(2 * math.pi * 0.04 * t_s), math.cos(ang)])
-        return InstrumentPose(base + wob, d, 0.5 + 0.3 * math.sin(2 * math.pi * 0.03 * t_s))
+        return InstrumentPlacement(base + wob, d, 0.5 + 0.3 * math.sin(2 * math.pi * 0.03 * t_s))
 
     def static_tissue(self) -> tuple[TissuePrimitive, ...]:
         # Chest wall / pericardium just under the probe.

@@ -16,7 +16,7 @@ import numpy as np
 
 from echoguide.sim import _kernels, _reference
 from echoguide.sim.acoustics import Acoustics, depth_gains, speckle_field
-from echoguide.sim.objects import MATERIALS, Instrument, InstrumentPose, XTarget
+from echoguide.sim.objects import MATERIALS, Instrument, InstrumentPlacement, XTarget
 from echoguide.sim.probe import ProbeGeometry
 from echoguide.volume import Volume
 
@@ -118,7 +118,7 @@ class SceneFrame:
     tissue: tuple[TissuePrimitive, ...] = ()
     blood_echogenicity: float = 0.0
     instrument: Instrument | None = None
-    instrument_pose: InstrumentPose | None = None
+    instrument_pose: InstrumentPlacement | None = None
     target: XTarget | None = None
 
     def __post_init__(self) -> None:
@@ -263,7 +263,7 @@ class Simulator:
         hi = np.maximum(hi, lo)
         return np.array([lo[2], hi[2], lo[1], hi[1], lo[0], hi[0]], dtype=np.int64)
 
-    def _pack_instrument(self, instrument: Instrument, pose: InstrumentPose) -> np.ndarray:
+    def _pack_instrument(self, instrument: Instrument, pose: InstrumentPlacement) -> np.ndarray:
         m = pose.us_from_instr
         ip = np.zeros(_kernels.INSTR_LEN)
         ip[0:3] = pose.tip_mm
@@ -285,7 +285,7 @@ class Simulator:
         ip[30:33] = (0.37 * self.field.shape[2], 0.61 * self.field.shape[1], 0.29 * self.field.shape[0])
         return ip
 
-    def _instrument_box(self, instrument: Instrument, pose: InstrumentPose) -> np.ndarray:
+    def _instrument_box(self, instrument: Instrument, pose: InstrumentPlacement) -> np.ndarray:
         """Voxels the shaft or its shadow can touch: the shaft's box, extended to the bottom."""
         ex = np.asarray(self.probe.extent_mm)
         seg = _clip_segment(pose.tip_mm, pose.direction, instrument.length_mm,

@@ -1,0 +1,372 @@
+"""6-DOF instrument tracking: Radon axis search, NCC gate, shaft extent and passive markers (thesis ch. 3).
+
+Pipeline for one volume (``detect``: whole volume; ``update``: around the last pose):
+
+1. **Axis.** Find the brightest line segment (Eq. 3.11): the leading surface
+   of the shaft. ``detect`` evaluates bright positions of a 2x-pooled volume
+   against a 10-degree hemisphere of directions, keeps several distinct
+   candidates (non-maximum suppression), and refines each coarse to fine to
+   sub-voxel / sub-degree precision on the full-resolution volume.
+   ``update`` searches the thesis' window (+-5 voxels, +-10 degrees) around
+   the last line, coarse to fine.
+2. **Gate.** The projection of the volume along the candidate (its cross
+   section) must match the shaft template by NCC >= ``ncc_threshold``
+   (Eq. 3.12), and the line must stand out from the volume's background
+   (``min_contrast``); otherwise the candidate is rejected — a bright tissue
+   slab or pure noise yields no pose.
+3. **Extent.** The profile along the line gives the shaft's visible extent:
+   the end inside the volume is the tip (fallback when markers are not seen),
+   the end leaving the volume is the handle side, fixing ``direction``.
+4. **Markers.** On a slice through the axis, NCC template matching finds the
+   rings and the helix; the triple must fit the model's spacing (and the
+   previous frame); tip = ring 1 - 3 mm, roll from x2 / x1.
+
+The axis is the surface line moved by the shaft radius away from the probe.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from echoguide import geometry
+from echoguide.markers import MarkerLayout
+from echoguide.track import markers as mk
+from echoguide.track.cross_section import cross_section_basis, cross_section_grid, ncc, shaft_template
+from echoguide.track.radon import BACKENDS, RadonSampler
+from echoguide.track.search import Line, coarse_candidates, exhaustive_grid_search, fit_ridge_line, refine_line
+from echoguide.volume import Volume
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["InstrumentModel", "InstrumentPose", "InstrumentTracker", "SEARCHES"]
+
+SEARCHES = ("coarse-to-fine", "exhaustive")
+_STATUSES = ("tracking", "reinitialized", "lost")
+
+
+@dataclass(frozen=True)
+class InstrumentModel:
+    """What the tracker knows a priori about the instrument.
+
+    Parameters
+    ----------
+    diameter_mm : shaft diameter.
+    markers : passive marker layout, or None (axis and extent only; roll unknown).
+    segment_length_mm : length L of the Radon segment (Eq. 3.9).
+    ncc_threshold : cross-section NCC gate (thesis: 0.85).
+    min_contrast : minimum (line mean - background median) / background spread.
+    template_pixel_mm, template_margin_mm : cross-section image sampling.
+    """
+
+    diameter_mm: float = 5.2
+    markers: MarkerLayout | None = None
+    segment_length_mm: float = 30.0
+    ncc_threshold: float = 0.85
+    min_contrast: float = 2.0
+    template_pixel_mm: float = 0.3
+    template_margin_mm: float = 2.5
+    marker_ncc_threshold: float = 0.5
+    template: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not (0.5 <= self.diameter_mm <= 15):
+            raise ValueError(f"diameter_mm must be in [0.5, 15], got {self.diameter_mm}")
+        if not (5 <= self.segment_length_mm <= 100):
+            raise ValueError(f"segment_length_mm must be in [5, 100], got {self.segment_length_mm}")
+        if not (0 < self.ncc_threshold < 1):
+            raise ValueError(f"ncc_threshold must be in (0, 1), got {self.ncc_threshold}")
+        if self.markers is not None and not isinstance(self.markers, MarkerLayout):
+            raise TypeError("markers must be a MarkerLayout or None")
+        object.__setattr__(self, "template", shaft_template(self.radius_mm, self.half_width_mm,
+                                                            self.template_pixel_mm))
+
+    @property
+    def radius_mm(self) -> float:
+        return self.diameter_mm / 2
+
+    @property
+    def half_width_mm(self) -> float:
+        return self.radius_mm + self.template_margin_mm
+
+    @classmethod
+    def from_instrument(cls, instrument, **kw) -> "InstrumentModel":
+        """Model of a simulator :class:`~echoguide.sim.Instrument` (diameter and markers)."""
+        return cls(diameter_mm=instrument.diameter_mm, markers=instrument.markers, **kw)
+
+
+@dataclass(frozen=True)
+class InstrumentPose:
+    """Tracked pose of the instrument in the us frame (fields None when ``status == "lost"``).
+
+    ``direction`` is the unit shaft axis from the tip back toward the handle;
+    ``us_from_instr`` has its origin at the tip and z along ``direction``
+    (:func:`echoguide.geometry.frame_from_axis`); ``roll_rad`` is None when
+    no marker triple was accepted (tip then from the shaft's visible extent).
+    ``axis_score`` is the line's contrast over the background (in background
+    spreads), ``ncc`` the cross-section gate value.
+    """
+
+    status: str
+    timestamp_s: float
+    tip_mm: np.ndarray | None = None
+    direction: np.ndarray | None = None
+    roll_rad: float | None = None
+    us_from_instr: np.ndarray | None = None
+    axis_score: float = 0.0
+    ncc: float = 0.0
+    markers: np.ndarray | None = None
+    tip_source: str = "none"
+
+    @property
+    def found(self) -> bool:
+        return self.status != "lost"
+
+
+@dataclass(frozen=True)
+class _Background:
+    median: float
+    spread: float
+
+    @classmethod
+    def of(cls, voxels: np.ndarray) -> "_Background":
+        sub = voxels[::3, ::3, ::3]
+        q25, q50, q75 = np.percentile(sub, [25, 50, 75])
+        return cls(float(q50), float(max(q75 - q25, 4.0)))
+
+
+class InstrumentTracker:
+    """Track an instrument from volume to volume.
+
+    Parameters
+    ----------
+    model : InstrumentModel
+    backend : {"numba", "numpy"}
+    search : {"coarse-to-fine", "exhaustive"}
+        ``exhaustive`` is the thesis' plain grid search (5 voxels / 10 degrees
+        for detection, +-5 voxels / +-10 degrees for tracking) without
+        refinement, kept as a baseline.
+    """
+
+    def __init__(self, model: InstrumentModel, *, backend: str = "numba", search: str = "coarse-to-fine") -> None:
+        if not isinstance(model, InstrumentModel):
+            raise TypeError(f"model must be an InstrumentModel, got {type(model).__name__}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if search not in SEARCHES:
+            raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+        self.model = model
+        self.backend = backend
+        self.search = search
+        self.reinit_count = 0
+        self._line: Line | None = None
+        self._last: InstrumentPose | None = None
+
+    # ------------------------------------------------------------------ public
+    def reset(self) -> None:
+        """Forget the last pose (the next ``update`` detects from scratch)."""
+        self._line = None
+        self._last = None
+
+    @property
+    def last_pose(self) -> InstrumentPose | None:
+        return self._last
+
+    def detect(self, volume: Volume) -> InstrumentPose:
+        """Search the whole volume. Status ``"tracking"`` if found, else ``"lost"``."""
+        sampler, bg = self._prepare(volume)
+        pose = self._detect(sampler, bg, volume.timestamp_s, status="tracking")
+        self._remember(pose)
+        return pose
+
+    def update(self, volume: Volume) -> InstrumentPose:
+        """Search around the last pose; detect again (status ``"reinitialized"``) when lost."""
+        sampler, bg = self._prepare(volume)
+        if self._line is not None:
+            pose = self._track(sampler, bg, volume.timestamp_s)
+            if pose.found:
+                self._remember(pose)
+                return pose
+        pose = self._detect(sampler, bg, volume.timestamp_s, status="reinitialized")
+        if pose.found:
+            self.reinit_count += 1
+        self._remember(pose)
+        return pose
+
+    # ----------------------------------------------------------------- stages
+    def _prepare(self, volume: Volume):
+        if not isinstance(volume, Volume):
+            raise TypeError(f"volume must be a Volume, got {type(volume).__name__}")
+        if volume.voxels.dtype not in (np.uint8, np.uint16, np.float32):
+            raise ValueError(f"volume.voxels must be uint8, uint16 or float32, got {volume.voxels.dtype}")
+        if min(volume.voxels.shape) < 4:
+            raise ValueError(f"volume too small for tracking: shape {volume.voxels.shape}")
+        return RadonSampler(volume, backend=self.backend), _Background.of(volume.voxels)
+
+    def _remember(self, pose: InstrumentPose) -> None:
+        if pose.found:
+            self._last = pose
+        else:
+            self._line = None
+            self._last = None
+
+    def _detect(self, sampler: RadonSampler, bg: _Background, t_s: float, status: str) -> InstrumentPose:
+        L = self.model.segment_length_mm
+        if self.search == "exhaustive":
+            candidates = [exhaustive_grid_search(sampler, L)]
+        else:
+            coarse = coarse_candidates(sampler, L, max_keep=6)
+            candidates = [refine_line(sampler, c, L, self._detect_levels) for c in coarse]
+        return self._best_pose(sampler, bg, candidates, t_s, status, prev=None)
+
+    def _track(self, sampler: RadonSampler, bg: _Background, t_s: float) -> InstrumentPose:
+        L = self.model.segment_length_mm
+        prev = self._line
+        if self.search == "exhaustive":
+            cand = exhaustive_grid_search(sampler, L, spatial_step_voxels=1, angular_step_deg=2.0,
+                                          center_mm=prev.center_mm, window_voxels=5, window_deg=10.0,
+                                          direction=prev.direction)
+        else:
+            cand = refine_line(sampler, Line(prev.center_mm, prev.direction, -math.inf), L, self._track_levels)
+        return self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last)
+
+    _detect_levels = ((1.2, 4.0, 1, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
+    # +-2.4 mm / +-10 degrees on the pooled volume (the thesis' +-5 voxel, +-10 degree window), then fine.
+    _track_levels = ((1.2, 5.0, 2, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
+
+    def _best_pose(self, sampler, bg, candidates, t_s, status, prev) -> InstrumentPose:
+        best = None
+        for line in candidates:
+            ev = self._evaluate(sampler, bg, line, prev)
+            if ev is not None and (best is None or ev[0] > best[0]):
+                best = ev
+        if best is None:
+            return InstrumentPose("lost", float(t_s))
+        _, line, pose_kw = best
+        self._line = line
+        return InstrumentPose(status=status, timestamp_s=float(t_s), **pose_kw)
+
+    def _evaluate(self, sampler: RadonSampler, bg: _Background, line: Line, prev: InstrumentPose | None):
+        """Gate a candidate and turn it into pose fields; None if rejected."""
+        m = self.model
+        if not np.isfinite(line.value) or (line.value - bg.median) / bg.spread < m.min_contrast:
+            return None
+        d = line.direction / np.linalg.norm(line.direction)
+        if prev is not None and prev.direction is not None and np.dot(d, prev.direction) < 0:
+            d = -d
+        ext = self._extent(sampler, bg, line.center_mm, d, prev)
+        if ext is None:
+            return None
+        tip_s, end_s, d = ext
+        c = line.center_mm
+        # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
+        fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0),
+                             half_width_mm=m.radius_mm + 1.5)
+        if fit is not None:
+            c, d = fit.center_mm, fit.direction
+            ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True)
+            if ext is None:
+                return None
+            tip_s, end_s, d = ext
+        surface_tip = c + tip_s * d
+        centre = surface_tip + 0.5 * m.segment_length_mm * d
+        value = float(sampler.segment_means(centre[None], d[None], m.segment_length_mm)[0])
+        contrast = (value - bg.median) / bg.spread
+        if contrast < m.min_contrast:
+            return None
+        u, w = cross_section_basis(d)
+        score = self._cross_section_ncc(sampler, centre, d, u, w)
+        if score < m.ncc_threshold:
+            return None
+        tip_source, roll, found = "extent", None, None
+        if m.markers is not None:
+            fit_m = self._markers(sampler, surface_tip, d, u, prev)
+            if fit_m is not None:
+                surface_tip = surface_tip + fit_m.tip_offset_mm * d
+                roll = fit_m.roll_rad
+                tip_source = "markers"
+                found = (surface_tip[None] + (fit_m.offsets_mm - fit_m.tip_offset_mm)[:, None] * d[None]
+                         - m.radius_mm * u[None])
+        tip = surface_tip - m.radius_mm * u
+        centre = surface_tip + 0.5 * m.segment_length_mm * d  # next frame's segment: on the shaft by the tip
+        us_from_instr = geometry.frame_from_axis(tip, d, roll if roll is not None else 0.0)
+        kw = dict(tip_mm=tip, direction=d, roll_rad=roll, us_from_instr=us_from_instr,
+                  axis_score=float(contrast), ncc=float(score), markers=found, tip_source=tip_source)
+        return contrast * score, Line(centre, d, value), kw
+
+    def _cross_section_ncc(self, sampler, center, d, u, w) -> float:
+        m = self.model
+        a, b = cross_section_grid(m.half_width_mm, m.template_pixel_mm)
+        # image centred on the axis (radius below the surface line), rows along u
+        pts = center[None] + (a.ravel()[:, None] - m.radius_mm) * u[None] + b.ravel()[:, None] * w[None]
+        img = sampler.segment_means(pts, np.broadcast_to(d, pts.shape), m.segment_length_mm, 1.0)
+        return ncc(img.reshape(a.shape), m.template)
+
+    def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False):
+        """Visible shaft along the line: (tip offset, far-end offset) from ``center`` along the
+        returned direction, oriented tip -> handle; None if the line is not brighter than background."""
+        nz, ny, nx = sampler.voxels.shape
+        reach = 0.5 * float(np.linalg.norm(np.linalg.inv(sampler.ijk_from_us)[:3, :3] @ np.array([nx, ny, nz])))
+        step = 0.25
+        s = np.arange(-reach, reach + step, step)
+        pts = center[None] + s[:, None] * d[None]
+        ijk = sampler.to_ijk(pts)
+        inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
+        q = sampler.sample(pts)
+        k = max(1, int(round(1.5 / step)))
+        qs = np.convolve(q, np.ones(k) / k, mode="same")
+        c0 = int(np.argmin(np.abs(s)))
+        half = int(round(0.5 * self.model.segment_length_mm / step))
+        level = float(np.median(qs[max(c0 - half, 0): c0 + half + 1]))
+        if not level > bg.median:
+            return None
+        thr = bg.median + 0.4 * (level - bg.median)
+        gap = int(round(2.0 / step))
+
+        def walk(sign):
+            i, last_bright, run = c0, c0, 0
+            while 0 <= i < len(s) and inside[i]:
+                if qs[i] >= thr:
+                    last_bright, run = i, 0
+                else:
+                    run += 1
+                    if run > gap:
+                        return last_bright, False
+                i += sign
+            return last_bright, True  # reached the volume boundary while bright
+
+        lo, lo_edge = walk(-1)
+        hi, hi_edge = walk(+1)
+        # The handle side is the one that leaves the volume; otherwise keep the given
+        # orientation (tracking) or take the longer side.
+        if keep_orientation or (prev is not None and prev.direction is not None) or lo_edge == hi_edge:
+            handle_plus = True if (keep_orientation or prev is not None or lo_edge == hi_edge and
+                                   (hi - c0) >= (c0 - lo)) else False
+        else:
+            handle_plus = hi_edge
+        if handle_plus:
+            return float(s[lo]), float(s[hi]), d
+        return -float(s[hi]), -float(s[lo]), -d
+
+    def _markers(self, sampler, surface_tip, d, u, prev) -> mk.MarkerFit | None:
+        layout = self.model.markers
+        px = 0.2
+        s = np.arange(-4.0, layout.helix_start_mm + layout.helix_pitch_mm + 4.0, px)
+        h = np.arange(-1.0, layout.height_mm + 1.0 + 1e-9, 0.25)
+        pts = surface_tip[None, None] + s[None, :, None] * d[None, None] + h[:, None, None] * u[None, None]
+        img = sampler.sample(pts.reshape(-1, 3)).reshape(len(h), len(s))
+        tmpl = mk.marker_template(layout, px, h)
+        score = mk.match_profile(img, tmpl)
+        offset0 = s[0] + 0.5 * (tmpl.shape[1] - 1) * px  # s of the template centre at column 0
+        peaks = mk.find_peaks(score, px, min_score=self.model.marker_ncc_threshold, min_separation_mm=2.0)
+        if len(peaks) < 3:
+            return None
+        peak_mm = offset0 + np.asarray(peaks) * px
+        prev_tip = None
+        if prev is not None and prev.tip_mm is not None and prev.tip_source == "markers":
+            prev_surface = prev.tip_mm + self.model.radius_mm * u
+            prev_tip = float(np.dot(prev_surface - surface_tip, d))
+        return mk.assign_markers(peak_mm, score[peaks], layout, extent_tip_mm=0.0, prev_tip_mm=prev_tip)

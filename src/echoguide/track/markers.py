@@ -1,0 +1,115 @@
+"""Passive-marker detection (thesis section 3.2.3) with model-checked assignment.
+
+A slice through the found axis, oriented with the shaft horizontal (rows:
+height above the leading surface toward the probe, columns: distance along
+the shaft), is matched against a marker template by NCC (Eq. 3.12). Peaks
+are candidate markers; a triple (ring 1, ring 2, helix) is accepted only if
+its spacings fit the :class:`~echoguide.markers.MarkerLayout` (ring spacing
+within a tolerance, helix within its one-turn range), its tip agrees with the
+shaft's visible extent and, when tracking, with the previous frame. The tip
+is then 3 mm (``tip_offset_mm``) before ring 1 and the roll follows from the
+ratio x2 / x1 (helix - ring 2 over ring 2 - ring 1), which is linear in the
+roll angle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from echoguide.markers import MarkerLayout
+
+__all__ = ["MarkerFit", "marker_template", "match_profile", "find_peaks", "assign_markers"]
+
+
+@dataclass(frozen=True)
+class MarkerFit:
+    """An accepted marker triple, as offsets (mm) along the shaft from the slice origin."""
+
+    offsets_mm: np.ndarray  # (3,) ring 1, ring 2, helix
+    scores: np.ndarray  # (3,) NCC of each
+    tip_offset_mm: float
+    roll_rad: float
+
+
+def marker_template(layout: MarkerLayout, pixel_mm: float, heights_mm: np.ndarray) -> np.ndarray:
+    """Template (len(heights), n_s): the surface line, raised and brightened over one marker band."""
+    half = layout.band_width_mm
+    s = np.arange(-2 * half, 2 * half + 1e-9, pixel_mm)
+    bump = np.clip(1.0 - (s / (0.5 * layout.band_width_mm)) ** 2, 0.0, None)
+    surface = layout.height_mm * bump  # height of the echo above the plain shaft surface
+    sig = 0.35
+    img = np.exp(-0.5 * ((heights_mm[:, None] - surface[None, :]) / sig) ** 2) * (0.5 + bump[None, :])
+    return img
+
+
+def match_profile(slice_img: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """NCC of the template at every column offset of the slice; out (n_cols - template_cols + 1,)."""
+    h, w = template.shape
+    if slice_img.shape[0] != h or slice_img.shape[1] < w:
+        raise ValueError("slice and template heights differ, or slice narrower than template")
+    win = np.lib.stride_tricks.sliding_window_view(slice_img, (h, w))[0]  # (n, h, w)
+    p = win.reshape(win.shape[0], -1).astype(np.float64)
+    p = p - p.mean(axis=1, keepdims=True)
+    q = (template - template.mean()).ravel()
+    den = np.sqrt((p * p).sum(axis=1) * (q @ q))
+    out = np.zeros(len(p))
+    ok = den > 0
+    out[ok] = (p[ok] @ q) / den[ok]
+    return out
+
+
+def find_peaks(score: np.ndarray, pixel_mm: float, *, min_score: float, min_separation_mm: float) -> list[int]:
+    """Indices of local maxima above ``min_score``, greedily separated by ``min_separation_mm``."""
+    sep = max(1, int(round(min_separation_mm / pixel_mm)))
+    order = np.argsort(-score)
+    taken: list[int] = []
+    for i in order:
+        if score[i] < min_score:
+            break
+        if all(abs(i - t) >= sep for t in taken):
+            taken.append(int(i))
+    return sorted(taken)
+
+
+def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayout, *, extent_tip_mm: float,
+                   tol_mm: float = 1.2, extent_tol_mm: float = 3.0, prev_tip_mm: float | None = None,
+                   prev_tol_mm: float = 4.0) -> MarkerFit | None:
+    """The best triple consistent with the layout (and the visible extent / previous tip), or None.
+
+    ``peaks_mm`` are candidate offsets along the shaft (increasing away from
+    the tip); ``extent_tip_mm`` is where the shaft's visible echo starts.
+    """
+    r1, r2 = layout.ring_offsets_mm
+    ring_gap = r2 - r1
+    lo = layout.helix_start_mm - r2 - tol_mm
+    hi = layout.helix_start_mm + layout.helix_pitch_mm - r2 + tol_mm
+    best: MarkerFit | None = None
+    best_score = -math.inf
+    n = len(peaks_mm)
+    for a in range(n):
+        tip = peaks_mm[a] - layout.tip_offset_mm
+        if abs(tip - extent_tip_mm) > extent_tol_mm:
+            continue
+        if prev_tip_mm is not None and abs(tip - prev_tip_mm) > prev_tol_mm:
+            continue
+        for b in range(a + 1, n):
+            x1 = peaks_mm[b] - peaks_mm[a]
+            if abs(x1 - ring_gap) > tol_mm:
+                continue
+            for c in range(b + 1, n):
+                x2 = peaks_mm[c] - peaks_mm[b]
+                if not lo <= x2 <= hi:
+                    continue
+                total = scores[a] + scores[b] + scores[c]
+                if total > best_score:
+                    # the thesis' ratio: helix offset from ring 2 in units of the ring gap
+                    helix_from_tip = r2 + (x2 / x1) * ring_gap
+                    roll = layout.roll_from_helix_offset(float(np.clip(
+                        helix_from_tip, layout.helix_start_mm, layout.helix_start_mm + layout.helix_pitch_mm)))
+                    best_score = total
+                    best = MarkerFit(np.array([peaks_mm[a], peaks_mm[b], peaks_mm[c]]),
+                                     np.array([scores[a], scores[b], scores[c]]), float(tip), roll)
+    return best

@@ -1,0 +1,169 @@
+"""Generalized Radon transform over line segments (thesis Eq. 3.11).
+
+``R(p) = integral over s in [-1, 1] of I(c + d (L / 2) s) ds`` for a segment of
+centre ``c`` (mm, us frame), unit direction ``d`` and length ``L``, sampled
+with trilinear interpolation. :class:`RadonSampler` evaluates the *mean*
+intensity along segments (``R / 2``, i.e. the integral divided by the
+parameter length, so values stay on the 0..255 grey scale whatever ``L``);
+:func:`line_integral` gives Eq. 3.11 itself in grey-level x mm.
+
+The numba kernels live in ``_radon_kernels.py``; the plain-numpy functions
+here (``*_numpy``) are their reference implementation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from echoguide.track import _radon_kernels as _k
+from echoguide.volume import Volume
+
+__all__ = ["RadonSampler", "line_integral", "BACKENDS"]
+
+BACKENDS = ("numba", "numpy")
+
+
+# ---------------------------------------------------------------- numpy reference
+def sample_numpy(vol: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Trilinear samples at (N, 3) (i, j, k) points, 0 outside (reference for ``_k.sample_points``)."""
+    vol = np.asarray(vol, dtype=np.float64)
+    nz, ny, nx = vol.shape
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    i0, j0, k0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64), np.floor(z).astype(np.int64)
+    fx, fy, fz = x - i0, y - j0, z - k0
+    out = np.zeros(len(points))
+    for dk, wz in ((0, 1 - fz), (1, fz)):
+        for dj, wy in ((0, 1 - fy), (1, fy)):
+            for di, wx in ((0, 1 - fx), (1, fx)):
+                i, j, k = i0 + di, j0 + dj, k0 + dk
+                ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny) & (k >= 0) & (k < nz)
+                v = np.zeros(len(points))
+                v[ok] = vol[k[ok], j[ok], i[ok]]
+                out += wx * wy * wz * v
+    far = (x < -1) | (y < -1) | (z < -1) | (x > nx) | (y > ny) | (z > nz)
+    out[far] = 0.0
+    return out
+
+
+def segment_means_numpy(vol, origins, steps, n):
+    m = np.arange(n)
+    pts = origins[:, None, :] + m[None, :, None] * steps[:, None, :]
+    return sample_numpy(vol, pts.reshape(-1, 3)).reshape(len(origins), n).mean(axis=1)
+
+
+def segment_means_grid_numpy(vol, centers, steps, n):
+    half = 0.5 * (n - 1)
+    P, D = len(centers), len(steps)
+    origins = (centers[:, None, :] - half * steps[None, :, :]).reshape(-1, 3)
+    return segment_means_numpy(vol, origins, np.broadcast_to(steps, (P, D, 3)).reshape(-1, 3), n).reshape(P, D)
+
+
+def pool_smooth_numpy(vol):
+    """2x max-pool then [1, 2, 1] / 4 smoothing per axis with clamped edges."""
+    v = np.asarray(vol, dtype=np.float32)
+    nz, ny, nx = v.shape
+    cz, cy, cx = (nz + 1) // 2, (ny + 1) // 2, (nx + 1) // 2
+    pad = np.pad(v, ((0, 2 * cz - nz), (0, 2 * cy - ny), (0, 2 * cx - nx)), mode="edge")
+    p = pad.reshape(cz, 2, cy, 2, cx, 2).max(axis=(1, 3, 5))
+    for axis in (2, 1, 0):
+        e = np.pad(p, [(1, 1) if a == axis else (0, 0) for a in range(3)], mode="edge")
+        sl = [slice(None)] * 3
+        lo, mid, hi = list(sl), list(sl), list(sl)
+        lo[axis], mid[axis], hi[axis] = slice(0, -2), slice(1, -1), slice(2, None)
+        p = (0.25 * (e[tuple(lo)] + 2.0 * e[tuple(mid)] + e[tuple(hi)])).astype(np.float32)
+    return p
+
+
+# ---------------------------------------------------------------- public API
+class RadonSampler:
+    """Line-segment Radon values on one volume, with mm/us-frame inputs.
+
+    Parameters
+    ----------
+    volume : Volume
+        Any scalar dtype Volume accepts; sampled as is (uint8 stays uint8).
+    backend : {"numba", "numpy"}
+    """
+
+    def __init__(self, volume: Volume, *, backend: str = "numba", _voxels=None, _ijk_from_us=None) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if _voxels is None:
+            if not isinstance(volume, Volume):
+                raise TypeError(f"volume must be a Volume, got {type(volume).__name__}")
+            _voxels, _ijk_from_us = volume.voxels, volume.ijk_from_us
+        self.voxels = _voxels
+        self.ijk_from_us = np.asarray(_ijk_from_us, dtype=np.float64)
+        self.backend = backend
+        self.volume = volume
+        self._coarse: RadonSampler | None = None
+
+    # conversions -------------------------------------------------------------
+    def to_ijk(self, points_mm: np.ndarray) -> np.ndarray:
+        p = np.asarray(points_mm, dtype=np.float64)
+        return p @ self.ijk_from_us[:3, :3].T + self.ijk_from_us[:3, 3]
+
+    def vectors_to_ijk(self, vectors_mm: np.ndarray) -> np.ndarray:
+        return np.asarray(vectors_mm, dtype=np.float64) @ self.ijk_from_us[:3, :3].T
+
+    @staticmethod
+    def n_samples(length_mm: float, step_mm: float) -> int:
+        return max(2, int(round(length_mm / step_mm)) + 1)
+
+    # evaluation --------------------------------------------------------------
+    def sample(self, points_mm: np.ndarray) -> np.ndarray:
+        """Trilinear intensity at (N, 3) points (mm)."""
+        ijk = np.ascontiguousarray(self.to_ijk(np.reshape(points_mm, (-1, 3))))
+        if self.backend == "numba":
+            return _k.sample_points(self.voxels, ijk)
+        return sample_numpy(self.voxels, ijk)
+
+    def segment_means(self, centers_mm, directions, length_mm: float, step_mm: float = 0.5) -> np.ndarray:
+        """Mean intensity along N segments (centres (N, 3) mm, unit directions (N, 3)); out (N,)."""
+        c = np.reshape(np.asarray(centers_mm, dtype=np.float64), (-1, 3))
+        d = np.reshape(np.asarray(directions, dtype=np.float64), (-1, 3))
+        n = self.n_samples(length_mm, step_mm)
+        step = length_mm / (n - 1)
+        origins = np.ascontiguousarray(self.to_ijk(c - 0.5 * length_mm * d))
+        steps = np.ascontiguousarray(self.vectors_to_ijk(d * step))
+        if self.backend == "numba":
+            return _k.segment_means(self.voxels, origins, steps, n)
+        return segment_means_numpy(self.voxels, origins, steps, n)
+
+    def segment_means_grid(self, centers_mm, directions, length_mm: float, step_mm: float = 0.5) -> np.ndarray:
+        """Mean intensity for every centre (P, 3) x direction (D, 3) pair; out (P, D)."""
+        c = np.ascontiguousarray(self.to_ijk(np.reshape(centers_mm, (-1, 3))))
+        d = np.reshape(np.asarray(directions, dtype=np.float64), (-1, 3))
+        n = self.n_samples(length_mm, step_mm)
+        steps = np.ascontiguousarray(self.vectors_to_ijk(d * (length_mm / (n - 1))))
+        if self.backend == "numba":
+            return _k.segment_means_grid(self.voxels, c, steps, n)
+        return segment_means_grid_numpy(self.voxels, c, steps, n)
+
+    def coarse(self) -> "RadonSampler":
+        """Sampler on the 2x max-pooled, [1, 2, 1]-smoothed volume (thin echoes made thick for coarse grids)."""
+        if self._coarse is None:
+            nz, ny, nx = self.voxels.shape
+            if self.backend == "numba":
+                pooled = np.empty(((nz + 1) // 2, (ny + 1) // 2, (nx + 1) // 2), dtype=np.float32)
+                _k.pool_smooth(self.voxels, pooled)
+            else:
+                pooled = pool_smooth_numpy(self.voxels)
+            fine_from_coarse = np.array([[2.0, 0, 0, 0.5], [0, 2.0, 0, 0.5], [0, 0, 2.0, 0.5], [0, 0, 0, 1]])
+            coarse_from_us = np.linalg.inv(fine_from_coarse) @ self.ijk_from_us
+            self._coarse = RadonSampler(self.volume, backend=self.backend, _voxels=pooled,
+                                        _ijk_from_us=coarse_from_us)
+        return self._coarse
+
+
+def line_integral(volume: Volume, center_mm, direction, length_mm: float, *, step_mm: float = 0.25,
+                  backend: str = "numba") -> float:
+    """Eq. 3.11 for one segment: the integral of intensity along it (grey level x mm)."""
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    n = np.linalg.norm(d)
+    if not np.isfinite(n) or n == 0:
+        raise ValueError("direction must be a non-zero finite 3-vector")
+    if not (np.isfinite(length_mm) and length_mm > 0):
+        raise ValueError(f"length_mm must be positive, got {length_mm}")
+    s = RadonSampler(volume, backend=backend)
+    return float(s.segment_means(np.reshape(center_mm, (1, 3)), (d / n)[None], length_mm, step_mm)[0] * length_mm)

@@ -1,0 +1,304 @@
+"""Search strategies over line segments: the thesis' exhaustive grids, coarse-to-fine, local refinement.
+
+A candidate line is a :class:`Line` (centre of the segment in mm, unit
+direction, mean intensity). All searches evaluate the Radon transform through
+a :class:`~echoguide.track.radon.RadonSampler`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from echoguide import geometry
+from echoguide.track.radon import RadonSampler
+
+__all__ = ["Line", "hemisphere_directions", "thesis_directions", "perturbation_basis", "refine_line",
+           "coarse_candidates", "ridge_contrast", "exhaustive_grid_search", "fit_ridge_line", "non_maximum_suppression", "line_distance_mm"]
+
+
+@dataclass(frozen=True)
+class Line:
+    """A segment of the Radon parameter space: centre (mm, us), unit direction, mean intensity."""
+
+    center_mm: np.ndarray
+    direction: np.ndarray
+    value: float
+
+
+def hemisphere_directions(spacing_deg: float) -> np.ndarray:
+    """Nearly uniform unit directions on the z >= 0 hemisphere (Fibonacci lattice), (N, 3).
+
+    N is chosen so neighbouring directions are about ``spacing_deg`` apart;
+    an undirected line has exactly one representative (up to the equator).
+    """
+    cell = math.radians(spacing_deg) ** 2
+    n = max(8, int(round(2 * math.pi / cell)))
+    k = np.arange(n) + 0.5
+    z = k / n  # uniform in z on (0, 1): uniform area on the hemisphere
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def thesis_directions(step_deg: float = 10.0) -> np.ndarray:
+    """The thesis' angular grid: theta and phi of Eq. 3.10 each over [0, 180) degrees in ``step_deg``."""
+    t = np.radians(np.arange(0.0, 180.0, step_deg))
+    tt, pp = np.meshgrid(t, t - math.pi / 2, indexing="ij")  # phi over [-90, 90): the same 180-degree span
+    return geometry.direction_from_angles(tt.ravel(), pp.ravel())
+
+
+def perturbation_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors perpendicular to ``direction`` (toward the probe, and across)."""
+    e1, e2 = geometry.roll_reference(direction)
+    return np.asarray(e1, dtype=float), np.asarray(e2, dtype=float)
+
+
+def perturbation_bases(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`perturbation_basis` for (N, 3) unit directions: (e1, e2), each (N, 3)."""
+    d = np.asarray(directions, dtype=float)
+    up = np.array([0.0, 0.0, -1.0])
+    e1 = up[None] - (d @ up)[:, None] * d
+    n1 = np.linalg.norm(e1, axis=1)
+    degenerate = n1 < 1e-6
+    if degenerate.any():
+        x = np.array([1.0, 0.0, 0.0])
+        e1[degenerate] = x[None] - (d[degenerate] @ x)[:, None] * d[degenerate]
+        n1[degenerate] = np.linalg.norm(e1[degenerate], axis=1)
+    e1 /= n1[:, None]
+    return e1, np.cross(d, e1)
+
+
+def _parabolic_offset(fm: float, f0: float, fp: float) -> float:
+    den = fm - 2.0 * f0 + fp
+    if den >= 0:  # not a maximum
+        return 0.0
+    return float(np.clip(0.5 * (fm - fp) / den, -0.5, 0.5))
+
+
+def refine_line(sampler: RadonSampler, line: Line, length_mm: float, levels, *, step_mm: float = 0.5,
+                subvoxel: bool = True) -> Line:
+    """Local 4-DOF search (two offsets across the line, two tilts) from ``line``, coarse to fine.
+
+    ``levels`` is a sequence of ``(offset_step_mm, tilt_step_deg, n_side, use_coarse)``: each level
+    evaluates the (2 n_side + 1)^4 grid around the current best (on the pooled
+    volume if ``use_coarse``) and moves there. After the last level the
+    maximum is refined to sub-step precision by a parabola through its
+    neighbours on each of the four axes.
+    """
+    c = np.asarray(line.center_mm, dtype=float)
+    d = np.asarray(line.direction, dtype=float)
+    best_val = line.value
+    last = None
+    for off_mm, tilt_deg, n_side, use_coarse in levels:
+        s = sampler.coarse() if use_coarse else sampler
+        e1, e2 = perturbation_basis(d)
+        r = np.arange(-n_side, n_side + 1)
+        grid = np.array(list(itertools.product(r, r, r, r)), dtype=np.int64)  # (o1, o2, t1, t2)
+        t = math.tan(math.radians(tilt_deg))
+        centers, dirs = _perturbed(c, d, e1, e2, off_mm, t, grid.astype(float))
+        vals = s.segment_means(centers, dirs, length_mm, step_mm if not use_coarse else 2 * step_mm)
+        b = int(np.argmax(vals))
+        last = (c, d, e1, e2, off_mm, t, grid, vals, b, n_side, use_coarse)
+        c, d, best_val = centers[b], dirs[b], float(vals[b])
+    if subvoxel and last is not None:
+        c0, d0, e1, e2, off_mm, t, grid, vals, b, n_side, use_coarse = last
+        g = grid[b]
+        if not use_coarse and np.all(np.abs(g) < n_side):
+            width = 2 * n_side + 1
+            flat = lambda q: int(np.ravel_multi_index(tuple(q + n_side), (width,) * 4))  # noqa: E731
+            delta = np.zeros(4)
+            for ax in range(4):
+                lo, hi = g.copy(), g.copy()
+                lo[ax] -= 1
+                hi[ax] += 1
+                delta[ax] = _parabolic_offset(vals[flat(lo)], vals[b], vals[flat(hi)])
+            cs, ds = _perturbed(c0, d0, e1, e2, off_mm, t, (g + delta)[None].astype(float))
+            v = float(sampler.segment_means(cs, ds, length_mm, step_mm)[0])
+            if v >= best_val - 1e-9 * abs(best_val):
+                c, d, best_val = cs[0], ds[0], v
+    return Line(c, d, best_val)
+
+
+def _perturbed(c, d, e1, e2, off_mm, tan_tilt, grid):
+    """Centres and unit directions for grid rows (o1, o2, t1, t2) around (c, d)."""
+    centers = c[None] + off_mm * (grid[:, 0:1] * e1[None] + grid[:, 1:2] * e2[None])
+    dirs = d[None] + tan_tilt * (grid[:, 2:3] * e1[None] + grid[:, 3:4] * e2[None])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    return centers, dirs
+
+
+def line_distance_mm(a: Line, b: Line) -> float:
+    """Distance from b's centre to line a (mm)."""
+    v = b.center_mm - a.center_mm
+    return float(np.linalg.norm(v - np.dot(v, a.direction) * a.direction))
+
+
+def non_maximum_suppression(lines: list[Line], *, max_keep: int, angle_deg: float = 12.0,
+                            distance_mm: float = 4.0) -> list[Line]:
+    """Keep the strongest lines, dropping any within ``angle_deg`` and ``distance_mm`` of a kept one."""
+    kept: list[Line] = []
+    cos_tol = math.cos(math.radians(angle_deg))
+    for ln in sorted(lines, key=lambda x: -x.value):
+        if all(abs(np.dot(ln.direction, k.direction)) < cos_tol or line_distance_mm(k, ln) > distance_mm
+               for k in kept):
+            kept.append(ln)
+            if len(kept) >= max_keep:
+                break
+    return kept
+
+
+def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: float = 10.0,
+                      max_positions: int = 2500, grid_step: int = 2, max_keep: int = 6,
+                      ridge_offset_mm: float = 2.5) -> list[Line]:
+    """Coarse stage of detection on the pooled volume: bright grid positions x hemisphere directions.
+
+    Positions are every ``grid_step`` pooled voxels (4 original voxels, finer
+    than the thesis' 5), restricted to the ``max_positions`` brightest (a
+    segment through an instrument is centred on bright voxels); every
+    direction of a ``spacing_deg`` hemisphere lattice is evaluated there.
+    Each position's best line is ranked by its :func:`ridge_contrast`, and
+    the strongest distinct lines are kept (non-maximum suppression).
+    """
+    coarse = sampler.coarse()
+    vox = coarse.voxels
+    sub = vox[::grid_step, ::grid_step, ::grid_step]
+    flat = sub.ravel()
+    n = min(max_positions, flat.size)
+    idx = np.argpartition(flat, flat.size - n)[flat.size - n:]
+    idx = idx[flat[idx] > 0]
+    if idx.size == 0:
+        return []
+    k, j, i = np.unravel_index(idx, sub.shape)
+    ijk = np.stack([i, j, k], axis=1).astype(float) * grid_step
+    us_from_ijk = np.linalg.inv(coarse.ijk_from_us)
+    centers = ijk @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
+    dirs = hemisphere_directions(spacing_deg)
+    vals = coarse.segment_means_grid(centers, dirs, length_mm, 1.5)
+    best_dir = np.argmax(vals, axis=1)
+    best_val = vals[np.arange(len(centers)), best_dir]
+    ridge = ridge_contrast(coarse, centers, dirs[best_dir], best_val, length_mm, offset_mm=ridge_offset_mm)
+    order = np.argsort(-ridge)[: 20 * max_keep]
+    lines = [Line(centers[p], dirs[best_dir[p]], float(ridge[p])) for p in order]
+    kept = non_maximum_suppression(lines, max_keep=max_keep)
+    # report the Radon value (mean intensity), the ranking used the ridge contrast
+    return [Line(k.center_mm, k.direction, float(coarse.segment_means(k.center_mm[None], k.direction[None],
+                                                                        length_mm, 1.5)[0])) for k in kept]
+
+
+def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.ndarray, values: np.ndarray,
+                   length_mm: float, *, offset_mm: float = 2.5) -> np.ndarray:
+    """Line value minus the brightest of the four parallel lines ``offset_mm`` away, (N,).
+
+    An instrument is a ridge: parallel lines beside it are dark. A plate of
+    tissue (a wall, the tank's mat) is bright beside itself in its own plane,
+    so its ridge contrast is near zero whatever its brightness.
+    """
+    n = len(centers)
+    e1, e2 = perturbation_bases(directions)
+    offs = np.concatenate([centers + offset_mm * e1, centers - offset_mm * e1,
+                           centers + offset_mm * e2, centers - offset_mm * e2])
+    side = sampler.segment_means(offs, np.tile(directions, (4, 1)), length_mm, 1.5).reshape(4, n)
+    return values - side.max(axis=0)
+
+
+def exhaustive_grid_search(sampler: RadonSampler, length_mm: float, *, spatial_step_voxels: int = 5,
+                           angular_step_deg: float = 10.0, step_mm: float = 0.5,
+                           center_mm: np.ndarray | None = None, window_voxels: int | None = None,
+                           window_deg: float | None = None, direction: np.ndarray | None = None) -> Line:
+    """The thesis' plain search (section 3.2.4), kept as a named baseline.
+
+    Without ``center_mm``: every ``spatial_step_voxels`` voxel of the full-resolution
+    volume x theta, phi on a ``angular_step_deg`` grid over 180 degrees
+    (initial detection). With ``center_mm``/``direction``: the tracking window,
+    +-``window_voxels`` voxels in x, y, z (step ``spatial_step_voxels``) and
+    +-``window_deg`` in theta and phi (step ``angular_step_deg``) around the
+    previous line. Returns the maximum; no refinement, no gate.
+    """
+    vol = sampler.voxels
+    us_from_ijk = np.linalg.inv(sampler.ijk_from_us)
+    if center_mm is None:
+        nz, ny, nx = vol.shape
+        s = spatial_step_voxels
+        k, j, i = np.meshgrid(np.arange(0, nz, s), np.arange(0, ny, s), np.arange(0, nx, s), indexing="ij")
+        ijk = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1).astype(float)
+        dirs = thesis_directions(angular_step_deg)
+    else:
+        w = int(window_voxels)
+        r = np.arange(-w, w + 1, spatial_step_voxels)
+        base = sampler.to_ijk(np.reshape(center_mm, (1, 3)))[0]
+        ijk = base[None] + np.array(list(itertools.product(r, r, r)), dtype=float)
+        theta0, phi0 = geometry.angles_from_direction(direction)
+        a = np.radians(np.arange(-window_deg, window_deg + 1e-9, angular_step_deg))
+        tt, pp = np.meshgrid(theta0 + a, phi0 + a, indexing="ij")
+        dirs = geometry.direction_from_angles(tt.ravel(), pp.ravel())
+    centers = ijk @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
+    vals = sampler.segment_means_grid(centers, dirs, length_mm, step_mm)
+    p, dd = np.unravel_index(int(np.argmax(vals)), vals.shape)
+    return Line(centers[p], dirs[dd], float(vals[p, dd]))
+
+
+def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.ndarray, s_from_mm: float,
+                   s_to_mm: float, *, half_width_mm: float, step_mm: float = 1.5, iterations: int = 2) -> Line | None:
+    """Sub-voxel, sub-degree axis refinement: a least-squares line through per-slice ridge centres.
+
+    The mean along a segment barely changes when the segment tilts inside
+    the bright ribbon of a shaft's leading surface (the ribbon is as wide as
+    the rim plus the lateral PSF), so its maximum alone fixes the direction
+    to a few degrees. The ribbon's centre is sharp, though: on cross-sections
+    every ``step_mm`` from ``s_from_mm`` to ``s_to_mm`` along the line, the
+    lateral (w) centre is the intensity centroid of the ribbon and the u
+    position is the parabolic peak across it; a robust (MAD-trimmed) weighted
+    line fit through those centres gives the axis. Returns None with fewer
+    than 5 usable cross-sections.
+    """
+    c = np.asarray(point_mm, dtype=float)
+    d = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
+    if s_to_mm - s_from_mm < 4 * step_mm:
+        return None
+    a = np.arange(-1.4, 1.4 + 1e-9, 0.2)
+    b = np.arange(-half_width_mm, half_width_mm + 1e-9, 0.25)
+    aa, bb = np.meshgrid(a, b, indexing="ij")
+    for _ in range(iterations):
+        u, w = perturbation_basis(d)
+        s = np.arange(s_from_mm, s_to_mm + 1e-9, step_mm)
+        base = c[None] + s[:, None] * d[None]
+        pts = base[:, None, :] + aa.ravel()[None, :, None] * u + bb.ravel()[None, :, None] * w
+        img = sampler.sample(pts.reshape(-1, 3)).reshape(len(s), len(a), len(b))
+        prof_w = img.max(axis=1)  # (n, nb)
+        peak = prof_w.max(axis=1)
+        wts = np.clip(prof_w - 0.5 * peak[:, None], 0.0, None)
+        sw = wts.sum(axis=1)
+        ok = (sw > 0) & (peak > 0)
+        if ok.sum() < 5:
+            return None
+        bc = np.where(ok, (wts * b[None]).sum(axis=1) / np.where(sw > 0, sw, 1), 0.0)
+        col = np.clip(np.rint((bc - b[0]) / 0.25).astype(int), 0, len(b) - 1)
+        prof_u = img[np.arange(len(s)), :, col]  # (n, na)
+        iu = np.clip(np.argmax(prof_u, axis=1), 1, len(a) - 2)
+        fm, f0, fp = (prof_u[np.arange(len(s)), iu + k] for k in (-1, 0, 1))
+        den = fm - 2 * f0 + fp
+        du = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1), -0.5, 0.5), 0.0)
+        ac = a[iu] + du * 0.2
+        pts_fit = base + ac[:, None] * u[None] + bc[:, None] * w[None]
+        pts_fit, wt = pts_fit[ok], peak[ok]
+        for _trim in range(2):
+            centre = (wt[:, None] * pts_fit).sum(0) / wt.sum()
+            X = (pts_fit - centre) * np.sqrt(wt)[:, None]
+            _, _, vt = np.linalg.svd(X, full_matrices=False)
+            dn = vt[0] if np.dot(vt[0], d) > 0 else -vt[0]
+            r = pts_fit - centre
+            res = np.linalg.norm(r - (r @ dn)[:, None] * dn[None], axis=1)
+            mad = np.median(res) + 1e-6
+            keep = res < 3.0 * 1.4826 * mad + 0.1
+            if keep.all() or keep.sum() < 5:
+                break
+            pts_fit, wt = pts_fit[keep], wt[keep]
+        # re-anchor the centre at the original point's projection onto the new line
+        c = centre + np.dot(c - centre, dn) * dn
+        d = dn
+    value = float(sampler.segment_means(c[None], d[None], max(s_to_mm - s_from_mm, 5.0))[0])
+    return Line(c, d, value)

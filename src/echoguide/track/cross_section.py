@@ -43,13 +43,14 @@ def cross_section_grid(half_width_mm: float, pixel_mm: float) -> tuple[np.ndarra
     return a, b
 
 
-def shaft_template(radius_mm: float, half_width_mm: float, pixel_mm: float, *, blur_u_mm: float = 0.35,
-                   blur_w_mm: float = 0.8, dynamic_range_db: float = 50.0) -> np.ndarray:
+def shaft_template(radius_mm: float, half_width_mm: float, pixel_mm: float, *, blur_u_mm: float = 0.5,
+                   blur_w_mm: float = 0.9, dynamic_range_db: float = 25.0) -> np.ndarray:
     """Expected cross-section of a shaft of ``radius_mm``: its probe-facing rim, PSF-blurred.
 
     The rim's echo amplitude falls as the cosine of the angle from the probe
     direction (a diffuse surface); scanners display it log-compressed, so the
-    template is too, over ``dynamic_range_db``.
+    template is too, over ``dynamic_range_db``. The default blurs and range
+    maximise the worst-case NCC over simulated tank and heart instruments.
 
     Returns an (n, n) image on :func:`cross_section_grid` (rows along u, the
     direction toward the transducer, first row farthest from it), in [0, 1].

@@ -37,7 +37,8 @@ from echoguide.markers import MarkerLayout
 from echoguide.track import markers as mk
 from echoguide.track.cross_section import cross_section_basis, cross_section_grid, ncc, shaft_template
 from echoguide.track.radon import BACKENDS, RadonSampler
-from echoguide.track.search import Line, coarse_candidates, exhaustive_grid_search, fit_ridge_line, refine_line
+from echoguide.track.search import (Line, coarse_candidates, exhaustive_grid_search, fit_ridge_line, refine_line,
+                                    ridge_contrast)
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
@@ -57,16 +58,21 @@ class InstrumentModel:
     diameter_mm : shaft diameter.
     markers : passive marker layout, or None (axis and extent only; roll unknown).
     segment_length_mm : length L of the Radon segment (Eq. 3.9).
-    ncc_threshold : cross-section NCC gate (thesis: 0.85).
-    min_contrast : minimum (line mean - background median) / background spread.
+    ncc_threshold : cross-section NCC gate. The thesis used 0.85 with a template
+        measured on its probe; with this analytic template, simulated instruments
+        score 0.80-0.97 (tank and beating heart) and tissue candidates below 0.7,
+        so the default is 0.75 (see ``tests/track/test_instrument.py``).
+    min_contrast : minimum ridge contrast (grey levels): the line's mean intensity minus
+        the brightest parallel line one radius + 2 mm beside it (a shaft is a ridge;
+        noise, empty volumes and tissue plates are not).
     template_pixel_mm, template_margin_mm : cross-section image sampling.
     """
 
     diameter_mm: float = 5.2
     markers: MarkerLayout | None = None
     segment_length_mm: float = 30.0
-    ncc_threshold: float = 0.85
-    min_contrast: float = 2.0
+    ncc_threshold: float = 0.75
+    min_contrast: float = 20.0
     template_pixel_mm: float = 0.3
     template_margin_mm: float = 2.5
     marker_ncc_threshold: float = 0.5
@@ -106,8 +112,8 @@ class InstrumentPose:
     ``us_from_instr`` has its origin at the tip and z along ``direction``
     (:func:`echoguide.geometry.frame_from_axis`); ``roll_rad`` is None when
     no marker triple was accepted (tip then from the shaft's visible extent).
-    ``axis_score`` is the line's contrast over the background (in background
-    spreads), ``ncc`` the cross-section gate value.
+    ``axis_score`` is the line's ridge contrast (grey levels above the
+    brightest parallel line beside it), ``ncc`` the cross-section gate value.
     """
 
     status: str
@@ -218,7 +224,7 @@ class InstrumentTracker:
         if self.search == "exhaustive":
             candidates = [exhaustive_grid_search(sampler, L)]
         else:
-            coarse = coarse_candidates(sampler, L, max_keep=6)
+            coarse = coarse_candidates(sampler, L, max_keep=10)
             candidates = [refine_line(sampler, c, L, self._detect_levels) for c in coarse]
         return self._best_pose(sampler, bg, candidates, t_s, status, prev=None)
 
@@ -252,7 +258,7 @@ class InstrumentTracker:
     def _evaluate(self, sampler: RadonSampler, bg: _Background, line: Line, prev: InstrumentPose | None):
         """Gate a candidate and turn it into pose fields; None if rejected."""
         m = self.model
-        if not np.isfinite(line.value) or (line.value - bg.median) / bg.spread < m.min_contrast:
+        if not np.isfinite(line.value) or line.value <= bg.median:
             return None
         d = line.direction / np.linalg.norm(line.direction)
         if prev is not None and prev.direction is not None and np.dot(d, prev.direction) < 0:
@@ -274,7 +280,8 @@ class InstrumentTracker:
         surface_tip = c + tip_s * d
         centre = surface_tip + 0.5 * m.segment_length_mm * d
         value = float(sampler.segment_means(centre[None], d[None], m.segment_length_mm)[0])
-        contrast = (value - bg.median) / bg.spread
+        contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), m.segment_length_mm,
+                                        offset_mm=m.radius_mm + 2.0)[0])
         if contrast < m.min_contrast:
             return None
         u, w = cross_section_basis(d)
@@ -298,16 +305,22 @@ class InstrumentTracker:
         return contrast * score, Line(centre, d, value), kw
 
     def _cross_section_ncc(self, sampler, center, d, u, w) -> float:
+        """Eq. 3.12 between the template and the median projection along the candidate segment.
+
+        The median (not the mean) along the segment keeps clutter that crosses
+        only part of it (a wall, a leaflet) out of the cross-section.
+        """
         m = self.model
         a, b = cross_section_grid(m.half_width_mm, m.template_pixel_mm)
-        # image centred on the axis (radius below the surface line), rows along u
-        pts = center[None] + (a.ravel()[:, None] - m.radius_mm) * u[None] + b.ravel()[:, None] * w[None]
-        img = sampler.segment_means(pts, np.broadcast_to(d, pts.shape), m.segment_length_mm, 1.0)
-        return ncc(img.reshape(a.shape), m.template)
+        s = np.arange(-0.5, 0.5 + 1e-9, 1.0 / 30) * m.segment_length_mm
+        plane = (a.ravel()[:, None] - m.radius_mm) * u[None] + b.ravel()[:, None] * w[None]
+        pts = center[None, None] + s[:, None, None] * d[None, None] + plane[None]
+        vals = sampler.sample(pts.reshape(-1, 3)).reshape(len(s), -1)
+        return ncc(np.median(vals, axis=0).reshape(a.shape), m.template)
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False):
         """Visible shaft along the line: (tip offset, far-end offset) from ``center`` along the
-        returned direction, oriented tip -> handle; None if the line is not brighter than background."""
+        returned direction, oriented tip -> handle; None if the line is not a ridge there."""
         nz, ny, nx = sampler.voxels.shape
         reach = 0.5 * float(np.linalg.norm(np.linalg.inv(sampler.ijk_from_us)[:3, :3] @ np.array([nx, ny, nz])))
         step = 0.25
@@ -315,15 +328,23 @@ class InstrumentTracker:
         pts = center[None] + s[:, None] * d[None]
         ijk = sampler.to_ijk(pts)
         inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
-        q = sampler.sample(pts)
+        # Ridge profile: the line's intensity minus the brightest parallel line beside it.
+        # Beyond the tip the line runs into blood (dark) or tissue (bright on both sides):
+        # either way the ridge ends there.
+        e1, e2 = cross_section_basis(d)
+        off = self.model.radius_mm + 2.0
         k = max(1, int(round(1.5 / step)))
-        qs = np.convolve(q, np.ones(k) / k, mode="same")
+        box = np.ones(k) / k
+        q = np.convolve(sampler.sample(pts), box, mode="same")
+        side = np.stack([np.convolve(sampler.sample(pts + off * e[None]), box, mode="same")
+                         for e in (e1, -e1, e2, -e2)])
+        qs = q - side.max(axis=0)
         c0 = int(np.argmin(np.abs(s)))
         half = int(round(0.5 * self.model.segment_length_mm / step))
         level = float(np.median(qs[max(c0 - half, 0): c0 + half + 1]))
-        if not level > bg.median:
+        if not (level > 0 and q[c0] > bg.median):
             return None
-        thr = bg.median + 0.4 * (level - bg.median)
+        thr = 0.4 * level
         gap = int(round(2.0 / step))
 
         def walk(sign):
@@ -334,19 +355,20 @@ class InstrumentTracker:
                 else:
                     run += 1
                     if run > gap:
-                        return last_bright, False
+                        break
                 i += sign
-            return last_bright, True  # reached the volume boundary while bright
+            return last_bright
 
-        lo, lo_edge = walk(-1)
-        hi, hi_edge = walk(+1)
-        # The handle side is the one that leaves the volume; otherwise keep the given
-        # orientation (tracking) or take the longer side.
-        if keep_orientation or (prev is not None and prev.direction is not None) or lo_edge == hi_edge:
-            handle_plus = True if (keep_orientation or prev is not None or lo_edge == hi_edge and
-                                   (hi - c0) >= (c0 - lo)) else False
+        lo, hi = walk(-1), walk(+1)
+        if keep_orientation or (prev is not None and prev.direction is not None):
+            handle_plus = True  # d is already oriented (refit, or aligned with the previous frame)
         else:
-            handle_plus = hi_edge
+            # The shaft enters from outside the field: its handle end is the one nearer the
+            # volume boundary (measured along the line); its tip ends inside.
+            inside_idx = np.flatnonzero(inside)
+            to_edge_lo = (lo - inside_idx[0]) * step
+            to_edge_hi = (inside_idx[-1] - hi) * step
+            handle_plus = to_edge_hi <= to_edge_lo
         if handle_plus:
             return float(s[lo]), float(s[hi]), d
         return -float(s[hi]), -float(s[lo]), -d

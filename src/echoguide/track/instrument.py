@@ -66,6 +66,11 @@ class InstrumentModel:
         the brightest parallel line one radius + 2 mm beside it (a shaft is a ridge;
         noise, empty volumes and tissue plates are not).
     template_pixel_mm, template_margin_mm : cross-section image sampling.
+    marker_ncc_threshold : minimum NCC of a marker candidate on the axis slice.
+    roll_from : ``"distance"`` (default) or ``"ratio"`` (the thesis' x2 / x1); see
+        :func:`echoguide.track.markers.assign_markers`.
+    min_visible_length_mm : shortest visible shaft accepted (an instrument enters the
+        field from outside; shorter bright lines, such as a target string, are rejected).
     """
 
     diameter_mm: float = 5.2
@@ -76,6 +81,8 @@ class InstrumentModel:
     template_pixel_mm: float = 0.3
     template_margin_mm: float = 2.5
     marker_ncc_threshold: float = 0.5
+    roll_from: str = "distance"
+    min_visible_length_mm: float = 25.0
     template: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -267,6 +274,8 @@ class InstrumentTracker:
         if ext is None:
             return None
         tip_s, end_s, d = ext
+        if end_s - tip_s < m.min_visible_length_mm:
+            return None  # too short for a shaft entering the field (e.g. a target string)
         c = line.center_mm
         # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
         fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0),
@@ -386,9 +395,15 @@ class InstrumentTracker:
         peaks = mk.find_peaks(score, px, min_score=self.model.marker_ncc_threshold, min_separation_mm=2.0)
         if len(peaks) < 3:
             return None
-        peak_mm = offset0 + np.asarray(peaks) * px
+        pk = np.asarray(peaks)
+        inner = np.clip(pk, 1, len(score) - 2)
+        fm, f0, fp = score[inner - 1], score[inner], score[inner + 1]
+        den = fm - 2 * f0 + fp
+        frac = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1.0), -0.5, 0.5), 0.0)
+        peak_mm = offset0 + (pk + frac) * px  # sub-pixel (parabolic) marker positions
         prev_tip = None
         if prev is not None and prev.tip_mm is not None and prev.tip_source == "markers":
             prev_surface = prev.tip_mm + self.model.radius_mm * u
             prev_tip = float(np.dot(prev_surface - surface_tip, d))
-        return mk.assign_markers(peak_mm, score[peaks], layout, extent_tip_mm=0.0, prev_tip_mm=prev_tip)
+        return mk.assign_markers(peak_mm, score[peaks], layout, extent_tip_mm=0.0, prev_tip_mm=prev_tip,
+                                 roll_from=self.model.roll_from)

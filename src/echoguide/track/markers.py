@@ -76,12 +76,19 @@ def find_peaks(score: np.ndarray, pixel_mm: float, *, min_score: float, min_sepa
 
 def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayout, *, extent_tip_mm: float,
                    tol_mm: float = 1.2, extent_tol_mm: float = 3.0, prev_tip_mm: float | None = None,
-                   prev_tol_mm: float = 4.0) -> MarkerFit | None:
+                   prev_tol_mm: float = 4.0, roll_from: str = "distance") -> MarkerFit | None:
     """The best triple consistent with the layout (and the visible extent / previous tip), or None.
 
     ``peaks_mm`` are candidate offsets along the shaft (increasing away from
     the tip); ``extent_tip_mm`` is where the shaft's visible echo starts.
+    ``roll_from``: ``"ratio"`` decodes the helix position as the thesis does,
+    from x2 / x1 (insensitive to a speed-of-sound scale error, but the short
+    ring gap x1 amplifies localisation noise: 0.1 mm on x1 is ~7 degrees);
+    ``"distance"`` uses x2 in millimetres (for a calibrated probe, about half
+    the roll noise).
     """
+    if roll_from not in ("distance", "ratio"):
+        raise ValueError(f"roll_from must be 'distance' or 'ratio', got {roll_from!r}")
     r1, r2 = layout.ring_offsets_mm
     ring_gap = r2 - r1
     lo = layout.helix_start_mm - r2 - tol_mm
@@ -106,7 +113,7 @@ def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayou
                 total = scores[a] + scores[b] + scores[c]
                 if total > best_score:
                     # the thesis' ratio: helix offset from ring 2 in units of the ring gap
-                    helix_from_tip = r2 + (x2 / x1) * ring_gap
+                    helix_from_tip = r2 + ((x2 / x1) * ring_gap if roll_from == "ratio" else x2)
                     roll = layout.roll_from_helix_offset(float(np.clip(
                         helix_from_tip, layout.helix_start_mm, layout.helix_start_mm + layout.helix_pitch_mm)))
                     best_score = total

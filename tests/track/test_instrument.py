@@ -1,0 +1,148 @@
+"""Instrument tracker: known poses, NCC gate, markers and roll, loss and re-acquisition, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from echoguide import Volume, geometry
+from echoguide.sim import (Instrument, InstrumentPlacement, ProbeGeometry, SceneFrame, ServoTankScene,
+                           SimulatedSource, Simulator, TankScene, TissuePrimitive, tank_protocol)
+from echoguide.sim.acoustics import Acoustics
+from echoguide.track import InstrumentModel, InstrumentTracker
+
+TAPE = Instrument(diameter_mm=5.2, material="tape_steel")
+ANCHOR = Instrument.anchor_driver()
+
+
+def _errors(pose, truth):
+    ang = math.degrees(geometry.line_angle_rad(pose.direction, truth.instrument_direction))
+    tip = float(np.linalg.norm(pose.tip_mm - truth.instrument_tip_mm))
+    return ang, tip
+
+
+@pytest.mark.parametrize("instrument", [TAPE, ANCHOR], ids=["tape-steel", "anchor-driver"])
+def test_detect_recovers_known_tank_poses(instrument):
+    """Tolerances: RMS axis error <= 1.0 degree and RMS tip error <= 1.0 mm (the issue's targets),
+    no single trial worse than 2 degrees / 1.5 mm."""
+    model = InstrumentModel.from_instrument(instrument)
+    trials = tank_protocol(phis_deg=(0, 30, 60), n_positions=5)[::4]  # 4 trials over angles and positions
+    angs, tips = [], []
+    for trial in trials:
+        sim = TankScene(instrument, trial.pose, seed=11).simulate(0.0)
+        pose = InstrumentTracker(model).detect(sim.volume)
+        assert pose.found, trial
+        ang, tip = _errors(pose, sim.truth)
+        angs.append(ang)
+        tips.append(tip)
+        assert ang < 2.0 and tip < 1.5, (trial.phi_deg, trial.position_index, ang, tip)
+        assert np.dot(pose.direction, sim.truth.instrument_direction) > 0  # tip -> handle, not reversed
+        assert pose.ncc >= model.ncc_threshold
+        np.testing.assert_allclose(pose.us_from_instr[:3, 3], pose.tip_mm)
+        np.testing.assert_allclose(pose.us_from_instr[:3, 2], pose.direction)
+    assert math.sqrt(np.mean(np.square(angs))) <= 1.0, angs
+    assert math.sqrt(np.mean(np.square(tips))) <= 1.0, tips
+
+
+def test_roll_recovered_from_the_helical_marker():
+    model = InstrumentModel.from_instrument(ANCHOR)
+    errs = []
+    for roll_deg in (60, 100, 150, 200, 250, 300):
+        roll = math.radians(roll_deg)
+        place = InstrumentPlacement(np.array([3.0, 1.0, 42.0]), np.array([-math.cos(0.4), 0.1, -math.sin(0.4)]), roll)
+        sim = TankScene(ANCHOR, place, seed=7).simulate(0.0)
+        pose = InstrumentTracker(model).detect(sim.volume)
+        assert pose.tip_source == "markers", roll_deg
+        assert pose.markers.shape == (3, 3)
+        # found markers sit on the axis where the ground truth puts them (within 1 mm)
+        assert np.max(np.linalg.norm(pose.markers - sim.truth.instrument_markers_mm, axis=1)) < 1.0
+        errs.append(abs(math.degrees((pose.roll_rad - roll + math.pi) % (2 * math.pi) - math.pi)))
+    assert max(errs) < 15.0 and np.median(errs) < 8.0, errs
+
+
+def test_ncc_gate_rejects_a_bright_tissue_slab():
+    probe = ProbeGeometry()
+    sim = Simulator(probe, Acoustics(attenuation_db_cm_mhz=0.0022, tgc_compensation=1.0), seed=3)
+    slab = TissuePrimitive("box", np.array([0.0, 0.0, 40.0]), (25.0, 12.0, 2.5), echogenicity=0.4, edge_mm=0.8,
+                           rotation=geometry.axis_angle_to_rotation(np.array([0.0, 1.0, 0.0]), 0.4))
+    vol = sim.render(SceneFrame(tissue=(slab,)))
+    assert vol.voxels.max() > 200  # as bright as an instrument
+    tracker = InstrumentTracker(InstrumentModel(diameter_mm=5.2))
+    assert tracker.detect(vol).status == "lost"
+    # The same slab next to an instrument: the instrument is found, not the slab.
+    place = InstrumentPlacement(np.array([5.0, 0.0, 25.0]), np.array([-0.9, 0.1, -0.3]))
+    vol2 = sim.render(SceneFrame(tissue=(slab,), instrument=TAPE, instrument_pose=place))
+    pose = tracker.detect(vol2)
+    assert pose.found
+    assert math.degrees(geometry.line_angle_rad(pose.direction, place.direction)) < 2.0
+    assert np.linalg.norm(pose.tip_mm - place.tip_mm) < 1.5
+
+
+def test_no_pose_from_empty_or_noise_volumes():
+    tracker = InstrumentTracker(InstrumentModel())
+    probe = ProbeGeometry()
+    empty = Volume(np.zeros(probe.shape_zyx, np.uint8), probe.us_from_ijk)
+    assert tracker.detect(empty).status == "lost"
+    assert tracker.update(empty).status == "lost"
+    rng = np.random.default_rng(0)
+    noise = Volume(rng.integers(0, 256, probe.shape_zyx, dtype=np.uint8), probe.us_from_ijk)
+    pose = tracker.detect(noise)
+    assert pose.status == "lost" and pose.tip_mm is None and pose.direction is None
+    speckle = TankScene(None, lambda t: None, seed=1).simulate(0.0).volume  # tank with no instrument
+    assert tracker.detect(speckle).status == "lost"
+
+
+def test_tracking_follows_a_moving_instrument_then_loses_and_reacquires_it():
+    """Frames 0-7 in view (moving), 8-11 pulled out of the field, 12-19 back: lost, then reinitialized."""
+    base = np.array([0.0, 0.0, 42.0])
+    d = np.array([-0.5, 0.0, -0.866])
+
+    def place(t):
+        n = int(round(t * 25))
+        if 8 <= n < 12:
+            return InstrumentPlacement(base + np.array([0.0, 0.0, -200.0]), d)  # far above the probe
+        return InstrumentPlacement(base + np.array([0.3 * n, 0.1 * n, -0.2 * n]), d, 0.1 * n)
+
+    scene = ServoTankScene(place, seed=4)
+    tracker = InstrumentTracker(InstrumentModel.from_instrument(scene.instrument))
+    statuses = []
+    for frame in SimulatedSource(scene, n_frames=20):
+        pose = tracker.update(frame.volume)
+        statuses.append(pose.status)
+        if pose.found and frame.truth.instrument_tip_mm[2] > 0:
+            ang, tip = _errors(pose, frame.truth)
+            assert ang < 1.5 and tip < 1.0, (frame.truth.frame_index, ang, tip)
+        assert pose.timestamp_s == frame.volume.timestamp_s
+    assert all(s == "tracking" for s in statuses[1:8]), statuses
+    assert all(s == "lost" for s in statuses[8:12]), statuses
+    assert statuses[12] == "reinitialized" and all(s == "tracking" for s in statuses[13:]), statuses
+    assert tracker.reinit_count >= 1
+
+
+def test_exhaustive_thesis_baseline_finds_the_axis_coarsely():
+    trial = tank_protocol(phis_deg=(30,), n_positions=1)[0]
+    sim = TankScene(TAPE, trial.pose, seed=2).simulate(0.0)
+    pose = InstrumentTracker(InstrumentModel.from_instrument(TAPE), search="exhaustive").detect(sim.volume)
+    assert pose.found
+    ang, _ = _errors(pose, sim.truth)
+    assert ang < 3.0  # its ridge-centre fit still runs; only the search differs
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(TypeError, match="InstrumentModel"):
+        InstrumentTracker("model")
+    with pytest.raises(ValueError, match="backend"):
+        InstrumentTracker(InstrumentModel(), backend="cuda")
+    with pytest.raises(ValueError, match="search"):
+        InstrumentTracker(InstrumentModel(), search="random")
+    with pytest.raises(ValueError, match="diameter_mm"):
+        InstrumentModel(diameter_mm=0.1)
+    tracker = InstrumentTracker(InstrumentModel())
+    with pytest.raises(TypeError, match="Volume"):
+        tracker.detect(np.zeros((10, 10, 10), np.uint8))
+    with pytest.raises(ValueError, match="too small"):
+        tracker.detect(Volume(np.zeros((2, 30, 30), np.uint8), np.eye(4)))
+    with pytest.raises(ValueError, match="uint8"):
+        tracker.detect(Volume(np.zeros((10, 10, 10), np.int16), np.eye(4)))

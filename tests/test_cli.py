@@ -52,3 +52,15 @@ def test_bench_sim_quick_prints_one_json_object(capsys):
     assert result["benchmark"] == "sim"
     assert result["volumes_per_s"] > 0 and result["modern"]["volumes_per_s"] > 0
     assert result["baseline_numpy_reference"]["volumes_per_s"] > 0
+
+
+def test_bench_track_quick_prints_one_json_object(capsys):
+    pytest.importorskip("skimage")
+    rc = main(["bench", "track", "--json", "--quick"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["benchmark"] == "track"
+    for key in ("update_ms_median", "detect_ms_median", "baseline_exhaustive", "baseline_ransac", "tank_sweep",
+                "beating_heart_sequence"):
+        assert key in result
+    assert result["tank_sweep"]["tape_steel"]["trials"] > 0

@@ -72,3 +72,165 @@ def bench_sim(*, quick: bool = False, threads: int = 1) -> dict:
 
 
 BENCHMARKS = {"sim": bench_sim}
+
+
+def _angle_tip_errors(direction, tip, truth) -> tuple[float, float]:
+    import math
+
+    from echoguide import geometry
+
+    ang = math.degrees(float(geometry.line_angle_rad(direction, truth.instrument_direction)))
+    return ang, float(np.linalg.norm(np.asarray(tip) - truth.instrument_tip_mm))
+
+
+def _rms(values) -> float | None:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    return round(float(np.sqrt(np.mean(v * v))), 3) if v.size else None
+
+
+def _tank_sweep(quick: bool) -> dict:
+    """Fig. 3.5 protocol for tape-coated steel and the marker anchor driver; tracker vs RANSAC peer."""
+    from echoguide.sim import Instrument, TankScene, tank_protocol
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.ransac import ransac_line
+
+    phis = (0, 30, 60) if quick else (0, 10, 20, 30, 40, 50, 60)
+    n_pos = 2 if quick else 5
+    out = {}
+    detect_ms = []
+    ransac_ms = []
+    for name, inst in (("tape_steel", Instrument(diameter_mm=5.2, material="tape_steel")),
+                       ("anchor_driver", Instrument.anchor_driver())):
+        model = InstrumentModel.from_instrument(inst)
+        angs, tips, r_angs, r_tips, lost, misid = [], [], [], [], 0, 0
+        for trial in tank_protocol(phis_deg=phis, n_positions=n_pos):
+            sim = TankScene(inst, trial.pose, seed=100 + trial.position_index).simulate(0.0)
+            t0 = time.perf_counter()
+            pose = InstrumentTracker(model).detect(sim.volume)
+            detect_ms.append(1e3 * (time.perf_counter() - t0))
+            if pose.found:
+                a, t = _angle_tip_errors(pose.direction, pose.tip_mm, sim.truth)
+                angs.append(a)
+                tips.append(t)
+                if pose.markers is not None and sim.truth.instrument_markers_mm is not None:
+                    if np.max(np.linalg.norm(pose.markers - sim.truth.instrument_markers_mm, axis=1)) > 1.5:
+                        misid += 1
+            else:
+                lost += 1
+            t0 = time.perf_counter()
+            r = ransac_line(sim.volume, seed=0)
+            ransac_ms.append(1e3 * (time.perf_counter() - t0))
+            if r is not None:
+                a, t = _angle_tip_errors(r.direction, r.tip_mm, sim.truth)
+                r_angs.append(a)
+                r_tips.append(t)
+        out[name] = {"trials": len(angs) + lost, "lost": lost, "angle_rms_deg": _rms(angs),
+                     "angle_max_deg": round(max(angs), 3) if angs else None, "tip_rms_mm": _rms(tips),
+                     "tip_max_mm": round(max(tips), 3) if tips else None,
+                     "marker_misidentifications": misid if inst.markers is not None else None,
+                     "ransac_angle_rms_deg": _rms(r_angs), "ransac_tip_rms_mm": _rms(r_tips),
+                     "ransac_failures": len(angs) + lost - len(r_angs)}
+    out["phis_deg"] = list(phis)
+    out["positions"] = n_pos
+    return out, detect_ms, ransac_ms
+
+
+def _tracking_sequence(scene, n_frames: int, model) -> dict:
+    """Track a sequence with update(); errors against ground truth, timing, locks and re-inits."""
+    from echoguide.sim import SimulatedSource
+    from echoguide.track import InstrumentTracker
+
+    tracker = InstrumentTracker(model)
+    times, angs, tips, statuses, false_locks = [], [], [], [], 0
+    for frame in SimulatedSource(scene, n_frames=n_frames):
+        t0 = time.perf_counter()
+        pose = tracker.update(frame.volume)
+        times.append(1e3 * (time.perf_counter() - t0))
+        statuses.append(pose.status)
+        if pose.found:
+            a, t = _angle_tip_errors(pose.direction, pose.tip_mm, frame.truth)
+            angs.append(a)
+            tips.append(t)
+            if a > 10.0 or t > 10.0:
+                false_locks += 1  # a pose far from the instrument: locked onto something else
+    upd = [t for t, s in zip(times, statuses) if s == "tracking"]
+    return {"frames": n_frames, "tracked_frames": sum(s != "lost" for s in statuses),
+            "lost_frames": statuses.count("lost"), "false_locks": false_locks, "reinit_count": tracker.reinit_count,
+            "angle_rms_deg": _rms(angs), "tip_rms_mm": _rms(tips),
+            "update_ms_median": round(float(np.median(upd)), 3) if upd else None,
+            "update_ms_p99": round(float(np.percentile(upd, 99)), 3) if upd else None}, upd
+
+
+def bench_track(*, quick: bool = False) -> dict:
+    """Instrument tracking: speed (tracker vs the thesis' exhaustive search vs RANSAC) and accuracy.
+
+    Tank sweep (Fig. 3.5 protocol) for tape-coated steel and the marker anchor
+    driver, a servo-tank sequence with the instrument moving (update timing),
+    and a beating-heart sequence (robustness: false locks, re-initialisations).
+    """
+    import numba
+
+    from echoguide.sim import BeatingHeartScene, Instrument, InstrumentPlacement, ServoTankScene, TankScene
+    from echoguide.sim import tank_protocol
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.radon import RadonSampler
+    from echoguide.track.search import exhaustive_grid_search
+
+    sweep, detect_ms, ransac_ms = _tank_sweep(quick)
+
+    # Update timing on a moving instrument (a robot-held anchor driver in the servo tank).
+    base = np.array([0.0, 0.0, 42.0])
+
+    def moving(t):
+        return InstrumentPlacement(base + np.array([4 * np.sin(2.1 * t), 2 * np.sin(1.3 * t), 3 * np.sin(1.7 * t)]),
+                                   np.array([-0.5, 0.05 * np.sin(t), -0.866]), 0.3 + 0.2 * t)
+
+    servo = ServoTankScene(moving, seed=5)
+    n_servo = 40 if quick else 250
+    servo_res, upd = _tracking_sequence(servo, n_servo, InstrumentModel.from_instrument(servo.instrument))
+
+    heart = BeatingHeartScene(seed=3, duration_s=15.0)
+    n_heart = 25 if quick else 250  # 10 s at 25 volumes/s
+    heart_res, _ = _tracking_sequence(heart, n_heart, InstrumentModel.from_instrument(heart.instrument))
+
+    # Baselines measured in this run: the thesis' plain grid search (detection and tracking window).
+    inst = Instrument(diameter_mm=5.2, material="tape_steel")
+    trial = tank_protocol(phis_deg=(30,), n_positions=1)[0]
+    vol = TankScene(inst, trial.pose, seed=9).simulate(0.0).volume
+    sampler = RadonSampler(vol)
+    exhaustive_grid_search(RadonSampler(vol), 30.0, spatial_step_voxels=20)  # compile outside the timing
+    t0 = time.perf_counter()
+    found = exhaustive_grid_search(sampler, 30.0)
+    exh_detect_ms = 1e3 * (time.perf_counter() - t0)
+    ex_times = []
+    for _ in range(2 if quick else 5):
+        t0 = time.perf_counter()
+        exhaustive_grid_search(sampler, 30.0, spatial_step_voxels=1, angular_step_deg=2.0, center_mm=found.center_mm,
+                               window_voxels=5, window_deg=10.0, direction=found.direction)
+        ex_times.append(1e3 * (time.perf_counter() - t0))
+    exh_update_ms = float(np.median(ex_times))
+    det_med = float(np.median(detect_ms))
+    upd_med = servo_res["update_ms_median"]
+    return {
+        "benchmark": "track",
+        "update_ms_median": upd_med,
+        "update_ms_p99": servo_res["update_ms_p99"],
+        "detect_ms_median": round(det_med, 2),
+        "targets": {"update_ms_median": 5, "update_ms_p99": 10, "detect_ms_median": 150, "angle_rms_deg": 1.0,
+                    "tip_rms_mm": 1.0, "marker_misidentifications": 0, "false_locks": 0},
+        "thesis": {"gpu_detect_ms": 1700, "gpu_update_ms": 32, "cpu_detect_ms": 11700, "cpu_update_ms": 540,
+                   "angle_rms_deg": 1.07, "tip_rms_mm_markers_found": 1.8, "tip_over_5mm_trials": 8},
+        "baseline_exhaustive": {"detect_ms": round(exh_detect_ms, 1), "update_ms_median": round(exh_update_ms, 1),
+                                "detect_speedup": round(exh_detect_ms / det_med, 1),
+                                "update_speedup": round(exh_update_ms / upd_med, 1) if upd_med else None},
+        "baseline_ransac": {"ms_median": round(float(np.median(ransac_ms)), 2),
+                            "speedup_vs_ransac": round(float(np.median(ransac_ms)) / upd_med, 1) if upd_med else None},
+        "tank_sweep": sweep,
+        "servo_tank_sequence": servo_res,
+        "beating_heart_sequence": heart_res,
+        "quick": bool(quick),
+        "machine": {"cpus": os.cpu_count(), "numba_threads": numba.get_num_threads()},
+    }
+
+
+BENCHMARKS["track"] = bench_track

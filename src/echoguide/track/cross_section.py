@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from echoguide import geometry
-
 __all__ = ["ncc", "shaft_template", "cross_section_grid", "cross_section_basis"]
 
 
@@ -30,9 +28,11 @@ def ncc(p: np.ndarray, q: np.ndarray) -> float:
 
 
 def cross_section_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(u, w): u toward the transducer perpendicular to the axis, w = d x u."""
-    u, w = geometry.roll_reference(direction)
-    return np.asarray(u, dtype=float), np.asarray(w, dtype=float)
+    """(u, w): u toward the transducer perpendicular to the axis, w = d x u
+    (:func:`echoguide.geometry.roll_reference`)."""
+    from echoguide.track.search import perturbation_basis
+
+    return perturbation_basis(direction)
 
 
 def cross_section_grid(half_width_mm: float, pixel_mm: float) -> tuple[np.ndarray, np.ndarray]:

@@ -146,7 +146,7 @@ class _Background:
 
     @classmethod
     def of(cls, voxels: np.ndarray) -> "_Background":
-        sub = voxels[::3, ::3, ::3]
+        sub = voxels[::4, ::4, ::4]
         q25, q50, q75 = np.percentile(sub, [25, 50, 75])
         return cls(float(q50), float(max(q75 - q25, 4.0)))
 
@@ -175,14 +175,17 @@ class InstrumentTracker:
         self.backend = backend
         self.search = search
         self.reinit_count = 0
+        self._ever_found = False
         self._line: Line | None = None
         self._last: InstrumentPose | None = None
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
-        """Forget the last pose (the next ``update`` detects from scratch)."""
+        """Forget everything (the next ``update`` is a first acquisition)."""
         self._line = None
         self._last = None
+        self._ever_found = False
+        self.reinit_count = 0
 
     @property
     def last_pose(self) -> InstrumentPose | None:
@@ -196,15 +199,20 @@ class InstrumentTracker:
         return pose
 
     def update(self, volume: Volume) -> InstrumentPose:
-        """Search around the last pose; detect again (status ``"reinitialized"``) when lost."""
+        """Search around the last pose; detect again when lost.
+
+        A re-acquisition after a loss has status ``"reinitialized"`` and counts in
+        ``reinit_count``; the very first acquisition is plain ``"tracking"``.
+        """
         sampler, bg = self._prepare(volume)
         if self._line is not None:
             pose = self._track(sampler, bg, volume.timestamp_s)
             if pose.found:
                 self._remember(pose)
                 return pose
-        pose = self._detect(sampler, bg, volume.timestamp_s, status="reinitialized")
-        if pose.found:
+        first = not self._ever_found
+        pose = self._detect(sampler, bg, volume.timestamp_s, status="tracking" if first else "reinitialized")
+        if pose.found and not first:
             self.reinit_count += 1
         self._remember(pose)
         return pose
@@ -222,6 +230,7 @@ class InstrumentTracker:
     def _remember(self, pose: InstrumentPose) -> None:
         if pose.found:
             self._last = pose
+            self._ever_found = True
         else:
             self._line = None
             self._last = None
@@ -243,6 +252,11 @@ class InstrumentTracker:
                                           center_mm=prev.center_mm, window_voxels=5, window_deg=10.0,
                                           direction=prev.direction)
         else:
+            # Pool only around the last segment (+-window and margin): the coarse level of the
+            # tracking window needs nothing else, and pooling the whole volume costs ~1.5 ms.
+            ends = np.stack([prev.center_mm - 0.5 * L * prev.direction, prev.center_mm + 0.5 * L * prev.direction])
+            margin = 0.5 * L * math.tan(math.radians(12.0)) + self.model.radius_mm + 6.0
+            sampler.restrict_coarse(ends.min(axis=0) - margin, ends.max(axis=0) + margin)
             cand = refine_line(sampler, Line(prev.center_mm, prev.direction, -math.inf), L, self._track_levels)
         return self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last)
 

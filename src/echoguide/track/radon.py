@@ -141,19 +141,38 @@ class RadonSampler:
         return segment_means_grid_numpy(self.voxels, c, steps, n)
 
     def coarse(self) -> "RadonSampler":
-        """Sampler on the 2x max-pooled, [1, 2, 1]-smoothed volume (thin echoes made thick for coarse grids)."""
+        """Sampler on the 2x max-pooled, [1, 2, 1]-smoothed volume (thin echoes made thick for coarse grids).
+
+        Covers the whole volume, or only the region set by :meth:`restrict_coarse`.
+        """
         if self._coarse is None:
-            nz, ny, nx = self.voxels.shape
-            if self.backend == "numba":
-                pooled = np.empty(((nz + 1) // 2, (ny + 1) // 2, (nx + 1) // 2), dtype=np.float32)
-                _k.pool_smooth(self.voxels, pooled)
-            else:
-                pooled = pool_smooth_numpy(self.voxels)
-            fine_from_coarse = np.array([[2.0, 0, 0, 0.5], [0, 2.0, 0, 0.5], [0, 0, 2.0, 0.5], [0, 0, 0, 1]])
-            coarse_from_us = np.linalg.inv(fine_from_coarse) @ self.ijk_from_us
-            self._coarse = RadonSampler(self.volume, backend=self.backend, _voxels=pooled,
-                                        _ijk_from_us=coarse_from_us)
+            self._coarse = self._pooled(np.zeros(3, dtype=np.int64), np.asarray(self.voxels.shape[::-1]))
         return self._coarse
+
+    def restrict_coarse(self, lo_mm: np.ndarray, hi_mm: np.ndarray) -> None:
+        """Pool only the voxels inside the box [lo_mm, hi_mm] (us frame) for :meth:`coarse` (tracking ROI)."""
+        corners = np.array([[x, y, z] for x in (lo_mm[0], hi_mm[0]) for y in (lo_mm[1], hi_mm[1])
+                            for z in (lo_mm[2], hi_mm[2])])
+        ijk = self.to_ijk(corners)
+        n = np.asarray(self.voxels.shape[::-1])
+        lo = np.clip(np.floor(ijk.min(axis=0)).astype(np.int64), 0, n)
+        hi = np.clip(np.ceil(ijk.max(axis=0)).astype(np.int64) + 1, 0, n)
+        if np.any(hi - lo < 2):
+            lo, hi = np.zeros(3, dtype=np.int64), n
+        self._coarse = self._pooled(lo, hi)
+
+    def _pooled(self, lo: np.ndarray, hi: np.ndarray) -> "RadonSampler":
+        sub = self.voxels[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]
+        nz, ny, nx = sub.shape
+        if self.backend == "numba":
+            pooled = np.empty(((nz + 1) // 2, (ny + 1) // 2, (nx + 1) // 2), dtype=np.float32)
+            _k.pool_smooth(np.ascontiguousarray(sub), pooled)
+        else:
+            pooled = pool_smooth_numpy(sub)
+        fine_from_coarse = np.array([[2.0, 0, 0, 0.5 + lo[0]], [0, 2.0, 0, 0.5 + lo[1]],
+                                     [0, 0, 2.0, 0.5 + lo[2]], [0, 0, 0, 1]])
+        coarse_from_us = np.linalg.inv(fine_from_coarse) @ self.ijk_from_us
+        return RadonSampler(self.volume, backend=self.backend, _voxels=pooled, _ijk_from_us=coarse_from_us)
 
 
 def line_integral(volume: Volume, center_mm, direction, length_mm: float, *, step_mm: float = 0.25,

@@ -52,9 +52,10 @@ def thesis_directions(step_deg: float = 10.0) -> np.ndarray:
 
 
 def perturbation_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors perpendicular to ``direction`` (toward the probe, and across)."""
-    e1, e2 = geometry.roll_reference(direction)
-    return np.asarray(e1, dtype=float), np.asarray(e2, dtype=float)
+    """Two unit vectors perpendicular to ``direction``: :func:`echoguide.geometry.roll_reference`
+    (toward the probe, and across), without its input validation (hot path, trusted input)."""
+    e1, e2 = perturbation_bases(np.asarray(direction, dtype=float)[None])
+    return e1[0], e2[0]
 
 
 def perturbation_bases(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -71,6 +71,15 @@ class InstrumentModel:
         :func:`echoguide.track.markers.assign_markers`.
     min_visible_length_mm : shortest visible shaft accepted (an instrument enters the
         field from outside; shorter bright lines, such as a target string, are rejected).
+    extent_gap_mm : longest dark interruption of the shaft's ridge bridged when following it.
+    extent_bridge_mm : longest bright-but-not-ridge stretch bridged (where the shaft crosses
+        a wall or runs beside a leaflet, the tissue beside it is as bright as the shaft).
+    marker_search_back_mm : how far before the visible-extent tip markers are searched
+        (tissue beside the shaft near its tip can hide the ridge but not the markers).
+    max_handle_gap_mm : the shaft's visible echo must reach within this of the volume's
+        boundary on the handle side (an instrument enters the field from outside).
+    max_tip_jump_mm : when tracking without markers, an along-axis tip jump larger than
+        this from the previous frame is not believed; the previous tip is kept on the new axis.
     """
 
     diameter_mm: float = 5.2
@@ -82,7 +91,12 @@ class InstrumentModel:
     template_margin_mm: float = 2.5
     marker_ncc_threshold: float = 0.5
     roll_from: str = "distance"
-    min_visible_length_mm: float = 25.0
+    min_visible_length_mm: float = 20.0
+    extent_gap_mm: float = 4.0
+    extent_bridge_mm: float = 15.0
+    marker_search_back_mm: float = 25.0
+    max_tip_jump_mm: float = 4.0
+    max_handle_gap_mm: float = 5.0
     template: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -118,7 +132,9 @@ class InstrumentPose:
     ``direction`` is the unit shaft axis from the tip back toward the handle;
     ``us_from_instr`` has its origin at the tip and z along ``direction``
     (:func:`echoguide.geometry.frame_from_axis`); ``roll_rad`` is None when
-    no marker triple was accepted (tip then from the shaft's visible extent).
+    no marker triple was accepted (tip then from the shaft's visible extent,
+    ``tip_source == "extent"``, or kept from the previous frame on the new
+    axis when the extent jumps implausibly, ``"previous"``).
     ``axis_score`` is the line's ridge contrast (grey levels above the
     brightest parallel line beside it), ``ncc`` the cross-section gate value.
     """
@@ -320,6 +336,11 @@ class InstrumentTracker:
                 tip_source = "markers"
                 found = (surface_tip[None] + (fit_m.offsets_mm - fit_m.tip_offset_mm)[:, None] * d[None]
                          - m.radius_mm * u[None])
+        if tip_source == "extent" and prev is not None and prev.tip_mm is not None:
+            prev_s = float(np.dot(prev.tip_mm + m.radius_mm * u - surface_tip, d))
+            if abs(prev_s) > m.max_tip_jump_mm:  # the instrument cannot jump along itself between frames
+                surface_tip = surface_tip + prev_s * d
+                tip_source = "previous"
         tip = surface_tip - m.radius_mm * u
         centre = surface_tip + 0.5 * m.segment_length_mm * d  # next frame's segment: on the shaft by the tip
         us_from_instr = geometry.frame_from_axis(tip, d, roll if roll is not None else 0.0)
@@ -368,16 +389,26 @@ class InstrumentTracker:
         if not (level > 0 and q[c0] > bg.median):
             return None
         thr = 0.4 * level
-        gap = int(round(2.0 / step))
+        # Bright along the line but not a ridge: the shaft beside bright tissue (it crosses a
+        # wall or runs along a leaflet). Such stretches are bridged up to extent_bridge_mm;
+        # dark stretches (past the tip, in blood or water) only up to extent_gap_mm.
+        q_level = float(np.median(q[max(c0 - half, 0): c0 + half + 1]))
+        q_thr = bg.median + 0.6 * (q_level - bg.median)
+        gap = int(round(self.model.extent_gap_mm / step))
+        bridge = int(round(self.model.extent_bridge_mm / step))
 
         def walk(sign):
-            i, last_bright, run = c0, c0, 0
+            i, last_bright, dark, masked = c0, c0, 0, 0
             while 0 <= i < len(s) and inside[i]:
                 if qs[i] >= thr:
-                    last_bright, run = i, 0
+                    last_bright, dark, masked = i, 0, 0
+                elif q[i] >= q_thr:
+                    masked += 1
+                    if masked > bridge:
+                        break
                 else:
-                    run += 1
-                    if run > gap:
+                    dark += 1
+                    if dark > gap:
                         break
                 i += sign
             return last_bright
@@ -388,10 +419,14 @@ class InstrumentTracker:
         else:
             # The shaft enters from outside the field: its handle end is the one nearer the
             # volume boundary (measured along the line); its tip ends inside.
-            inside_idx = np.flatnonzero(inside)
+            inside_idx = np.flatnonzero(inside)  # noqa: F841 (also used below)
             to_edge_lo = (lo - inside_idx[0]) * step
             to_edge_hi = (inside_idx[-1] - hi) * step
             handle_plus = to_edge_hi <= to_edge_lo
+        inside_idx = np.flatnonzero(inside)
+        handle_gap_mm = ((inside_idx[-1] - hi) if handle_plus else (lo - inside_idx[0])) * step
+        if handle_gap_mm > self.model.max_handle_gap_mm:
+            return None  # both ends inside the field: not a shaft entering it (e.g. a target string)
         if handle_plus:
             return float(s[lo]), float(s[hi]), d
         return -float(s[hi]), -float(s[lo]), -d
@@ -399,7 +434,8 @@ class InstrumentTracker:
     def _markers(self, sampler, surface_tip, d, u, prev) -> mk.MarkerFit | None:
         layout = self.model.markers
         px = 0.2
-        s = np.arange(-4.0, layout.helix_start_mm + layout.helix_pitch_mm + 4.0, px)
+        back = self.model.marker_search_back_mm
+        s = np.arange(-4.0 - back, layout.helix_start_mm + layout.helix_pitch_mm + 4.0, px)
         h = np.arange(-1.0, layout.height_mm + 1.0 + 1e-9, 0.25)
         pts = surface_tip[None, None] + s[None, :, None] * d[None, None] + h[:, None, None] * u[None, None]
         img = sampler.sample(pts.reshape(-1, 3)).reshape(len(h), len(s))
@@ -420,4 +456,5 @@ class InstrumentTracker:
             prev_surface = prev.tip_mm + self.model.radius_mm * u
             prev_tip = float(np.dot(prev_surface - surface_tip, d))
         return mk.assign_markers(peak_mm, score[peaks], layout, extent_tip_mm=0.0, prev_tip_mm=prev_tip,
+                                 extent_before_mm=back + 3.0,
                                  roll_from=self.model.roll_from)

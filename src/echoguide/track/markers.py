@@ -75,12 +75,16 @@ def find_peaks(score: np.ndarray, pixel_mm: float, *, min_score: float, min_sepa
 
 
 def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayout, *, extent_tip_mm: float,
-                   tol_mm: float = 1.2, extent_tol_mm: float = 3.0, prev_tip_mm: float | None = None,
+                   tol_mm: float = 1.2, extent_tol_mm: float = 3.0, extent_before_mm: float = 3.0,
+                   prev_tip_mm: float | None = None,
                    prev_tol_mm: float = 4.0, roll_from: str = "distance") -> MarkerFit | None:
     """The best triple consistent with the layout (and the visible extent / previous tip), or None.
 
     ``peaks_mm`` are candidate offsets along the shaft (increasing away from
-    the tip); ``extent_tip_mm`` is where the shaft's visible echo starts.
+    the tip); ``extent_tip_mm`` is where the shaft's visible echo starts. The
+    markers' tip may lie up to ``extent_before_mm`` before it (toward the tip:
+    the echo near the tip can be masked, e.g. by a leaflet beside the shaft)
+    and ``extent_tol_mm`` after it.
     ``roll_from``: ``"ratio"`` decodes the helix position as the thesis does,
     from x2 / x1 (insensitive to a speed-of-sound scale error, but the short
     ring gap x1 amplifies localisation noise: 0.1 mm on x1 is ~7 degrees);
@@ -98,7 +102,7 @@ def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayou
     n = len(peaks_mm)
     for a in range(n):
         tip = peaks_mm[a] - layout.tip_offset_mm
-        if abs(tip - extent_tip_mm) > extent_tol_mm:
+        if not (-extent_before_mm <= tip - extent_tip_mm <= extent_tol_mm):
             continue
         if prev_tip_mm is not None and abs(tip - prev_tip_mm) > prev_tol_mm:
             continue

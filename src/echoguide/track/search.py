@@ -153,39 +153,52 @@ def non_maximum_suppression(lines: list[Line], *, max_keep: int, angle_deg: floa
 
 
 def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: float = 10.0,
-                      max_positions: int = 2500, grid_step: int = 2, max_keep: int = 6,
-                      ridge_offset_mm: float = 2.5) -> list[Line]:
-    """Coarse stage of detection on the pooled volume: bright grid positions x hemisphere directions.
+                      max_positions: int = 12000, refine_positions: int = 400, grid_step: int = 2,
+                      max_keep: int = 6, ridge_offset_mm: float = 2.5) -> list[Line]:
+    """Coarse stage of detection on the pooled volume, in two passes, ranked by ridge contrast.
 
     Positions are every ``grid_step`` pooled voxels (4 original voxels, finer
-    than the thesis' 5), restricted to the ``max_positions`` brightest (a
-    segment through an instrument is centred on bright voxels); every
-    direction of a ``spacing_deg`` hemisphere lattice is evaluated there.
-    Each position's best line is ranked by its :func:`ridge_contrast`, and
-    the strongest distinct lines are kept (non-maximum suppression).
+    than the thesis' 5) brighter than the pooled volume's median (at most
+    ``max_positions``, the brightest). Pass 1 evaluates a 2 x ``spacing_deg``
+    hemisphere lattice at every position and scores each position by the
+    :func:`ridge_contrast` of its two best directions; pass 2 evaluates the
+    full ``spacing_deg`` lattice at the ``refine_positions`` best positions
+    and scores their three best directions the same way. Ranking by ridge
+    contrast, not brightness, keeps bright tissue (myocardium, the tank's mat)
+    from crowding the instrument out. Returns the strongest distinct lines
+    (non-maximum suppression), valued by their mean intensity.
     """
     coarse = sampler.coarse()
-    vox = coarse.voxels
-    sub = vox[::grid_step, ::grid_step, ::grid_step]
+    sub = coarse.voxels[::grid_step, ::grid_step, ::grid_step]
     flat = sub.ravel()
-    n = min(max_positions, flat.size)
-    idx = np.argpartition(flat, flat.size - n)[flat.size - n:]
-    idx = idx[flat[idx] > 0]
-    if idx.size == 0:
+    bright = np.flatnonzero(flat > max(float(np.median(flat)), 0.0))
+    if bright.size == 0:
         return []
-    k, j, i = np.unravel_index(idx, sub.shape)
+    if bright.size > max_positions:
+        bright = bright[np.argpartition(flat[bright], bright.size - max_positions)[bright.size - max_positions:]]
+    k, j, i = np.unravel_index(bright, sub.shape)
     ijk = np.stack([i, j, k], axis=1).astype(float) * grid_step
     us_from_ijk = np.linalg.inv(coarse.ijk_from_us)
     centers = ijk @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
-    dirs = hemisphere_directions(spacing_deg)
-    vals = coarse.segment_means_grid(centers, dirs, length_mm, 1.5)
-    best_dir = np.argmax(vals, axis=1)
-    best_val = vals[np.arange(len(centers)), best_dir]
-    ridge = ridge_contrast(coarse, centers, dirs[best_dir], best_val, length_mm, offset_mm=ridge_offset_mm)
+
+    def best_ridges(cents, dirs, n_best):
+        vals = coarse.segment_means_grid(cents, dirs, length_mm, 1.5)
+        top = np.argsort(-vals, axis=1)[:, :n_best]
+        cand_dirs = dirs[top].reshape(-1, 3)
+        cand_vals = np.take_along_axis(vals, top, axis=1).ravel()
+        ridge = ridge_contrast(coarse, np.repeat(cents, n_best, axis=0), cand_dirs, cand_vals, length_mm,
+                               offset_mm=ridge_offset_mm).reshape(len(cents), n_best)
+        b = np.argmax(ridge, axis=1)
+        return ridge[np.arange(len(cents)), b], cand_dirs.reshape(len(cents), n_best, 3)[np.arange(len(cents)), b]
+
+    ridge1, _ = best_ridges(centers, hemisphere_directions(2 * spacing_deg), 2)
+    keep = np.argsort(-ridge1)[:refine_positions]
+    centers = centers[keep]
+    ridge, dirs = best_ridges(centers, hemisphere_directions(spacing_deg), 3)
     order = np.argsort(-ridge)[: 20 * max_keep]
-    lines = [Line(centers[p], dirs[best_dir[p]], float(ridge[p])) for p in order]
+    lines = [Line(centers[p], dirs[p], float(ridge[p])) for p in order]
     kept = non_maximum_suppression(lines, max_keep=max_keep)
-    # report the Radon value (mean intensity), the ranking used the ridge contrast
+    # report the Radon value (mean intensity); the ranking used the ridge contrast
     return [Line(k.center_mm, k.direction, float(coarse.segment_means(k.center_mm[None], k.direction[None],
                                                                         length_mm, 1.5)[0])) for k in kept]
 

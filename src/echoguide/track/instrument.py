@@ -324,7 +324,10 @@ class InstrumentTracker:
         if contrast < m.min_contrast:
             return None
         u, w = cross_section_basis(d)
-        score = self._cross_section_ncc(sampler, centre, d, u, w)
+        # The gate looks at up to three overlapping windows along the visible shaft and keeps the
+        # best: tissue lying along part of it (an open leaflet) must not hide the whole instrument.
+        starts = np.arange(0.0, max(end_s - tip_s - m.segment_length_mm, 0.0) + 1e-9, 0.5 * m.segment_length_mm)[:3]
+        score = max(self._cross_section_ncc(sampler, centre + s0 * d, d, u, w) for s0 in starts)
         if score < m.ncc_threshold:
             return None
         tip_source, roll, found = "extent", None, None
@@ -336,7 +339,7 @@ class InstrumentTracker:
                 tip_source = "markers"
                 found = (surface_tip[None] + (fit_m.offsets_mm - fit_m.tip_offset_mm)[:, None] * d[None]
                          - m.radius_mm * u[None])
-        if tip_source == "extent" and prev is not None and prev.tip_mm is not None:
+        if tip_source == "extent" and prev is not None and prev.tip_source in ("markers", "previous"):
             prev_s = float(np.dot(prev.tip_mm + m.radius_mm * u - surface_tip, d))
             if abs(prev_s) > m.max_tip_jump_mm:  # the instrument cannot jump along itself between frames
                 surface_tip = surface_tip + prev_s * d

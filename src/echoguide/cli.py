@@ -160,6 +160,16 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_experiment(args) -> int:
+    from echoguide.experiments.tank import run_tank_experiment
+
+    result = run_tank_experiment(Path(args.out), quick=args.quick, seed=args.seed, progress=not args.quiet)
+    print(result.summary_text())
+    for name, path in result.paths.items():
+        print(f"  {name}: {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from echoguide import __version__
     from echoguide.benchmarks import BENCHMARKS
@@ -197,6 +207,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
+
+    e = sub.add_parser("experiment", help="reproduce a thesis experiment (JSON, PNG plots, markdown table)")
+    e.add_argument("name", choices=("tank",), help="tank: Figs. 3.6-3.8 (materials x phi x positions, anchor driver)")
+    e.add_argument("--out", default="echoguide-out/tank", help="output folder (default: ./echoguide-out/tank)")
+    e.add_argument("--quick", action="store_true", help="3 angles x 2 positions, 2 materials + anchor driver")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=_cmd_experiment)
 
     b = sub.add_parser("bench", help="run a benchmark and print one JSON object")
     b.add_argument("name", choices=sorted(BENCHMARKS))

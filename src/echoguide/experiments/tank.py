@@ -96,6 +96,7 @@ TIP_MISID_MM = 5.0
 """A tip error above this counts as a marker misidentification (the thesis' 8 trials over 5 mm)."""
 
 _FIGURE_ORDER = ("acetyl", "wood", "acrylic_steel", "tape_steel", "bare_steel")  # Fig. 3.6 (a)-(d), then bare
+_PANEL = {"acetyl": "(a) ", "wood": "(b) ", "acrylic_steel": "(c) ", "tape_steel": "(d) "}  # Fig. 3.6 panels
 _QUICK_PHIS_DEG = (0.0, 30.0, 60.0)
 _QUICK_POSITIONS = 2
 _QUICK_MATERIALS = ("tape_steel", "bare_steel")
@@ -250,8 +251,8 @@ def run_tank_experiment(out_dir, *, quick: bool = False, seed: int = 0, progress
         Output folder; created (with parents) if needed. Existing outputs of
         the same names are replaced.
     quick : bool, optional
-        A short run for tests: phi 0, 30, 60 degrees, 2 positions, tape-coated
-        and bare steel plus the anchor driver (18 volumes, a few seconds).
+        A short run for tests: phi 0, 30, 60 degrees at the first 2 stage
+        positions, tape-coated and bare steel plus the anchor driver (18 volumes).
         Default: the full protocol, 5 materials x 7 angles x 5 positions plus
         the anchor driver (210 volumes).
     seed : int, optional
@@ -597,7 +598,7 @@ def _range_text(limit, tracked) -> str:
         return "none"
     if limit is None:
         return "not at 0°; only at " + ", ".join(f"{p:g}°" for p in tracked)
-    text = f"0–{limit:g}°"
+    text = f"{tracked[0]:g}° only" if limit == tracked[0] else f"{tracked[0]:g}–{limit:g}°"
     extra = [p for p in tracked if p > limit]
     if extra:
         text += " (also " + ", ".join(f"{p:g}°" for p in extra) + ")"
@@ -748,7 +749,7 @@ def _plot_materials(records, summary) -> bytes:
     axes = fig.subplots(nrows, ncols, squeeze=False)
     ylo, yhi = 0.03, 120.0
     peer = summary["ransac_available"]
-    for ax, name in zip(axes.flat, names):
+    for ax, name in zip(axes.flat, names, strict=False):  # spare axes stay empty
         m = summary["materials"][name]
         rows = list(m["by_phi"].values())
         phi = np.array([s["phi_deg"] for s in rows])
@@ -759,7 +760,7 @@ def _plot_materials(records, summary) -> bytes:
         lower = np.clip(shown - np.maximum(shown - sd, ylo), 0, None)
         ax.errorbar(phi[ok], shown[ok], yerr=[lower[ok], sd[ok]], fmt="o-", color="C0", capsize=3,
                     label="Radon tracker (mean ± sd)")
-        for p, s in zip(phi, rows):
+        for p, s in zip(phi, rows, strict=True):
             if s["n_detected"] < s["n_trials"]:
                 y = ylo * 1.6 if s["n_detected"] == 0 else shown[phi == p][0] * 1.8
                 ax.annotate(f"{s['n_detected']}/{s['n_trials']}", (p, y), ha="center", fontsize=8, color="C3")
@@ -773,8 +774,8 @@ def _plot_materials(records, summary) -> bytes:
             ax.plot(phi, np.clip(rmean, ylo, None), "s--", color="0.55", ms=4, lw=1, label="RANSAC peer (mean)")
         ax.axhline(TRACKED_MAX_ERROR_DEG, color="k", ls=":", lw=1, label=f"{TRACKED_MAX_ERROR_DEG:g}° criterion")
         if m["thesis_limit_deg"] is not None:
-            ax.axvline(m["thesis_limit_deg"], color="C2", ls="-.", lw=1.2, label="thesis limit")
-            title = f"{m['label']} ({m['diameter_mm']:g} mm)"
+            ax.axvline(m["thesis_limit_deg"], color="C2", ls="-.", lw=1.2, label="thesis limit (tracked up to)")
+            title = f"{_PANEL.get(name, '')}{m['label']} ({m['diameter_mm']:g} mm)"
         else:
             title = f"{m['label']} ({m['diameter_mm']:g} mm)\nnot in the thesis' Fig. 3.6"
         ax.set_title(title, fontsize=10)
@@ -787,9 +788,9 @@ def _plot_materials(records, summary) -> bytes:
         ax.grid(True, which="major", alpha=0.3)
     for ax in list(axes.flat)[len(names):]:
         ax.set_axis_off()
-    handles, labels = {}, []
+    handles = {}
     for ax in axes.flat:
-        for h, lab in zip(*ax.get_legend_handles_labels()):
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
     labels = list(handles)
     if len(names) < nrows * ncols:
@@ -809,7 +810,7 @@ def _anchor_rows(summary):
 
 
 def _plot_anchor_angle(records, summary) -> bytes:
-    fig = _new_figure(6.0, 5.0)
+    fig = _new_figure(5.6, 5.4)
     ax = fig.subplots()
     a, rows = _anchor_rows(summary)
     phis = np.array(summary["phis_deg"])
@@ -829,7 +830,7 @@ def _plot_anchor_angle(records, summary) -> bytes:
             rr = a.get("ransac", {}).get("rms_angle_error_deg")
             ax.errorbar(phi + 1.2, rm, yerr=rsd, fmt="s", color="0.5", capsize=3, ms=4,
                         label=f"RANSAC peer, mean ± sd (RMS axis error {_fmt(rr)}°)")
-        for p, s in zip(phi, rows):
+        for p, s in zip(phi, rows, strict=True):
             if s["n_detected"] < s["n_trials"]:
                 ax.annotate(f"found {s['n_detected']}/{s['n_trials']}", (p, p - 6), ha="center", fontsize=8,
                             color="C3")
@@ -849,7 +850,7 @@ def _plot_anchor_angle(records, summary) -> bytes:
 
 
 def _plot_anchor_tip(records, summary) -> bytes:
-    fig = _new_figure(6.4, 4.6)
+    fig = _new_figure(7.0, 5.6)
     ax = fig.subplots()
     recs = [r for r in records if r.instrument == ANCHOR_DRIVER]
     phis = np.array(summary["phis_deg"])
@@ -866,8 +867,8 @@ def _plot_anchor_tip(records, summary) -> bytes:
         y = np.array([r.tip_error_mm for r in rs])
         misid = np.array([bool(r.misidentified) for r in rs])
         label = _position_label(pos)
-        ax.plot(x[~misid], y[~misid], markers[pos % len(markers)], color=f"C{pos}", ms=6, label=label,
-                ls="none")
+        color = _POSITION_COLORS[pos % len(_POSITION_COLORS)]  # red is kept for misidentifications
+        ax.plot(x[~misid], y[~misid], markers[pos % len(markers)], color=color, ms=6, label=label, ls="none")
         if misid.any():
             ax.plot(x[misid], y[misid], markers[pos % len(markers)], color="C3", mfc="none", ms=9, mew=2, ls="none")
         lost = ~np.isfinite(y)
@@ -889,8 +890,11 @@ def _plot_anchor_tip(records, summary) -> bytes:
     ax.set_ylabel("tip position error (mm)")
     ax.set_title("Fig. 3.8 (simulated): anchor driver tip error per trial", fontsize=11)
     ax.grid(True, alpha=0.3)
-    fig.legend(loc="outside right upper", fontsize=8)
+    fig.legend(loc="outside lower center", ncols=3, fontsize=8)
     return _png_bytes(fig)
+
+
+_POSITION_COLORS = ("C0", "C1", "C2", "C4", "C9")
 
 
 def _position_label(pos: int) -> str:

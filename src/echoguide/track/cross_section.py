@@ -44,13 +44,17 @@ def cross_section_grid(half_width_mm: float, pixel_mm: float) -> tuple[np.ndarra
 
 
 def shaft_template(radius_mm: float, half_width_mm: float, pixel_mm: float, *, blur_u_mm: float = 0.5,
-                   blur_w_mm: float = 0.9, dynamic_range_db: float = 25.0) -> np.ndarray:
+                   blur_w_mm: float = 0.9, dynamic_range_db: float = 25.0,
+                   rim_lobe_deg: float | None = None) -> np.ndarray:
     """Expected cross-section of a shaft of ``radius_mm``: its probe-facing rim, PSF-blurred.
 
-    The rim's echo amplitude falls as the cosine of the angle from the probe
-    direction (a diffuse surface); scanners display it log-compressed, so the
-    template is too, over ``dynamic_range_db``. The default blurs and range
-    maximise the worst-case NCC over simulated tank and heart instruments.
+    The rim's echo amplitude falls with the angle ``psi`` from the probe
+    direction: as ``cos(psi)`` for a diffuse surface (``rim_lobe_deg=None``),
+    or as a Gaussian lobe of ``rim_lobe_deg`` for a specular one (bare or
+    lacquered metal returns only the strip of rim facing the probe).
+    Scanners display it log-compressed, so the template is too, over
+    ``dynamic_range_db``. The default blurs and range maximise the worst-case
+    NCC over simulated tank and heart instruments.
 
     Returns an (n, n) image on :func:`cross_section_grid` (rows along u, the
     direction toward the transducer, first row farthest from it), in [0, 1].
@@ -59,7 +63,10 @@ def shaft_template(radius_mm: float, half_width_mm: float, pixel_mm: float, *, b
     # Evaluate the rim on a fine set of points and splat it with an anisotropic Gaussian.
     psi = np.linspace(-np.pi / 2, np.pi / 2, 181)
     rim_u, rim_w = radius_mm * np.cos(psi), radius_mm * np.sin(psi)
-    weight = np.cos(psi)
+    if rim_lobe_deg is None:
+        weight = np.cos(psi)
+    else:
+        weight = np.exp(-0.5 * (psi / np.radians(rim_lobe_deg)) ** 2)
     img = np.zeros_like(a)
     for ru, rw, wt in zip(rim_u, rim_w, weight):
         img += wt * np.exp(-0.5 * (((a - ru) / blur_u_mm) ** 2 + ((b - rw) / blur_w_mm) ** 2))

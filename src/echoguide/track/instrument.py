@@ -58,14 +58,18 @@ class InstrumentModel:
     diameter_mm : shaft diameter.
     markers : passive marker layout, or None (axis and extent only; roll unknown).
     segment_length_mm : length L of the Radon segment (Eq. 3.9).
-    ncc_threshold : cross-section NCC gate. The thesis used 0.85 with a template
-        measured on its probe; with this analytic template, simulated instruments
-        score 0.80-0.97 (tank and beating heart) and tissue candidates below 0.7,
-        so the default is 0.75 (see ``tests/track/test_instrument.py``).
+    ncc_threshold : cross-section NCC gate (thesis: 0.85). With the template bank and
+        the probe-facing mask, simulated instruments score 0.85-0.99 (tank and beating
+        heart); tissue lines mostly score below 0.8 and the rest fail the other gates.
     min_contrast : minimum ridge contrast (grey levels): the line's mean intensity minus
         the brightest parallel line one radius + 2 mm beside it (a shaft is a ridge;
         noise, empty volumes and tissue plates are not).
     template_pixel_mm, template_margin_mm : cross-section image sampling.
+    rim_lobes_deg : rim responses of the template bank: ``None`` for a diffuse
+        (cosine) surface, a lobe width in degrees for a specular one (bare or
+        lacquered metal shows only the strip of rim facing the probe). The gate
+        takes the best NCC over the bank, on the probe-facing half of the cross
+        section.
     marker_ncc_threshold : minimum NCC of a marker candidate on the axis slice.
     roll_from : ``"distance"`` (default) or ``"ratio"`` (the thesis' x2 / x1); see
         :func:`echoguide.track.markers.assign_markers`.
@@ -85,7 +89,7 @@ class InstrumentModel:
     diameter_mm: float = 5.2
     markers: MarkerLayout | None = None
     segment_length_mm: float = 30.0
-    ncc_threshold: float = 0.75
+    ncc_threshold: float = 0.85
     min_contrast: float = 20.0
     template_pixel_mm: float = 0.3
     template_margin_mm: float = 2.5
@@ -97,7 +101,9 @@ class InstrumentModel:
     marker_search_back_mm: float = 25.0
     max_tip_jump_mm: float = 4.0
     max_handle_gap_mm: float = 5.0
-    template: np.ndarray = field(init=False, repr=False)
+    rim_lobes_deg: tuple = (None, 20.0, 10.0, 5.0)
+    templates: tuple = field(init=False, repr=False)
+    template_mask: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (0.5 <= self.diameter_mm <= 15):
@@ -108,8 +114,15 @@ class InstrumentModel:
             raise ValueError(f"ncc_threshold must be in (0, 1), got {self.ncc_threshold}")
         if self.markers is not None and not isinstance(self.markers, MarkerLayout):
             raise TypeError("markers must be a MarkerLayout or None")
-        object.__setattr__(self, "template", shaft_template(self.radius_mm, self.half_width_mm,
-                                                            self.template_pixel_mm))
+        if not self.rim_lobes_deg:
+            raise ValueError("rim_lobes_deg must name at least one rim response")
+        object.__setattr__(self, "templates", tuple(
+            shaft_template(self.radius_mm, self.half_width_mm, self.template_pixel_mm, rim_lobe_deg=lobe)
+            for lobe in self.rim_lobes_deg))
+        a, _ = cross_section_grid(self.half_width_mm, self.template_pixel_mm)
+        # Compare only the probe-facing half: what lies behind the rim (acoustic shadow, or the
+        # comet tail of metal) depends on the material and on the tissue behind the shaft.
+        object.__setattr__(self, "template_mask", a >= -0.3 * self.radius_mm)
 
     @property
     def radius_mm(self) -> float:
@@ -327,7 +340,11 @@ class InstrumentTracker:
         # The gate looks at up to three overlapping windows along the visible shaft and keeps the
         # best: tissue lying along part of it (an open leaflet) must not hide the whole instrument.
         starts = np.arange(0.0, max(end_s - tip_s - m.segment_length_mm, 0.0) + 1e-9, 0.5 * m.segment_length_mm)[:3]
-        score = max(self._cross_section_ncc(sampler, centre + s0 * d, d, u, w) for s0 in starts)
+        score = -1.0
+        for s0 in starts:
+            score = max(score, self._cross_section_ncc(sampler, centre + s0 * d, d, u, w))
+            if score >= m.ncc_threshold:
+                break
         if score < m.ncc_threshold:
             return None
         tip_source, roll, found = "extent", None, None
@@ -363,7 +380,8 @@ class InstrumentTracker:
         plane = (a.ravel()[:, None] - m.radius_mm) * u[None] + b.ravel()[:, None] * w[None]
         pts = center[None, None] + s[:, None, None] * d[None, None] + plane[None]
         vals = sampler.sample(pts.reshape(-1, 3)).reshape(len(s), -1)
-        return ncc(np.median(vals, axis=0).reshape(a.shape), m.template)
+        img = np.median(vals, axis=0).reshape(a.shape)[m.template_mask]
+        return max(ncc(img, t[m.template_mask]) for t in m.templates)
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False):
         """Visible shaft along the line: (tip offset, far-end offset) from ``center`` along the

@@ -203,6 +203,29 @@ def _lobe_response(m, cosang):
 
 
 @numba.njit(inline="always", **_OPTS)
+def _cylinder_response(m, cn, bd_axis, lat_rad):
+    """Lobe amplitudes (coherent, speckled) on a cylinder's side, beam-width aware.
+
+    ``cn`` is cos(incidence) between the surface normal and the direction to
+    the probe, ``bd_axis`` the component of that direction along the shaft.
+    The incidence splits into a tilt along the shaft and an azimuth around
+    it. Along the shaft the lobes keep their width (a tilted shaft has no
+    normal facing the probe anywhere). Around it, the beam is ``lat_rad``
+    wide as seen from the axis (lateral PSF / radius): a narrow specular
+    strip is smeared over that width, with its energy kept, instead of
+    looking as thin as the strip.
+    """
+    tilt = math.asin(min(max(bd_axis, -1.0), 1.0))
+    ca = cn / math.sqrt(max(1.0 - bd_axis * bd_axis, 1e-12))
+    az = math.acos(min(max(ca, -1.0), 1.0))
+    ws = math.sqrt(m[1] * m[1] + lat_rad * lat_rad)
+    wr = math.sqrt(m[3] * m[3] + lat_rad * lat_rad)
+    coh = m[0] * (m[1] / ws) * math.exp(-0.5 * ((tilt / m[1]) ** 2 + (az / ws) ** 2))
+    spk = m[2] * (m[3] / wr) * math.exp(-0.5 * ((tilt / m[3]) ** 2 + (az / wr) ** 2)) + m[4] * max(cn, 0.0)
+    return coh, spk
+
+
+@numba.njit(inline="always", **_OPTS)
 def _marker_bump(s, alpha, ip):
     """Marker coverage in [0, 1] at shaft offset s (mm) and azimuth alpha (rad, in [0, 2 pi))."""
     if ip[22] == 0.0:
@@ -331,7 +354,10 @@ def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radi
                         sn2 = (sig_ax * cn) ** 2 + sl * sl * (1.0 - cn * cn)
                         g = math.exp(-0.5 * dist * dist / sn2)
                         if g > 1e-4:
-                            coh, spk = _lobe_response(mat, cn)
+                            if s >= 0.0:
+                                coh, spk = _cylinder_response(mat, cn, -(bx * dx + by * dy + bz * dz), sl / rs)
+                            else:
+                                coh, spk = _lobe_response(mat, cn)
                             # markers: a strong echo, partly coherent (the bumps' crests)
                             coh += 0.6 * mamp * bump * cn
                             spk += 0.4 * mamp * bump * cn

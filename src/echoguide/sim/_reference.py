@@ -99,6 +99,17 @@ def lobe_response(m, cosang):
     return coh, spk
 
 
+def cylinder_response(m, cn, bd_axis, lat_rad):
+    tilt = np.arcsin(np.clip(bd_axis, -1.0, 1.0))
+    ca = cn / np.sqrt(np.maximum(1.0 - bd_axis * bd_axis, 1e-12))
+    az = np.arccos(np.clip(ca, -1.0, 1.0))
+    ws = np.sqrt(m[1] ** 2 + lat_rad**2)
+    wr = np.sqrt(m[3] ** 2 + lat_rad**2)
+    coh = m[0] * (m[1] / ws) * np.exp(-0.5 * ((tilt / m[1]) ** 2 + (az / ws) ** 2))
+    spk = m[2] * (m[3] / wr) * np.exp(-0.5 * ((tilt / m[3]) ** 2 + (az / wr) ** 2)) + m[4] * np.maximum(cn, 0.0)
+    return coh, spk
+
+
 def marker_bump(s, alpha, ip):
     if ip[22] == 0.0:
         return np.zeros_like(s)
@@ -181,7 +192,11 @@ def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radi
     cn = np.where(side, cn_side, bx * d[0] + by * d[1] + bz * d[2])
     sn2 = (sig_ax * cn) ** 2 + slat**2 * (1.0 - cn * cn)
     g = np.exp(-0.5 * dist**2 / sn2)
-    coh, spk = lobe_response(mat, cn)
+    coh_cap, spk_cap = lobe_response(mat, cn)
+    bd_axis = -(bx * d[0] + by * d[1] + bz * d[2])
+    coh_side, spk_side = cylinder_response(mat, cn, bd_axis, slat / rs)
+    coh = np.where(side, coh_side, coh_cap)
+    spk = np.where(side, spk_side, spk_cap)
     coh = coh + 0.6 * ip[29] * bump * cn
     spk = spk + 0.4 * ip[29] * bump * cn
     tex = trilinear(field, s / spacing[2] + ip[32], ly / spacing[1] + ip[31], lx / spacing[0] + ip[30])

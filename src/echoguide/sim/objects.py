@@ -56,11 +56,14 @@ class Material:
                          self.reverberation, self.reverberation_decay], dtype=np.float64)
 
 
+# Lobe widths are set so that, over the tank's noise floor, each material's echo fades
+# out near the angle where the thesis lost it (Fig. 3.6: acrylic 20, wood 30, acetyl 45
+# degrees); tape stays diffuse (Lambertian) to 60 degrees and beyond.
 MATERIALS: dict[str, Material] = {m.name: m for m in (
-    Material("bare_steel", 1.0, 4.0, 0.0, 10.0, 0.004, 0.03, 0.5),
-    Material("acrylic_steel", 0.6, 6.0, 0.15, 11.0, 0.012, 0.05, 0.35),
-    Material("wood", 0.15, 8.0, 0.25, 17.0, 0.015, 0.10, 0.0),
-    Material("acetyl", 0.3, 6.0, 0.3, 24.0, 0.02, 0.25, 0.08),
+    Material("bare_steel", 1.0, 4.0, 0.0, 10.0, 0.001, 0.03, 0.5),
+    Material("acrylic_steel", 0.6, 6.0, 0.15, 10.0, 0.002, 0.05, 0.35),
+    Material("wood", 0.15, 8.0, 0.25, 12.0, 0.002, 0.10, 0.0),
+    Material("acetyl", 0.3, 6.0, 0.3, 18.0, 0.003, 0.25, 0.08),
     Material("tape_steel", 0.05, 6.0, 0.0, 10.0, 0.35, 0.04, 0.25),
     # Chapter 3 anchor driver: 80 um fibreglass-embedded PTFE coating over steel.
     Material("ptfe_steel", 0.15, 5.0, 0.05, 15.0, 0.15, 0.04, 0.25),

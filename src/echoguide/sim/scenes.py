@@ -159,8 +159,9 @@ class _WaterTank(Scene):
 
     @classmethod
     def default_acoustics(cls) -> Acoustics:
-        # Water barely attenuates (0.0022 dB/cm/MHz); the TGC of a tank set-up is flat.
-        return Acoustics(attenuation_db_cm_mhz=0.0022, tgc_compensation=1.0)
+        # Water barely attenuates (0.0022 dB/cm/MHz); the TGC of a tank set-up is flat, and
+        # the gain is up, so the electronic noise floor shows (about -50 dB).
+        return Acoustics(attenuation_db_cm_mhz=0.0022, tgc_compensation=1.0, noise_level=0.003)
 
     def static_tissue(self) -> tuple[TissuePrimitive, ...]:
         z = self.mat_depth_mm

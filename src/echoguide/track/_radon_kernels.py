@@ -22,6 +22,19 @@ _OPTS = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _sample(vol, x, y, z):
     """Trilinear sample at index coordinates (x=i, y=j, z=k); 0 outside (edge voxels fade out)."""
     nz, ny, nx = vol.shape
+    if x >= 0.0 and y >= 0.0 and z >= 0.0 and x < nx - 1 and y < ny - 1 and z < nz - 1:
+        # fast path: all eight neighbours inside (the common case)
+        i = int(x)
+        j = int(y)
+        k = int(z)
+        fx = x - i
+        fy = y - j
+        fz = z - k
+        c00 = vol[k, j, i] * (1.0 - fx) + vol[k, j, i + 1] * fx
+        c01 = vol[k, j + 1, i] * (1.0 - fx) + vol[k, j + 1, i + 1] * fx
+        c10 = vol[k + 1, j, i] * (1.0 - fx) + vol[k + 1, j, i + 1] * fx
+        c11 = vol[k + 1, j + 1, i] * (1.0 - fx) + vol[k + 1, j + 1, i + 1] * fx
+        return (c00 * (1.0 - fy) + c01 * fy) * (1.0 - fz) + (c10 * (1.0 - fy) + c11 * fy) * fz
     if x < -1.0 or y < -1.0 or z < -1.0 or x > nx or y > ny or z > nz:
         return 0.0
     i0 = int(math.floor(x))
@@ -65,6 +78,30 @@ def segment_means(vol, origins, steps, n):
     for p in prange(origins.shape[0]):
         out[p] = _segment_mean(vol, origins[p, 0], origins[p, 1], origins[p, 2],
                                steps[p, 0], steps[p, 1], steps[p, 2], n)
+    return out
+
+
+@numba.njit(**_OPTS)
+def segment_means_serial(vol, origins, steps, n):
+    """:func:`segment_means` without threads, for small batches.
+
+    Launching a parallel region costs far more than a few segments when the
+    worker threads are still busy-waiting after another parallel kernel
+    (measured: ~7 ms per call inside the tracker, 10 us in isolation).
+    """
+    out = np.empty(origins.shape[0], dtype=np.float64)
+    for p in range(origins.shape[0]):
+        out[p] = _segment_mean(vol, origins[p, 0], origins[p, 1], origins[p, 2],
+                               steps[p, 0], steps[p, 1], steps[p, 2], n)
+    return out
+
+
+@numba.njit(**_OPTS)
+def sample_points_serial(vol, points):
+    """:func:`sample_points` without threads, for small batches."""
+    out = np.empty(points.shape[0], dtype=np.float64)
+    for p in range(points.shape[0]):
+        out[p] = _sample(vol, points[p, 0], points[p, 1], points[p, 2])
     return out
 
 

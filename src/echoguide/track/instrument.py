@@ -321,8 +321,9 @@ class InstrumentTracker:
             return None  # too short for a shaft entering the field (e.g. a target string)
         c = line.center_mm
         # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
+        # (one iteration when tracking: the search started from last frame's accurate axis)
         fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0),
-                             half_width_mm=m.radius_mm + 1.5)
+                             half_width_mm=m.radius_mm + 1.5, iterations=1 if prev is not None else 2)
         if fit is not None:
             c, d = fit.center_mm, fit.direction
             ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True)

@@ -21,6 +21,7 @@ from echoguide.volume import Volume
 __all__ = ["RadonSampler", "line_integral", "BACKENDS"]
 
 BACKENDS = ("numba", "numpy")
+_SERIAL_BELOW = 4000  # trilinear samples; smaller batches run single-threaded (see _radon_kernels)
 
 
 # ---------------------------------------------------------------- numpy reference
@@ -115,7 +116,8 @@ class RadonSampler:
         """Trilinear intensity at (N, 3) points (mm)."""
         ijk = np.ascontiguousarray(self.to_ijk(np.reshape(points_mm, (-1, 3))))
         if self.backend == "numba":
-            return _k.sample_points(self.voxels, ijk)
+            kernel = _k.sample_points_serial if len(ijk) < _SERIAL_BELOW else _k.sample_points
+            return kernel(self.voxels, ijk)
         return sample_numpy(self.voxels, ijk)
 
     def segment_means(self, centers_mm, directions, length_mm: float, step_mm: float = 0.5) -> np.ndarray:
@@ -127,7 +129,8 @@ class RadonSampler:
         origins = np.ascontiguousarray(self.to_ijk(c - 0.5 * length_mm * d))
         steps = np.ascontiguousarray(self.vectors_to_ijk(d * step))
         if self.backend == "numba":
-            return _k.segment_means(self.voxels, origins, steps, n)
+            kernel = _k.segment_means_serial if len(origins) * n < _SERIAL_BELOW else _k.segment_means
+            return kernel(self.voxels, origins, steps, n)
         return segment_means_numpy(self.voxels, origins, steps, n)
 
     def segment_means_grid(self, centers_mm, directions, length_mm: float, step_mm: float = 0.5) -> np.ndarray:

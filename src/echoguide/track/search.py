@@ -153,7 +153,7 @@ def non_maximum_suppression(lines: list[Line], *, max_keep: int, angle_deg: floa
 
 
 def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: float = 10.0,
-                      max_positions: int = 12000, refine_positions: int = 400, grid_step: int = 2,
+                      max_positions: int = 8000, refine_positions: int = 400, grid_step: int = 2,
                       max_keep: int = 6, ridge_offset_mm: float = 2.5) -> list[Line]:
     """Coarse stage of detection on the pooled volume, in two passes, ranked by ridge contrast.
 
@@ -181,20 +181,20 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
     us_from_ijk = np.linalg.inv(coarse.ijk_from_us)
     centers = ijk @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
 
-    def best_ridges(cents, dirs, n_best):
-        vals = coarse.segment_means_grid(cents, dirs, length_mm, 1.5)
+    def best_ridges(cents, dirs, n_best, step_mm):
+        vals = coarse.segment_means_grid(cents, dirs, length_mm, step_mm)
         top = np.argsort(-vals, axis=1)[:, :n_best]
         cand_dirs = dirs[top].reshape(-1, 3)
         cand_vals = np.take_along_axis(vals, top, axis=1).ravel()
         ridge = ridge_contrast(coarse, np.repeat(cents, n_best, axis=0), cand_dirs, cand_vals, length_mm,
-                               offset_mm=ridge_offset_mm).reshape(len(cents), n_best)
+                               offset_mm=ridge_offset_mm, step_mm=step_mm).reshape(len(cents), n_best)
         b = np.argmax(ridge, axis=1)
         return ridge[np.arange(len(cents)), b], cand_dirs.reshape(len(cents), n_best, 3)[np.arange(len(cents)), b]
 
-    ridge1, _ = best_ridges(centers, hemisphere_directions(2 * spacing_deg), 2)
+    ridge1, _ = best_ridges(centers, hemisphere_directions(2 * spacing_deg), 2, 2.5)
     keep = np.argsort(-ridge1)[:refine_positions]
     centers = centers[keep]
-    ridge, dirs = best_ridges(centers, hemisphere_directions(spacing_deg), 3)
+    ridge, dirs = best_ridges(centers, hemisphere_directions(spacing_deg), 3, 1.5)
     order = np.argsort(-ridge)[: 20 * max_keep]
     lines = [Line(centers[p], dirs[p], float(ridge[p])) for p in order]
     kept = non_maximum_suppression(lines, max_keep=max_keep)
@@ -204,7 +204,7 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
 
 
 def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.ndarray, values: np.ndarray,
-                   length_mm: float, *, offset_mm: float = 2.5) -> np.ndarray:
+                   length_mm: float, *, offset_mm: float = 2.5, step_mm: float = 1.5) -> np.ndarray:
     """Line value minus the brightest of the four parallel lines ``offset_mm`` away, (N,).
 
     An instrument is a ridge: parallel lines beside it are dark. A plate of
@@ -215,7 +215,7 @@ def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.nd
     e1, e2 = perturbation_bases(directions)
     offs = np.concatenate([centers + offset_mm * e1, centers - offset_mm * e1,
                            centers + offset_mm * e2, centers - offset_mm * e2])
-    side = sampler.segment_means(offs, np.tile(directions, (4, 1)), length_mm, 1.5).reshape(4, n)
+    side = sampler.segment_means(offs, np.tile(directions, (4, 1)), length_mm, step_mm).reshape(4, n)
     return values - side.max(axis=0)
 
 

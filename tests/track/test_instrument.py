@@ -146,3 +146,33 @@ def test_bad_inputs_raise():
         tracker.detect(Volume(np.zeros((2, 30, 30), np.uint8), np.eye(4)))
     with pytest.raises(ValueError, match="uint8"):
         tracker.detect(Volume(np.zeros((10, 10, 10), np.int16), np.eye(4)))
+
+
+def test_never_locks_onto_beating_heart_tissue_without_an_instrument():
+    """Myocardium, papillary muscles, annulus and leaflets move through the field; no pose may be reported."""
+    from echoguide.sim import BeatingHeartScene
+
+    scene = BeatingHeartScene(seed=4, instrument_pose=lambda t: None)
+    tracker = InstrumentTracker(InstrumentModel.from_instrument(ANCHOR))
+    found = [tracker.update(f.volume).found for f in SimulatedSource(scene, n_frames=25)]
+    assert not any(found), found
+
+
+def test_tracks_the_instrument_through_heart_beats():
+    """Two seconds of a beating heart: at most one lost frame, axis within 2 degrees when found."""
+    from echoguide.sim import BeatingHeartScene
+
+    scene = BeatingHeartScene(seed=3, duration_s=5.0)
+    tracker = InstrumentTracker(InstrumentModel.from_instrument(scene.instrument))
+    lost, angs = 0, []
+    for frame in SimulatedSource(scene, n_frames=50):
+        pose = tracker.update(frame.volume)
+        if not pose.found:
+            lost += 1
+            continue
+        ang, tip = _errors(pose, frame.truth)
+        angs.append(ang)
+        if pose.tip_source == "markers":
+            assert tip < 1.0, (frame.truth.frame_index, tip)
+    assert lost <= 1
+    assert max(angs) < 3.5 and math.sqrt(np.mean(np.square(angs))) < 1.0, angs

@@ -82,6 +82,11 @@ class InstrumentModel:
         (tissue beside the shaft near its tip can hide the ridge but not the markers).
     max_handle_gap_mm : the shaft's visible echo must reach within this of the volume's
         boundary on the handle side (an instrument enters the field from outside).
+    track_ncc_threshold : NCC gate while tracking, i.e. for a candidate found in the window
+        around the previous pose (hysteresis: continuity is evidence too; a leaflet lying
+        along the shaft can pull a true instrument's NCC below the detection gate).
+    memory_s : how long after a loss the last pose still guides re-detection (orientation,
+        tip continuity, marker checks).
     max_tip_jump_mm : when tracking without markers, an along-axis tip jump larger than
         this from the previous frame is not believed; the previous tip is kept on the new axis.
     """
@@ -101,6 +106,8 @@ class InstrumentModel:
     marker_search_back_mm: float = 25.0
     max_tip_jump_mm: float = 4.0
     max_handle_gap_mm: float = 5.0
+    track_ncc_threshold: float = 0.75
+    memory_s: float = 1.0
     rim_lobes_deg: tuple = (None, 20.0, 10.0, 5.0)
     templates: tuple = field(init=False, repr=False)
     template_mask: np.ndarray = field(init=False, repr=False)
@@ -205,6 +212,7 @@ class InstrumentTracker:
         self.search = search
         self.reinit_count = 0
         self._ever_found = False
+        self._recent: InstrumentPose | None = None  # last found pose, kept through losses
         self._line: Line | None = None
         self._last: InstrumentPose | None = None
 
@@ -213,6 +221,7 @@ class InstrumentTracker:
         """Forget everything (the next ``update`` is a first acquisition)."""
         self._line = None
         self._last = None
+        self._recent = None
         self._ever_found = False
         self.reinit_count = 0
 
@@ -240,7 +249,11 @@ class InstrumentTracker:
                 self._remember(pose)
                 return pose
         first = not self._ever_found
-        pose = self._detect(sampler, bg, volume.timestamp_s, status="tracking" if first else "reinitialized")
+        recent = self._recent
+        if recent is not None and abs(volume.timestamp_s - recent.timestamp_s) > self.model.memory_s:
+            recent = None
+        pose = self._detect(sampler, bg, volume.timestamp_s, status="tracking" if first else "reinitialized",
+                            prev=recent)
         if pose.found and not first:
             self.reinit_count += 1
         self._remember(pose)
@@ -259,19 +272,23 @@ class InstrumentTracker:
     def _remember(self, pose: InstrumentPose) -> None:
         if pose.found:
             self._last = pose
+            self._recent = pose
             self._ever_found = True
         else:
             self._line = None
             self._last = None
 
-    def _detect(self, sampler: RadonSampler, bg: _Background, t_s: float, status: str) -> InstrumentPose:
+    def _detect(self, sampler: RadonSampler, bg: _Background, t_s: float, status: str,
+                prev: InstrumentPose | None = None) -> InstrumentPose:
+        """Whole-volume search; ``prev`` (a pose found shortly before a loss) orients the
+        shaft and anchors the tip and marker checks, as when tracking."""
         L = self.model.segment_length_mm
         if self.search == "exhaustive":
             candidates = [exhaustive_grid_search(sampler, L)]
         else:
             coarse = coarse_candidates(sampler, L, max_keep=10)
             candidates = [refine_line(sampler, c, L, self._detect_levels) for c in coarse]
-        return self._best_pose(sampler, bg, candidates, t_s, status, prev=None)
+        return self._best_pose(sampler, bg, candidates, t_s, status, prev=prev)
 
     def _track(self, sampler: RadonSampler, bg: _Background, t_s: float) -> InstrumentPose:
         L = self.model.segment_length_mm
@@ -287,16 +304,18 @@ class InstrumentTracker:
             margin = 0.5 * L * math.tan(math.radians(12.0)) + self.model.radius_mm + 6.0
             sampler.restrict_coarse(ends.min(axis=0) - margin, ends.max(axis=0) + margin)
             cand = refine_line(sampler, Line(prev.center_mm, prev.direction, -math.inf), L, self._track_levels)
-        return self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last)
+        return self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last,
+                               ncc_threshold=self.model.track_ncc_threshold)
 
     _detect_levels = ((1.2, 4.0, 1, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
     # +-2.4 mm / +-10 degrees on the pooled volume (the thesis' +-5 voxel, +-10 degree window), then fine.
     _track_levels = ((1.2, 5.0, 2, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
 
-    def _best_pose(self, sampler, bg, candidates, t_s, status, prev) -> InstrumentPose:
+    def _best_pose(self, sampler, bg, candidates, t_s, status, prev, ncc_threshold=None) -> InstrumentPose:
         best = None
         for line in candidates:
-            ev = self._evaluate(sampler, bg, line, prev)
+            ev = self._evaluate(sampler, bg, line, prev,
+                                self.model.ncc_threshold if ncc_threshold is None else ncc_threshold)
             if ev is not None and (best is None or ev[0] > best[0]):
                 best = ev
         if best is None:
@@ -305,7 +324,8 @@ class InstrumentTracker:
         self._line = line
         return InstrumentPose(status=status, timestamp_s=float(t_s), **pose_kw)
 
-    def _evaluate(self, sampler: RadonSampler, bg: _Background, line: Line, prev: InstrumentPose | None):
+    def _evaluate(self, sampler: RadonSampler, bg: _Background, line: Line, prev: InstrumentPose | None,
+                  ncc_threshold: float):
         """Gate a candidate and turn it into pose fields; None if rejected."""
         m = self.model
         if not np.isfinite(line.value) or line.value <= bg.median:
@@ -344,9 +364,9 @@ class InstrumentTracker:
         score = -1.0
         for s0 in starts:
             score = max(score, self._cross_section_ncc(sampler, centre + s0 * d, d, u, w))
-            if score >= m.ncc_threshold:
+            if score >= ncc_threshold:
                 break
-        if score < m.ncc_threshold:
+        if score < ncc_threshold:
             return None
         tip_source, roll, found = "extent", None, None
         if m.markers is not None:

@@ -153,7 +153,7 @@ def non_maximum_suppression(lines: list[Line], *, max_keep: int, angle_deg: floa
 
 
 def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: float = 10.0,
-                      max_positions: int = 8000, refine_positions: int = 400, grid_step: int = 2,
+                      max_positions: int = 7200, refine_positions: int = 400, grid_step: int = 2,
                       max_keep: int = 6, ridge_offset_mm: float = 2.5) -> list[Line]:
     """Coarse stage of detection on the pooled volume, in two passes, ranked by ridge contrast.
 

@@ -189,9 +189,12 @@ def bench_track(*, quick: bool = False) -> dict:
     n_servo = 40 if quick else 250
     servo_res, upd = _tracking_sequence(servo, n_servo, InstrumentModel.from_instrument(servo.instrument))
 
-    heart = BeatingHeartScene(seed=3, duration_s=15.0)
     n_heart = 25 if quick else 250  # 10 s at 25 volumes/s
-    heart_res, _ = _tracking_sequence(heart, n_heart, InstrumentModel.from_instrument(heart.instrument))
+    heart_runs = {}
+    for seed in ((3,) if quick else (3, 1, 5, 8)):  # other seeds: other speckle, noise and rhythm
+        heart = BeatingHeartScene(seed=seed, duration_s=15.0)
+        heart_runs[seed], _ = _tracking_sequence(heart, n_heart, InstrumentModel.from_instrument(heart.instrument))
+    heart_res = {"seed": 3, **heart_runs[3]}
 
     # Baselines measured in this run: the thesis' plain grid search (detection and tracking window).
     inst = Instrument(diameter_mm=5.2, material="tape_steel")
@@ -228,6 +231,9 @@ def bench_track(*, quick: bool = False) -> dict:
         "tank_sweep": sweep,
         "servo_tank_sequence": servo_res,
         "beating_heart_sequence": heart_res,
+        "beating_heart_other_seeds": {str(k): {x: v[x] for x in ("tracked_frames", "lost_frames", "false_locks",
+                                                                 "reinit_count", "angle_rms_deg", "tip_rms_mm")}
+                                      for k, v in heart_runs.items() if k != 3},
         "quick": bool(quick),
         "machine": {"cpus": os.cpu_count(), "numba_threads": numba.get_num_threads()},
     }

@@ -307,7 +307,7 @@ class InstrumentTracker:
         return self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last,
                                ncc_threshold=self.model.track_ncc_threshold)
 
-    _detect_levels = ((1.2, 4.0, 1, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
+    _detect_levels = ((1.2, 5.0, 2, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
     # +-2.4 mm / +-10 degrees on the pooled volume (the thesis' +-5 voxel, +-10 degree window), then fine.
     _track_levels = ((1.2, 5.0, 2, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
 
@@ -360,7 +360,8 @@ class InstrumentTracker:
         u, w = cross_section_basis(d)
         # The gate looks at up to three overlapping windows along the visible shaft and keeps the
         # best: tissue lying along part of it (an open leaflet) must not hide the whole instrument.
-        starts = np.arange(0.0, max(end_s - tip_s - m.segment_length_mm, 0.0) + 1e-9, 0.5 * m.segment_length_mm)[:3]
+        spare = max(end_s - tip_s - m.segment_length_mm, 0.0)  # visible length beyond one window
+        starts = np.linspace(0.0, spare, 1 if spare == 0 else min(3, 1 + math.ceil(spare / (0.5 * m.segment_length_mm))))
         score = -1.0
         for s0 in starts:
             score = max(score, self._cross_section_ncc(sampler, centre + s0 * d, d, u, w))

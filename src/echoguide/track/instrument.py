@@ -85,6 +85,7 @@ class InstrumentModel:
     track_ncc_threshold : NCC gate while tracking, i.e. for a candidate found in the window
         around the previous pose (hysteresis: continuity is evidence too; a leaflet lying
         along the shaft can pull a true instrument's NCC below the detection gate).
+    detect_candidates : distinct coarse lines refined and gated per detection.
     memory_s : how long after a loss the last pose still guides re-detection (orientation,
         tip continuity, marker checks).
     max_tip_jump_mm : when tracking without markers, an along-axis tip jump larger than
@@ -107,6 +108,7 @@ class InstrumentModel:
     max_tip_jump_mm: float = 4.0
     max_handle_gap_mm: float = 5.0
     track_ncc_threshold: float = 0.75
+    detect_candidates: int = 14
     memory_s: float = 1.0
     rim_lobes_deg: tuple = (None, 20.0, 10.0, 5.0)
     templates: tuple = field(init=False, repr=False)
@@ -213,6 +215,7 @@ class InstrumentTracker:
         self.reinit_count = 0
         self._ever_found = False
         self._recent: InstrumentPose | None = None  # last found pose, kept through losses
+        self._line_hint: Line | None = None  # its Radon segment
         self._line: Line | None = None
         self._last: InstrumentPose | None = None
 
@@ -222,6 +225,7 @@ class InstrumentTracker:
         self._line = None
         self._last = None
         self._recent = None
+        self._line_hint = None
         self._ever_found = False
         self.reinit_count = 0
 
@@ -273,6 +277,7 @@ class InstrumentTracker:
         if pose.found:
             self._last = pose
             self._recent = pose
+            self._line_hint = self._line
             self._ever_found = True
         else:
             self._line = None
@@ -286,7 +291,9 @@ class InstrumentTracker:
         if self.search == "exhaustive":
             candidates = [exhaustive_grid_search(sampler, L)]
         else:
-            coarse = coarse_candidates(sampler, L, max_keep=10)
+            coarse = coarse_candidates(sampler, L, max_keep=self.model.detect_candidates)
+            if prev is not None and self._line_hint is not None:
+                coarse.append(self._line_hint)  # where the shaft was just before the loss
             candidates = [refine_line(sampler, c, L, self._detect_levels) for c in coarse]
         return self._best_pose(sampler, bg, candidates, t_s, status, prev=prev)
 

@@ -2,24 +2,29 @@
 
 Pipeline for one volume (``detect``: whole volume; ``update``: around the last pose):
 
-1. **Axis.** Find the brightest line segment (Eq. 3.11): the leading surface
-   of the shaft. ``detect`` evaluates bright positions of a 2x-pooled volume
-   against a 10-degree hemisphere of directions, keeps several distinct
-   candidates (non-maximum suppression), and refines each coarse to fine to
-   sub-voxel / sub-degree precision on the full-resolution volume.
+1. **Axis.** Find the brightest line segment (Eq. 3.11): the shaft's leading
+   surface. ``detect`` scores bright positions of a 2x-pooled volume against
+   a hemisphere of directions in two passes (20 then 10 degrees), ranks them
+   by ridge contrast (a shaft is bright, the lines beside it are not; a
+   tissue plate is bright beside itself too), keeps several distinct
+   candidates (non-maximum suppression) and refines each coarse to fine.
    ``update`` searches the thesis' window (+-5 voxels, +-10 degrees) around
-   the last line, coarse to fine.
-2. **Gate.** The projection of the volume along the candidate (its cross
-   section) must match the shaft template by NCC >= ``ncc_threshold``
-   (Eq. 3.12), and the line must stand out from the volume's background
-   (``min_contrast``); otherwise the candidate is rejected — a bright tissue
-   slab or pure noise yields no pose.
-3. **Extent.** The profile along the line gives the shaft's visible extent:
-   the end inside the volume is the tip (fallback when markers are not seen),
-   the end leaving the volume is the handle side, fixing ``direction``.
+   the last segment, coarse to fine. A robust least-squares line through
+   ridge centres along the whole visible shaft then gives sub-voxel,
+   sub-degree accuracy.
+2. **Gate.** The median projection of the volume along the candidate (its
+   cross section) must match the shaft template by NCC (Eq. 3.12) >=
+   ``ncc_threshold`` (thesis: 0.85) to detect, ``track_ncc_threshold`` inside
+   the tracking window (hysteresis), and the line must be a ridge
+   (``min_contrast``): a bright tissue slab, an empty or pure-noise volume,
+   or a beating heart without an instrument yields no pose.
+3. **Extent.** The ridge profile along the line gives the shaft's visible
+   extent: the end inside the volume is the tip (fallback when markers are
+   not seen), the end at the volume boundary is the handle side, fixing
+   ``direction``; a shaft must enter the field and be long enough.
 4. **Markers.** On a slice through the axis, NCC template matching finds the
-   rings and the helix; the triple must fit the model's spacing (and the
-   previous frame); tip = ring 1 - 3 mm, roll from x2 / x1.
+   rings and the helix; the triple must fit the model's spacing, the extent
+   and the previous frame; tip = ring 1 - 3 mm, roll from the helix position.
 
 The axis is the surface line moved by the shaft radius away from the probe.
 """
@@ -179,14 +184,13 @@ class InstrumentPose:
 
 @dataclass(frozen=True)
 class _Background:
+    """The volume's median grey level (a shaft's line must be brighter)."""
+
     median: float
-    spread: float
 
     @classmethod
     def of(cls, voxels: np.ndarray) -> "_Background":
-        sub = voxels[::4, ::4, ::4]
-        q25, q50, q75 = np.percentile(sub, [25, 50, 75])
-        return cls(float(q50), float(max(q75 - q25, 4.0)))
+        return cls(float(np.median(voxels[::4, ::4, ::4])))
 
 
 class InstrumentTracker:
@@ -464,17 +468,17 @@ class InstrumentTracker:
             return last_bright
 
         lo, hi = walk(-1), walk(+1)
+        # Distances (mm, along the line) from each end of the visible shaft to the volume boundary.
+        inside_idx = np.flatnonzero(inside)
+        to_edge_lo = (lo - inside_idx[0]) * step
+        to_edge_hi = (inside_idx[-1] - hi) * step
         if keep_orientation or (prev is not None and prev.direction is not None):
             handle_plus = True  # d is already oriented (refit, or aligned with the previous frame)
         else:
             # The shaft enters from outside the field: its handle end is the one nearer the
-            # volume boundary (measured along the line); its tip ends inside.
-            inside_idx = np.flatnonzero(inside)  # noqa: F841 (also used below)
-            to_edge_lo = (lo - inside_idx[0]) * step
-            to_edge_hi = (inside_idx[-1] - hi) * step
+            # boundary; its tip ends inside.
             handle_plus = to_edge_hi <= to_edge_lo
-        inside_idx = np.flatnonzero(inside)
-        handle_gap_mm = ((inside_idx[-1] - hi) if handle_plus else (lo - inside_idx[0])) * step
+        handle_gap_mm = to_edge_hi if handle_plus else to_edge_lo
         if handle_gap_mm > self.model.max_handle_gap_mm:
             return None  # both ends inside the field: not a shaft entering it (e.g. a target string)
         if handle_plus:

@@ -64,3 +64,13 @@ def test_bench_track_quick_prints_one_json_object(capsys):
                 "beating_heart_sequence"):
         assert key in result
     assert result["tank_sweep"]["tape_steel"]["trials"] > 0
+
+
+def test_bench_target_quick_prints_one_json_object(capsys):
+    rc = main(["bench", "target", "--json", "--quick"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["benchmark"] == "target"
+    for key in ("rms_mm", "max_mm", "update_ms_median", "confusions_with_instrument", "frames_tracked",
+                "frames_total", "instrument_tip_touching_target"):
+        assert key in result

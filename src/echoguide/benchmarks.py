@@ -240,3 +240,79 @@ def bench_track(*, quick: bool = False) -> dict:
 
 
 BENCHMARKS["track"] = bench_track
+
+
+def _target_sequence(scene, n_frames: int) -> tuple[dict, list[float]]:
+    """Track instrument and X target together; target errors vs ground truth, confusions, timing."""
+    import math
+
+    from echoguide.sim import SimulatedSource
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.target import TargetTracker
+
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(scene.instrument))
+    ttrack = TargetTracker()
+    errs, times, statuses, confusions = [], [], [], 0
+    for frame in SimulatedSource(scene, n_frames=n_frames):
+        ipose = itrack.update(frame.volume)
+        t0 = time.perf_counter()
+        pose = ttrack.update(frame.volume, exclude=ipose)
+        times.append(1e3 * (time.perf_counter() - t0))
+        statuses.append(pose.status)
+        if not pose.found:
+            continue
+        errs.append(float(np.linalg.norm(pose.position_mm - frame.truth.target_position_mm)))
+        # a string lying along the true shaft is a confusion with the instrument
+        d_true, tip = frame.truth.instrument_direction, frame.truth.instrument_tip_mm
+        for d in (pose.direction1, pose.direction2):
+            ang = math.degrees(math.acos(min(1.0, abs(float(np.dot(d, d_true))))))
+            v = pose.position_mm - tip
+            dist = float(np.linalg.norm(v - np.dot(v, d_true) * d_true))
+            if ang < 15.0 and dist < 3.0:
+                confusions += 1
+    upd = [t for t, s in zip(times, statuses) if s == "tracking"]
+    e = np.asarray(errs)
+    return {"frames": n_frames, "tracked_frames": sum(s != "lost" for s in statuses),
+            "rms_mm": round(float(np.sqrt(np.mean(e * e))), 3) if e.size else None,
+            "max_mm": round(float(e.max()), 3) if e.size else None,
+            "confusions_with_instrument": confusions, "reinit_count": ttrack.reinit_count,
+            "update_ms_median": round(float(np.median(upd)), 3) if upd else None,
+            "update_ms_p99": round(float(np.percentile(upd, 99)), 3) if upd else None}, upd
+
+
+def bench_target(*, quick: bool = False) -> dict:
+    """X-target tracking on the servo tank (cam at 60 bpm, instrument present), and with the tip touching it."""
+    import numba
+
+    from echoguide.sim import InstrumentPlacement, ServoTankScene
+
+    n = 40 if quick else 250  # 10 s at 25 volumes/s
+    default = ServoTankScene(bpm=60.0, seed=6)
+    main, _ = _target_sequence(default, n)
+
+    # The instrument follows the target with its tip on the crossing (1 mm above it, toward the probe).
+    follow = ServoTankScene(bpm=60.0, seed=7)
+    d = np.array([-0.5, 0.0, -0.866])
+
+    def touching(t):
+        return InstrumentPlacement(follow.target_at(t).center_mm + np.array([0.0, 0.0, -1.0]), d, 0.3)
+
+    follow.instrument_pose = touching
+    touch, _ = _target_sequence(follow, n)
+    return {
+        "benchmark": "target",
+        "scene": "servo-tank, cam 60 bpm, instrument present",
+        "rms_mm": main["rms_mm"], "max_mm": main["max_mm"],
+        "update_ms_median": main["update_ms_median"], "update_ms_p99": main["update_ms_p99"],
+        "confusions_with_instrument": main["confusions_with_instrument"] + touch["confusions_with_instrument"],
+        "frames_tracked": main["tracked_frames"], "frames_total": main["frames"],
+        "targets": {"rms_mm": 0.5, "max_mm": 1.0, "update_ms_median": 5, "confusions_with_instrument": 0},
+        "thesis": {"rms_mm": 1.1, "max_mm": 1.7, "compute_ms_gpu_8800gts": 30, "bpm": 60},
+        "servo_tank": main,
+        "instrument_tip_touching_target": touch,
+        "quick": bool(quick),
+        "machine": {"cpus": os.cpu_count(), "numba_threads": numba.get_num_threads()},
+    }
+
+
+BENCHMARKS["target"] = bench_target

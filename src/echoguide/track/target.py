@@ -221,7 +221,7 @@ class TargetTracker:
         return self._extent_mm(sampler, line) > m.max_string_extent_mm
 
     def _extent_mm(self, sampler, line: Line) -> float:
-        """Length of the ridge along the line through the segment (mm); inf if it leaves the field."""
+        """Length of the ridge along the line through the segment (mm); inf if it runs to the field's edge."""
         step = 0.5
         s = np.arange(-60.0, 60.0 + step, step)
         pts = line.center_mm[None] + s[:, None] * line.direction[None]
@@ -229,25 +229,31 @@ class TargetTracker:
         ijk = sampler.to_ijk(pts)
         inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
         q = sampler.sample(pts)
-        e1, _ = _basis(line.direction)
-        side = np.maximum(sampler.sample(pts + 2.5 * e1[None]), sampler.sample(pts - 2.5 * e1[None]))
-        ridge = np.convolve(q - side, np.ones(3) / 3, mode="same")
+        e1, e2 = _basis(line.direction)
+        side = np.max([sampler.sample(pts + 2.5 * e[None]) for e in (e1, -e1, e2, -e2)], axis=0)
+        ridge = np.convolve(q - side, np.ones(5) / 5, mode="same")  # 2.5 mm box: noise must not bridge gaps
         c0 = len(s) // 2
         level = float(np.median(ridge[c0 - 6: c0 + 7]))
         if level <= 0:
             return 0.0
-        thr = 0.35 * level
+        thr = 0.5 * level
+        edge_mm = 2.0
         length = 0.0
         for sign in (-1, 1):
-            i, dark = c0, 0
-            while 0 <= i < len(s):
-                if not inside[i]:
-                    return math.inf
-                dark = dark + 1 if ridge[i] < thr else 0
-                if dark > 4:
-                    break
+            i, dark, last = c0, 0, c0
+            while 0 <= i < len(s) and inside[i]:
+                if ridge[i] >= thr:
+                    last, dark = i, 0
+                else:
+                    dark += 1
+                    if dark > 6:
+                        break
                 i += sign
-            length += abs(i - c0) * step
+            # bright up to (nearly) the boundary: the line leaves the field while still a ridge
+            j = last + sign * int(round(edge_mm / step))
+            if j < 0 or j >= len(s) or not inside[j]:
+                return math.inf
+            length += abs(last - c0) * step
         return length
 
     def _detect(self, sampler, t_s, exclude, status, near=None) -> TargetPose:

@@ -256,7 +256,8 @@ def exhaustive_grid_search(sampler: RadonSampler, length_mm: float, *, spatial_s
 
 
 def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.ndarray, s_from_mm: float,
-                   s_to_mm: float, *, half_width_mm: float, step_mm: float = 1.5, iterations: int = 2) -> Line | None:
+                   s_to_mm: float, *, half_width_mm: float, step_mm: float = 1.5, iterations: int = 2,
+                   use_slice=None) -> Line | None:
     """Sub-voxel, sub-degree axis refinement: a least-squares line through per-slice ridge centres.
 
     The mean along a segment barely changes when the segment tilts inside
@@ -267,7 +268,9 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
     lateral (w) centre is the intensity centroid of the ribbon and the u
     position is the parabolic peak across it; a robust (MAD-trimmed) weighted
     line fit through those centres gives the axis. Returns None with fewer
-    than 5 usable cross-sections.
+    than 5 usable cross-sections. ``use_slice``, if given, maps the (n, 3) slice
+    centres to a boolean mask of the cross-sections to use (e.g. to leave out
+    those in an instrument's acoustic shadow).
     """
     c = np.asarray(point_mm, dtype=float)
     d = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
@@ -287,6 +290,8 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
         wts = np.clip(prof_w - 0.5 * peak[:, None], 0.0, None)
         sw = wts.sum(axis=1)
         ok = (sw > 0) & (peak > 0)
+        if use_slice is not None:
+            ok &= np.asarray(use_slice(base), dtype=bool)
         if ok.sum() < 5:
             return None
         bc = np.where(ok, (wts * b[None]).sum(axis=1) / np.where(sw > 0, sw, 1), 0.0)

@@ -53,6 +53,9 @@ class TargetModel:
         shaft's axis more than this far behind its tip lies on the instrument's body (its
         markers and rim make short ridges in any direction) and is rejected; the tip itself
         may touch the target.
+    shadow_half_width_mm : string cross-sections whose beam passes within this of the
+        excluded shaft's axis (its acoustic shadow and the shadow's blurred edge) are left
+        out of the string fit.
     memory_s, max_reacquire_mm : for ``memory_s`` after a loss, a re-detected target must
         lie within ``max_reacquire_mm`` of where it was last seen.
     search_radius_mm, search_step_mm : translation window of ``update`` around the
@@ -70,6 +73,7 @@ class TargetModel:
     search_radius_mm: float = 4.5
     search_step_mm: float = 1.5
     tip_margin_mm: float = 1.5
+    shadow_half_width_mm: float = 1.5
     memory_s: float = 1.0
     max_reacquire_mm: float = 12.0
 
@@ -270,7 +274,7 @@ class TargetTracker:
         for a, b in itertools.combinations(lines, 2):
             if self._pair_pose(sampler, a, b, t_s, status) is None:
                 continue
-            a2, b2 = self._polish(sampler, a, b)
+            a2, b2 = self._polish(sampler, a, b, exclude)
             pose = self._pair_pose(sampler, a2, b2, t_s, status)
             if pose is not None and near is not None and \
                     float(np.linalg.norm(pose.position_mm - near)) > self.model.max_reacquire_mm:
@@ -306,7 +310,7 @@ class TargetTracker:
                 return TargetPose("lost", float(t_s))
         if self._pair_pose(sampler, ra, rb, t_s, "tracking") is None:
             return TargetPose("lost", float(t_s))
-        ra, rb = self._polish(sampler, ra, rb)
+        ra, rb = self._polish(sampler, ra, rb, exclude)
         pose = self._pair_pose(sampler, ra, rb, t_s, "tracking")
         if pose is None:
             return TargetPose("lost", float(t_s))
@@ -317,7 +321,34 @@ class TargetTracker:
         return float(ridge_contrast(sampler, line.center_mm[None], line.direction[None], np.array([line.value]),
                                     self.model.segment_length_mm, offset_mm=2.0, step_mm=0.5)[0])
 
-    def _polish(self, sampler, a: Line, b: Line) -> tuple[Line, Line]:
+    def _unshadowed(self, exclude: InstrumentPose | None):
+        """Mask function: True for points not under the excluded shaft (beams along +z of the us frame).
+
+        A string's cross-sections in the shaft's acoustic shadow, or within a
+        PSF width of its edge, are dimmed on one side, which would skew their
+        ridge centres; the fit leaves them out.
+        """
+        if exclude is None or not exclude.found:
+            return None
+        tip, d = exclude.tip_mm, exclude.direction
+        reach = self.model.shadow_half_width_mm
+
+        def keep(points: np.ndarray) -> np.ndarray:
+            # closest approach between the vertical beam through each point and the shaft axis
+            dz = np.array([0.0, 0.0, 1.0])
+            w = points - tip[None]
+            b = float(d @ dz)
+            den = max(1.0 - b * b, 1e-9)
+            wd, wz = w @ d, w @ dz
+            t_beam = (b * wd - wz) / den  # along the beam from the point (negative: above it)
+            s_axis = (wd - b * wz) / den
+            gap = np.linalg.norm(w + t_beam[:, None] * dz[None] - s_axis[:, None] * d[None], axis=1)
+            shadowed = (gap < reach) & (s_axis > 0.0) & (t_beam < 0.0)
+            return ~shadowed
+
+        return keep
+
+    def _polish(self, sampler, a: Line, b: Line, exclude: InstrumentPose | None = None) -> tuple[Line, Line]:
         """Centre both segments on the crossing and refit each string's axis by its ridge centres.
 
         A short segment is a weak direction estimate, more so when it slides off
@@ -330,7 +361,8 @@ class TargetTracker:
         for this, other in ((a, b), (b, a)):
             t1, _, _ = _closest_points(this.center_mm, this.direction, other.center_mm, other.direction)
             centre = this.center_mm + t1 * this.direction
-            fit = fit_ridge_line(sampler, centre, this.direction, -half, half, half_width_mm=2.0, step_mm=0.75)
+            fit = fit_ridge_line(sampler, centre, this.direction, -half, half, half_width_mm=2.0, step_mm=0.75,
+                                 use_slice=self._unshadowed(exclude))
             if fit is None or float(np.dot(fit.direction, this.direction)) < math.cos(math.radians(20.0)):
                 out.append(Line(centre, this.direction, this.value))
             else:

@@ -38,28 +38,47 @@ def test_detect_recovers_known_target_poses(centre):
     np.testing.assert_allclose(pose.normal, n / np.linalg.norm(n), atol=1e-9)  # unit d1 x d2
 
 
-def test_instrument_string_confusion_impossible_in_a_provoking_scene():
-    """The shaft lies in the target's plane, perpendicular to one string and crossing the other near the
-    X, so shaft + string make a perpendicular, intersecting pair; the tip touches the target. The
-    reported X must be the strings', never include the shaft."""
+def _provoking_scene():
+    """The shaft passes over the crossing perpendicular to string 1 (25 degrees out of the target's
+    plane, tip 6 mm past the crossing), so shaft + string 1 make a perpendicular, intersecting pair."""
     c = np.array([0.0, 0.0, 48.0])
     s = 1 / math.sqrt(2)
-    shaft = np.array([-s, s, 0.0])  # along string 2's perpendicular in the string plane: parallel to d1 flipped
-    place = InstrumentPlacement(c + np.array([0.0, 0.0, -1.2]), shaft / np.linalg.norm(shaft))
-    scene = ServoTankScene(place, target_center_mm=c, seed=3)
+    d2 = np.array([s, -s, 0.0])
+    shaft = d2 * math.cos(math.radians(25.0)) + np.array([0.0, 0.0, -math.sin(math.radians(25.0))])
+    place = InstrumentPlacement(c - 6.0 * shaft + np.array([0.0, 0.0, -0.8]), shaft)
+    return ServoTankScene(place, target_center_mm=c, seed=3)
+
+
+def _uses_shaft(pose, truth) -> bool:
+    return min(_line_angle_deg(d, truth.instrument_direction) for d in (pose.direction1, pose.direction2)) < 12.0
+
+
+def test_instrument_string_confusion_impossible_in_a_provoking_scene():
+    scene = _provoking_scene()
     itrack = InstrumentTracker(InstrumentModel.from_instrument(scene.instrument))
-    ttrack = TargetTracker()
-    for frame in SimulatedSource(scene, n_frames=6):
-        ipose = itrack.update(frame.volume)
-        pose = ttrack.update(frame.volume, exclude=ipose)
+    found = 0
+    for n in range(8):
+        sim = scene.simulate(n / 25, n)
+        pose = TargetTracker().detect(sim.volume, exclude=itrack.update(sim.volume))
         if not pose.found:
             continue
-        for d in (pose.direction1, pose.direction2):
-            ang = _line_angle_deg(d, frame.truth.instrument_direction)
-            v = pose.position_mm - frame.truth.instrument_tip_mm
-            dist = np.linalg.norm(v - np.dot(v, frame.truth.instrument_direction) * frame.truth.instrument_direction)
-            assert not (ang < 15.0 and dist < 3.0), "a string was taken along the instrument shaft"
-        assert np.linalg.norm(pose.position_mm - frame.truth.target_position_mm) < 1.5
+        found += 1
+        assert not _uses_shaft(pose, sim.truth), n
+        assert np.linalg.norm(pose.position_mm - sim.truth.target_position_mm) < 1.5
+    assert found >= 3
+
+
+def test_the_provoking_scene_does_provoke():
+    """Without its instrument checks the pair search does take the shaft here (so the test above can fail)."""
+    scene = _provoking_scene()
+    used = 0
+    for n in range(8):
+        sim = scene.simulate(n / 25, n)
+        tracker = TargetTracker()
+        tracker._is_instrument = lambda *args, **kwargs: False  # disable every instrument check
+        pose = tracker.detect(sim.volume)
+        used += bool(pose.found and _uses_shaft(pose, sim.truth))
+    assert used >= 1
 
 
 def test_tracks_the_target_on_the_cam_with_the_instrument_present():

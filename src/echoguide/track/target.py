@@ -283,8 +283,14 @@ class TargetTracker:
                 best = (pose, (a2, b2))
         if best is None:
             return TargetPose("lost", float(t_s))
-        self._lines = best[1]
-        return best[0]
+        # Polish the winning pair once more as tracking would (fine local search, crossing-centred refit).
+        a, b = (refine_line(sampler, x, L, self._track_levels) for x in best[1])
+        a, b = self._polish(sampler, a, b, exclude)
+        pose = self._pair_pose(sampler, a, b, t_s, status)
+        if pose is None:
+            pose, (a, b) = best
+        self._lines = (a, b)
+        return pose
 
     def _track(self, sampler, t_s, exclude) -> TargetPose:
         m = self.model

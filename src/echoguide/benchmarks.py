@@ -172,7 +172,7 @@ def bench_track(*, quick: bool = False) -> dict:
 
     from echoguide.sim import BeatingHeartScene, Instrument, InstrumentPlacement, ServoTankScene, TankScene
     from echoguide.sim import tank_protocol
-    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track import InstrumentModel
     from echoguide.track.radon import RadonSampler
     from echoguide.track.search import exhaustive_grid_search
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 
 import numba
-import numpy as np
 from numba import prange
 
 _OPTS = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")

@@ -41,7 +41,7 @@ from echoguide import geometry
 from echoguide.markers import MarkerLayout
 from echoguide.track import markers as mk
 from echoguide.track.cross_section import cross_section_basis, cross_section_grid, ncc, shaft_template
-from echoguide.track.radon import BACKENDS, RadonSampler
+from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
 from echoguide.track.search import (Line, coarse_candidates, exhaustive_grid_search, fit_ridge_line, refine_line,
                                     ridge_contrast)
 from echoguide.volume import Volume
@@ -269,12 +269,7 @@ class InstrumentTracker:
 
     # ----------------------------------------------------------------- stages
     def _prepare(self, volume: Volume):
-        if not isinstance(volume, Volume):
-            raise TypeError(f"volume must be a Volume, got {type(volume).__name__}")
-        if volume.voxels.dtype not in (np.uint8, np.uint16, np.float32):
-            raise ValueError(f"volume.voxels must be uint8, uint16 or float32, got {volume.voxels.dtype}")
-        if min(volume.voxels.shape) < 4:
-            raise ValueError(f"volume too small for tracking: shape {volume.voxels.shape}")
+        check_tracking_volume(volume)
         return RadonSampler(volume, backend=self.backend), _Background.of(volume.voxels)
 
     def _remember(self, pose: InstrumentPose) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 from echoguide.track import _radon_kernels as _k
 from echoguide.volume import Volume
 
-__all__ = ["RadonSampler", "line_integral", "BACKENDS"]
+__all__ = ["RadonSampler", "line_integral", "BACKENDS", "check_tracking_volume"]
 
 BACKENDS = ("numba", "numpy")
 _SERIAL_BELOW = 4000  # trilinear samples; smaller batches run single-threaded (see _radon_kernels)
@@ -76,6 +76,17 @@ def pool_smooth_numpy(vol):
 
 
 # ---------------------------------------------------------------- public API
+def check_tracking_volume(volume) -> None:
+    """Raise TypeError / ValueError unless ``volume`` is a Volume the trackers can search."""
+    if not isinstance(volume, Volume):
+        raise TypeError(f"volume must be a Volume, got {type(volume).__name__}")
+    if volume.voxels.dtype not in (np.uint8, np.uint16, np.float32):
+        raise ValueError(f"volume.voxels must be uint8, uint16 or float32, got {volume.voxels.dtype}")
+    if min(volume.voxels.shape) < 4:
+        raise ValueError(f"volume too small for tracking: shape {volume.voxels.shape}")
+
+
+
 class RadonSampler:
     """Line-segment Radon values on one volume, with mm/us-frame inputs.
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from echoguide.track.instrument import InstrumentPose
-from echoguide.track.radon import BACKENDS, RadonSampler
+from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
 from echoguide.track.search import Line, coarse_candidates, fit_ridge_line, refine_line, ridge_contrast
 from echoguide.volume import Volume
 
@@ -188,12 +188,7 @@ class TargetTracker:
 
     # ----------------------------------------------------------------- stages
     def _prepare(self, volume, exclude) -> RadonSampler:
-        if not isinstance(volume, Volume):
-            raise TypeError(f"volume must be a Volume, got {type(volume).__name__}")
-        if volume.voxels.dtype not in (np.uint8, np.uint16, np.float32):
-            raise ValueError(f"volume.voxels must be uint8, uint16 or float32, got {volume.voxels.dtype}")
-        if min(volume.voxels.shape) < 4:
-            raise ValueError(f"volume too small for tracking: shape {volume.voxels.shape}")
+        check_tracking_volume(volume)
         if exclude is not None and not isinstance(exclude, InstrumentPose):
             raise TypeError(f"exclude must be an InstrumentPose or None, got {type(exclude).__name__}")
         return RadonSampler(volume, backend=self.backend)

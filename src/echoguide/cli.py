@@ -145,7 +145,55 @@ def _cmd_demo(args) -> int:
     print(f"  truth     : {Path(result['sidecar']).resolve()}")
     print(f"  preview   : {Path(result['preview']).resolve()}")
     print(f"  simulated in {result['simulate_s']:.2f} s ({n / max(result['simulate_s'], 1e-9):.0f} volumes/s)")
+    summary = track_recording(Path(result["recording"]), out_dir / "demo-tracking.json")
+    print(f"  tracking  : instrument in {summary['instrument']['tracked']}/{n} volumes "
+          f"(axis RMS {summary['instrument']['angle_rms_deg']} deg, tip RMS {summary['instrument']['tip_rms_mm']} mm), "
+          f"target in {summary['target']['tracked']}/{n} (RMS {summary['target']['rms_mm']} mm), "
+          f"{summary['ms_per_volume']} ms per volume")
+    print(f"  poses     : {(out_dir / 'demo-tracking.json').resolve()}")
     return 0
+
+
+def track_recording(recording: Path, out_json: Path) -> dict:
+    """Run the instrument and target trackers over a recording; write per-frame poses and a summary."""
+    import math
+
+    import numpy as np
+
+    from echoguide import geometry, io
+    from echoguide.sim import Instrument
+    from echoguide.track import InstrumentModel, InstrumentTracker, TargetTracker
+
+    rec = io.read_sequence(recording)
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver()))
+    ttrack = TargetTracker()
+    frames, angs, tips, terrs = [], [], [], []
+    t0 = time.perf_counter()
+    for n, vol in enumerate(rec.volumes):
+        ip = itrack.update(vol)
+        tp = ttrack.update(vol, exclude=ip)
+        truth = rec.frames[n] if rec.frames else {}
+        entry = {"t_s": vol.timestamp_s, "instrument_status": ip.status, "target_status": tp.status,
+                 "instrument_tip_mm": None if ip.tip_mm is None else ip.tip_mm.tolist(),
+                 "instrument_direction": None if ip.direction is None else ip.direction.tolist(),
+                 "target_position_mm": None if tp.position_mm is None else tp.position_mm.tolist()}
+        if ip.found and truth.get("instrument_tip_mm") is not None:
+            angs.append(math.degrees(geometry.line_angle_rad(ip.direction, np.asarray(truth["instrument_direction"]))))
+            tips.append(float(np.linalg.norm(ip.tip_mm - np.asarray(truth["instrument_tip_mm"]))))
+        if tp.found and truth.get("target_position_mm") is not None:
+            terrs.append(float(np.linalg.norm(tp.position_mm - np.asarray(truth["target_position_mm"]))))
+        frames.append(entry)
+    elapsed = time.perf_counter() - t0
+
+    def rms(v):
+        return round(float(np.sqrt(np.mean(np.square(v)))), 2) if v else None
+
+    summary = {"instrument": {"tracked": sum(f["instrument_status"] != "lost" for f in frames),
+                              "angle_rms_deg": rms(angs), "tip_rms_mm": rms(tips)},
+               "target": {"tracked": sum(f["target_status"] != "lost" for f in frames), "rms_mm": rms(terrs)},
+               "ms_per_volume": round(1e3 * elapsed / max(len(frames), 1), 1)}
+    io.write_json_atomic(out_json, {"summary": summary, "frames": frames})
+    return summary
 
 
 def _cmd_bench(args) -> int:
@@ -179,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"echoguide {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="simulate a short beating-heart sequence and write it with a preview")
+    d = sub.add_parser("demo", help="simulate a short beating-heart sequence, write it with a preview, track it")
     d.add_argument("--out", default="echoguide-out", help="output folder (default: ./echoguide-out)")
     d.add_argument("--seconds", type=float, default=2.0, help="length of the sequence (default 2 s)")
     d.add_argument("--bpm", type=float, default=60.0)

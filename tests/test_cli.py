@@ -74,3 +74,35 @@ def test_bench_target_quick_prints_one_json_object(capsys):
     for key in ("rms_mm", "max_mm", "update_ms_median", "confusions_with_instrument", "frames_tracked",
                 "frames_total", "instrument_tip_touching_target"):
         assert key in result
+
+
+def test_render_writes_anaglyph_frames_with_overlays(tmp_path, capsys):
+    rec = tmp_path / "heart.seq.nrrd"
+    assert main(["simulate", "--scene", "beating-heart", "--frames", "2", "--out", str(rec), "--quiet"]) == 0
+    out = tmp_path / "frames"
+    rc = main(["render", str(rec), "--stereo", "anaglyph", "--overlays", str(tmp_path / "heart.seq.json"),
+               "--out", str(out), "--width", "96", "--height", "72", "--quiet"])
+    assert rc == 0
+    pngs = sorted(out.glob("frame_*.png"))
+    assert len(pngs) == 2
+    from PIL import Image
+
+    im = Image.open(pngs[0])
+    assert im.size == (96, 72) and im.mode == "RGB"
+
+
+def test_render_rejects_mismatched_overlays(tmp_path, capsys):
+    rec = tmp_path / "tank.seq.nrrd"
+    assert main(["simulate", "--scene", "tank", "--frames", "2", "--out", str(rec), "--quiet"]) == 0
+    bad = tmp_path / "poses.json"
+    bad.write_text("[{}]")
+    assert main(["render", str(rec), "--overlays", str(bad), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "--overlays" in capsys.readouterr().err
+
+
+def test_bench_render_quick_prints_one_json_object(capsys):
+    rc = main(["bench", "render", "--json", "--quick"])
+    assert rc == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["benchmark"] == "render" and result["stereo_fps"] > 0
+    assert result["baseline_numpy_reference"]["stereo_fps_640x480_equiv"] > 0

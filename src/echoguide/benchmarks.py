@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-__all__ = ["BENCHMARKS", "bench_sim"]
+__all__ = ["BENCHMARKS", "bench_sim", "bench_track", "bench_target", "bench_render"]
 
 
 def _median_time_s(fn, n: int) -> list[float]:
@@ -316,3 +316,56 @@ def bench_target(*, quick: bool = False) -> dict:
 
 
 BENCHMARKS["target"] = bench_target
+
+
+def bench_render(*, quick: bool = False) -> dict:
+    """Stereo ray casting at 640x480 per eye on the thesis beating-heart volume: numba vs the numpy reference.
+
+    numba uses its default thread count. The numpy reference renders a 160x120 pair; its time is scaled by
+    the pixel ratio (x16) to a 640x480-equivalent rate.
+    """
+    import numba
+
+    from echoguide.render import Camera, render_stereo, ultrasound_transfer
+    from echoguide.sim import BeatingHeartScene
+
+    scene = BeatingHeartScene(seed=1)
+    vols = [scene.simulate(0.04 * i, i).volume for i in range(4)]
+    cam = Camera.for_volume(vols[0], width=640, height=480)
+    tf = ultrasound_transfer()
+    configs = {"plain": {}, "early_termination": {"early_termination": True},
+               "early_termination+empty_skip": {"early_termination": True, "empty_skip": True}}
+    n = 5 if quick else 30
+    out = {}
+    for name, kw in configs.items():
+        render_stereo(vols[0], cam, transfer=tf, **kw)  # warm-up: compile / cache load
+        times = _median_time_s(lambda i: render_stereo(vols[i % len(vols)], cam, transfer=tf, **kw), n)
+        med = float(np.median(times))
+        out[name] = {"pairs_per_s": round(1.0 / med, 2), "ms_median": round(1e3 * med, 2),
+                     "ms_p90": round(1e3 * float(np.percentile(times, 90)), 2), "pairs": n}
+    small = cam.with_size(160, 120)
+    ref_times = _median_time_s(lambda i: render_stereo(vols[0], small, transfer=tf, backend="numpy"),
+                               1 if quick else 2)
+    nb_small = _median_time_s(lambda i: render_stereo(vols[0], small, transfer=tf), 5)
+    ref_med = float(np.median(ref_times)) * (640 * 480) / (160 * 120)
+    headline = out["early_termination"]
+    return {
+        "benchmark": "render",
+        "stereo_fps": headline["pairs_per_s"],
+        "config": "early_termination (<= 0.5/255 change), step 1 voxel, ultrasound_transfer()",
+        "image_per_eye": [640, 480],
+        "shape_xyz": list(vols[0].shape_xyz),
+        "target_stereo_fps": 10.0,
+        "thesis": {"stereo_fps": 70, "gpus": "2x 7800GT", "resolution": [640, 480]},
+        "numba_threads": int(numba.get_num_threads()),
+        "numba": out,
+        "baseline_numpy_reference": {"stereo_fps_640x480_equiv": round(1.0 / ref_med, 3),
+                                     "ms_median_160x120": round(1e3 * float(np.median(ref_times)), 1),
+                                     "numba_ms_median_160x120": round(1e3 * float(np.median(nb_small)), 2)},
+        "speedup_vs_numpy": round(headline["pairs_per_s"] * ref_med, 1),
+        "quick": bool(quick),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "numba": numba.__version__},
+    }
+
+
+BENCHMARKS["render"] = bench_render

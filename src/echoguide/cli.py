@@ -196,6 +196,43 @@ def track_recording(recording: Path, out_json: Path) -> dict:
     return summary
 
 
+def _cmd_render(args) -> int:
+    from PIL import Image
+    from tqdm import tqdm
+
+    from echoguide import io
+    from echoguide.render import (Camera, Overlays, compose, draw_overlays, render, render_stereo, to_rgb,
+                                  ultrasound_transfer)
+
+    rec = io.read_sequence(args.file)
+    frames = None
+    if args.overlays is not None:
+        doc = json.loads(Path(args.overlays).read_text())
+        frames = doc.get("frames") if isinstance(doc, dict) else doc
+        if not isinstance(frames, list) or len(frames) != len(rec.volumes):
+            raise ValueError(f"--overlays: expected a list of {len(rec.volumes)} frames (or a sidecar with "
+                             f"'frames'), got {type(frames).__name__} of length {len(frames or [])}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cam = Camera.for_volume(rec.volumes[0], width=args.width, height=args.height,
+                            azimuth_deg=args.azimuth, elevation_deg=args.elevation)
+    kw = {"transfer": ultrasound_transfer(), "early_termination": True, "step_voxels": args.step}
+    for n, vol in enumerate(tqdm(rec.volumes, desc=f"rendering {args.stereo}", unit="frame",
+                                 disable=args.quiet, file=sys.stderr)):
+        if args.stereo == "mono":
+            views = [render(vol, cam, **kw)]
+        else:
+            pair = render_stereo(vol, cam, **kw)
+            views = [pair.left, pair.right]
+        rgbs = [to_rgb(v) for v in views]
+        if frames is not None:
+            ov = Overlays.from_truth(frames[n])
+            rgbs = [draw_overlays(rgb, v.camera, ov, rendering=v) for rgb, v in zip(rgbs, views)]
+        Image.fromarray(compose(args.stereo, *rgbs)).save(out / f"frame_{n:05d}.png")
+    print(f"wrote {len(rec.volumes)} {args.stereo} frames to {out.resolve()}")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from echoguide.benchmarks import BENCHMARKS
 
@@ -263,6 +300,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=_cmd_experiment)
+
+    r = sub.add_parser("render", help="ray-cast a recording to PNG frames (mono or stereo, with overlays)")
+    r.add_argument("file", help="FILE.seq.nrrd")
+    r.add_argument("--stereo", choices=("mono", "side-by-side", "top-bottom", "anaglyph"), default="mono")
+    r.add_argument("--overlays", help="POSES.json: a list of frames or a sidecar (FILE.seq.json) with 'frames' "
+                                      "holding instrument_tip_mm/instrument_direction/target_* fields")
+    r.add_argument("--out", required=True, help="output folder for frame_00000.png ...")
+    r.add_argument("--width", type=_positive_int, default=640)
+    r.add_argument("--height", type=_positive_int, default=480)
+    r.add_argument("--azimuth", type=float, default=20.0, help="view azimuth, degrees (default 20)")
+    r.add_argument("--elevation", type=float, default=10.0, help="view elevation, degrees (default 10)")
+    r.add_argument("--step", type=float, default=1.0, help="ray step in voxels (default 1)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_render)
 
     b = sub.add_parser("bench", help="run a benchmark and print one JSON object")
     b.add_argument("name", choices=sorted(BENCHMARKS))

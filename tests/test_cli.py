@@ -106,3 +106,17 @@ def test_bench_render_quick_prints_one_json_object(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["benchmark"] == "render" and result["stereo_fps"] > 0
     assert result["baseline_numpy_reference"]["stereo_fps_640x480_equiv"] > 0
+
+
+def test_render_writes_an_mp4_when_the_encoder_is_installed(tmp_path, capsys):
+    pytest.importorskip("imageio_ffmpeg")
+    rec = tmp_path / "tank.seq.nrrd"
+    assert main(["simulate", "--scene", "tank", "--frames", "3", "--out", str(rec), "--quiet"]) == 0
+    out = tmp_path / "frames"
+    assert main(["render", str(rec), "--out", str(out), "--width", "64", "--height", "48", "--mp4", "--quiet"]) == 0
+    video = out / "frames.mp4"
+    assert video.exists() and video.stat().st_size > 1000
+    import imageio_ffmpeg
+
+    n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(video))
+    assert n_frames == 3

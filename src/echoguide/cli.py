@@ -217,6 +217,7 @@ def _cmd_render(args) -> int:
     cam = Camera.for_volume(rec.volumes[0], width=args.width, height=args.height,
                             azimuth_deg=args.azimuth, elevation_deg=args.elevation)
     kw = {"transfer": ultrasound_transfer(), "early_termination": True, "step_voxels": args.step}
+    video = None
     for n, vol in enumerate(tqdm(rec.volumes, desc=f"rendering {args.stereo}", unit="frame",
                                  disable=args.quiet, file=sys.stderr)):
         if args.stereo == "mono":
@@ -228,9 +229,28 @@ def _cmd_render(args) -> int:
         if frames is not None:
             ov = Overlays.from_truth(frames[n])
             rgbs = [draw_overlays(rgb, v.camera, ov, rendering=v) for rgb, v in zip(rgbs, views)]
-        Image.fromarray(compose(args.stereo, *rgbs)).save(out / f"frame_{n:05d}.png")
+        frame = compose(args.stereo, *rgbs)
+        Image.fromarray(frame).save(out / f"frame_{n:05d}.png")
+        if n == 0:
+            video = _open_video(out / "frames.mp4", fps=rec.metadata.get("rate_hz", 25.0)) if args.mp4 else None
+        if video is not None:
+            video.append_data(frame)
     print(f"wrote {len(rec.volumes)} {args.stereo} frames to {out.resolve()}")
+    if video is not None:
+        video.close()
+        print(f"video: {(out / 'frames.mp4').resolve()}")
     return 0
+
+
+def _open_video(path: Path, *, fps: float):
+    """An MP4 writer if imageio with its ffmpeg plugin is installed (``pip install imageio imageio-ffmpeg``)."""
+    try:
+        import imageio.v2 as imageio
+        import imageio_ffmpeg  # noqa: F401  (the encoder imageio uses for MP4)
+    except ImportError:
+        print("no MP4 written: install imageio and imageio-ffmpeg for video output", file=sys.stderr)
+        return None
+    return imageio.get_writer(str(path), fps=float(fps), codec="libx264", macro_block_size=1)
 
 
 def _cmd_bench(args) -> int:
@@ -312,6 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--azimuth", type=float, default=20.0, help="view azimuth, degrees (default 20)")
     r.add_argument("--elevation", type=float, default=10.0, help="view elevation, degrees (default 10)")
     r.add_argument("--step", type=float, default=1.0, help="ray step in voxels (default 1)")
+    r.add_argument("--mp4", action="store_true", help="also write frames.mp4 (needs imageio and imageio-ffmpeg)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_render)
 

@@ -27,9 +27,11 @@ import numpy as np
 _EPS_K = 1e-6  # relative slack on the sample count so an exit exactly on a sample is included
 
 BRICK = 8
+# fastmath without "nnan"/"ninf": depths use inf for "no hit"
+_OPTS = dict(cache=True, nogil=True, fastmath={"contract", "arcp", "nsz", "afn", "reassoc"}, error_model="numpy")
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(inline="always", **_OPTS)
 def _slab(o0, o1, o2, d0, d1, d2, n0, n1, n2):
     """Ray parameter interval inside the box [0, n-1]^3 (index space), clipped to t >= 0."""
     tn = 0.0
@@ -56,18 +58,19 @@ def _slab(o0, o1, o2, d0, d1, d2, n0, n1, n2):
     return tn, tf
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(inline="always", **_OPTS)
 def _trilinear(vol, x, y, z):
     nz, ny, nx = vol.shape
-    i0 = int(math.floor(x))
-    j0 = int(math.floor(y))
-    k0 = int(math.floor(z))
+    # inside the box [0, n-1] (the caller clips rays to it), so truncation is floor up to rounding
+    i0 = int(x)
+    j0 = int(y)
+    k0 = int(z)
     i0 = min(max(i0, 0), nx - 2)
     j0 = min(max(j0, 0), ny - 2)
     k0 = min(max(k0, 0), nz - 2)
-    fx = min(max(x - i0, 0.0), 1.0)
-    fy = min(max(y - j0, 0.0), 1.0)
-    fz = min(max(z - k0, 0.0), 1.0)
+    fx = min(max(x - np.float32(i0), np.float32(0.0)), np.float32(1.0))
+    fy = min(max(y - np.float32(j0), np.float32(0.0)), np.float32(1.0))
+    fz = min(max(z - np.float32(k0), np.float32(0.0)), np.float32(1.0))
     c00 = vol[k0, j0, i0] + fx * (vol[k0, j0, i0 + 1] - vol[k0, j0, i0])
     c01 = vol[k0, j0 + 1, i0] + fx * (vol[k0, j0 + 1, i0 + 1] - vol[k0, j0 + 1, i0])
     c10 = vol[k0 + 1, j0, i0] + fx * (vol[k0 + 1, j0, i0 + 1] - vol[k0 + 1, j0, i0])
@@ -77,7 +80,7 @@ def _trilinear(vol, x, y, z):
     return c0 + fz * (c1 - c0)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_OPTS)
 def _cast_one(vol, A, e0, e1, e2, dx, dy, dz, step_mm, term, hit_opacity, bricks, use_skip):
     nz, ny, nx = vol.shape
     # eye and direction in index space
@@ -91,20 +94,22 @@ def _cast_one(vol, A, e0, e1, e2, dx, dy, dz, step_mm, term, hit_opacity, bricks
     if not tn <= tf:
         return 0.0, 0.0, math.inf
     n_samples = int(math.floor((tf - tn) / step_mm + _EPS_K)) + 1
-    p0 = o0 + d0 * tn
-    p1 = o1 + d1 * tn
-    p2 = o2 + d2 * tn
-    s0 = d0 * step_mm
-    s1 = d1 * step_mm
-    s2 = d2 * step_mm
+    # march in float32: index coordinates < 2**12 keep ~1e-4 voxel precision over the ray
+    p0 = np.float32(o0 + d0 * tn)
+    p1 = np.float32(o1 + d1 * tn)
+    p2 = np.float32(o2 + d2 * tn)
+    s0 = np.float32(d0 * step_mm)
+    s1 = np.float32(d1 * step_mm)
+    s2 = np.float32(d2 * step_mm)
     inten = 0.0
     opac = 0.0
     depth = math.inf
     k = 0
     while k < n_samples:
-        x = p0 + k * s0
-        y = p1 + k * s1
-        z = p2 + k * s2
+        kf = np.float32(k)
+        x = p0 + kf * s0
+        y = p1 + kf * s1
+        z = p2 + kf * s2
         if use_skip:
             bi = min(max(int(math.floor(x)), 0), nx - 1) // BRICK
             bj = min(max(int(math.floor(y)), 0), ny - 1) // BRICK
@@ -140,7 +145,7 @@ def _cast_one(vol, A, e0, e1, e2, dx, dy, dz, step_mm, term, hit_opacity, bricks
     return inten, opac, depth
 
 
-@numba.njit(parallel=True, nogil=True, cache=True)
+@numba.njit(parallel=True, **_OPTS)
 def raycast_pinhole(vol, A, eye, fwd, right, up, tan_half, width, height, step_mm, term, hit_opacity,
                     bricks, use_skip, image, opacity, depth):
     """Cast one ray per pixel of a pinhole camera; writes ``image``, ``opacity``, ``depth`` (H, W)."""

@@ -1,0 +1,90 @@
+"""Registration filter: Eq. 4.2 samples, clustering rejects outliers, quaternion mean, forgetting window."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from echoguide import geometry
+from echoguide.robot import RegistrationFilter, registration_sample
+
+TRUE = geometry.make_transform(geometry.axis_angle_to_rotation(np.array([0.3, -1.0, 0.5]), 0.8),
+                               np.array([120.0, -40.0, 75.0]))  # robot_from_us
+
+
+def _noisy(rng, T, sigma_t=0.6, sigma_deg=0.4):
+    R = geometry.axis_angle_to_rotation(rng.normal(size=3), math.radians(sigma_deg) * abs(rng.normal()))
+    return geometry.make_transform(R @ T[:3, :3], T[:3, 3] + rng.normal(scale=sigma_t, size=3))
+
+
+def test_sample_from_eq_4_2_recovers_the_registration():
+    rng = np.random.default_rng(0)
+    wrist_from_robot = geometry.make_transform(geometry.axis_angle_to_rotation(rng.normal(size=3), 0.4),
+                                               rng.normal(size=3) * 30)
+    instr_from_wrist = geometry.make_transform(translation_mm=np.array([0.0, 0.0, -150.0]))
+    # choose us_from_instr consistent with TRUE: robot_from_us = inv(us_from_instr @ instr_from_wrist @ wrist_from_robot)
+    us_from_instr = geometry.compose(geometry.invert_transform(TRUE), geometry.invert_transform(wrist_from_robot),
+                                     geometry.invert_transform(instr_from_wrist))
+    np.testing.assert_allclose(registration_sample(us_from_instr, instr_from_wrist, wrist_from_robot), TRUE,
+                               atol=1e-9)
+
+
+def test_largest_cluster_wins_and_outliers_are_outvoted():
+    rng = np.random.default_rng(1)
+    f = RegistrationFilter()
+    for n in range(60):
+        if n % 6 == 5:  # a misidentified marker: the tip is 8 mm off along the shaft, roll 40 degrees off
+            wrong = geometry.make_transform(geometry.axis_angle_to_rotation(np.array([0, 0, 1.0]), 0.7) @ TRUE[:3, :3],
+                                            TRUE[:3, 3] + np.array([8.0, 0.0, 0.0]))
+            est = f.add(_noisy(rng, wrong))
+        else:
+            est = f.add(_noisy(rng, TRUE))
+    assert len(est.cluster_sizes) >= 2 and est.cluster_size == 50
+    assert np.linalg.norm(est.translation_mm - TRUE[:3, 3]) < 0.3  # mean of 50 samples of 0.6 mm noise
+    assert math.degrees(geometry.rotation_angle_rad(est.robot_from_us[:3, :3], TRUE[:3, :3])) < 0.3
+    assert 0.6 < est.spread_mm < 1.4  # sqrt(3) * 0.6 mm expected
+    assert geometry.is_rigid(est.robot_from_us)
+
+
+def test_quaternion_signs_are_aligned_before_averaging():
+    f = RegistrationFilter()
+    q = geometry.rotation_to_quaternion(TRUE[:3, :3])
+    for k in range(10):
+        # the same rotation handed in as q and -q: both must land in one cluster with the right mean
+        R = geometry.quaternion_to_rotation(q if k % 2 else -q)
+        est = f.add(geometry.make_transform(R, TRUE[:3, 3]))
+    assert est.cluster_sizes == (10,)
+    assert geometry.quaternion_angle_rad(est.quaternion, q) < 1e-9
+
+
+def test_window_follows_a_drifting_probe():
+    """Probe drifting 1 mm/s sampled at 25 Hz: a 25-sample window stays within 1 mm of the truth."""
+    rng = np.random.default_rng(2)
+    still, sliding = RegistrationFilter(), RegistrationFilter(window=25)
+    worst_sliding, final_still = 0.0, None
+    for n in range(500):  # 20 s
+        T = TRUE.copy()
+        T[:3, 3] += np.array([1.0, 0.0, 0.0]) * (n / 25.0)
+        sample = _noisy(rng, T)
+        es = sliding.add(sample)
+        final_still = still.add(sample)
+        if n > 25:
+            worst_sliding = max(worst_sliding, float(np.linalg.norm(es.translation_mm - T[:3, 3])))
+    assert worst_sliding < 1.0
+    assert np.linalg.norm(final_still.translation_mm - T[:3, 3]) > 3.0  # the thesis' static model lags
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="sigma_t_mm"):
+        RegistrationFilter(sigma_t_mm=0)
+    with pytest.raises(ValueError, match="window"):
+        RegistrationFilter(window=0)
+    f = RegistrationFilter()
+    with pytest.raises(ValueError, match="no registration samples"):
+        f.estimate()
+    with pytest.raises(ValueError, match="rigid"):
+        f.add(np.diag([2.0, 1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="robot_from_us"):
+        f.add(np.eye(3))

@@ -1,0 +1,114 @@
+"""Port kinematics (Eq. 4.14) and the PD wrist controller (Eq. 4.16) with the safety a real robot needs.
+
+The target is found in the ultrasound frame and mapped to the robot by the
+registration filter (Eq. 4.13). Through a port at ``p_port`` the wrist must
+sit at ``w = p + L (p_port - p) / |p_port - p|`` so that a shaft of length
+``L`` reaches the target ``p`` (Eq. 4.14). The controller computes
+``F = kp (w - p_wrist) - kd v_wrist`` (Eq. 4.16) at 1 kHz, then enforces:
+
+* a workspace box for the commanded wrist position;
+* a velocity limit (above it the command becomes pure braking);
+* a force limit (the force vector is scaled, keeping its direction);
+* a watchdog: when the newest target is older than ``max_target_age_s`` or
+  tracking is lost, the wrist holds where it was when the target was last
+  valid.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["wrist_target_mm", "TargetCommand", "ControlOutput", "PDController"]
+
+
+def wrist_target_mm(target_mm, port_mm, shaft_length_mm: float) -> np.ndarray:
+    """Eq. 4.14: the wrist position that puts the tip of a shaft through the port on the target."""
+    p = np.asarray(target_mm, dtype=float).reshape(3)
+    port = np.asarray(port_mm, dtype=float).reshape(3)
+    if not (math.isfinite(shaft_length_mm) and shaft_length_mm > 0):
+        raise ValueError(f"shaft_length_mm must be positive, got {shaft_length_mm}")
+    v = port - p
+    n = float(np.linalg.norm(v))
+    if n < 1e-9:
+        raise ValueError("target coincides with the port: the shaft direction is undefined")
+    return p + shaft_length_mm * v / n
+
+
+@dataclass(frozen=True)
+class TargetCommand:
+    """A desired wrist position (robot frame, mm) and the acquisition time of the volume it came from."""
+
+    wrist_mm: np.ndarray
+    timestamp_s: float
+    valid: bool = True
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """The commanded force and why."""
+
+    force_N: np.ndarray
+    mode: str  # "tracking" | "hold"
+    reason: str = ""
+
+
+class PDController:
+    """Eq. 4.16 with force, velocity and workspace limits and a stale-target watchdog.
+
+    Parameters
+    ----------
+    kp_N_per_mm, kd_N_per_mm_s : gains (thesis: 0.22 N/mm and 0.005 N/(mm/s)).
+    max_force_N : force norm limit.
+    max_speed_mm_s : above this wrist speed the command brakes (-kd v, no attraction).
+    workspace_min_mm, workspace_max_mm : (3,) box the commanded wrist is clamped into.
+    max_target_age_s : older targets trigger the hold (default 200 ms).
+    """
+
+    def __init__(self, *, kp_N_per_mm: float = 0.22, kd_N_per_mm_s: float = 0.005, max_force_N: float = 6.0,
+                 max_speed_mm_s: float = 500.0, workspace_min_mm=(-150.0, -150.0, -150.0),
+                 workspace_max_mm=(150.0, 150.0, 150.0), max_target_age_s: float = 0.2) -> None:
+        for name, v in (("kp_N_per_mm", kp_N_per_mm), ("max_force_N", max_force_N),
+                        ("max_speed_mm_s", max_speed_mm_s), ("max_target_age_s", max_target_age_s)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v}")
+        if not (math.isfinite(kd_N_per_mm_s) and kd_N_per_mm_s >= 0):
+            raise ValueError(f"kd_N_per_mm_s must be >= 0, got {kd_N_per_mm_s}")
+        lo = np.asarray(workspace_min_mm, dtype=float).reshape(3)
+        hi = np.asarray(workspace_max_mm, dtype=float).reshape(3)
+        if not np.all(lo < hi):
+            raise ValueError("workspace_min_mm must be below workspace_max_mm on every axis")
+        self.kp, self.kd = float(kp_N_per_mm), float(kd_N_per_mm_s)
+        self.max_force_N, self.max_speed_mm_s = float(max_force_N), float(max_speed_mm_s)
+        self.workspace = (lo, hi)
+        self.max_target_age_s = float(max_target_age_s)
+        self._hold_mm: np.ndarray | None = None
+
+    def force(self, t_s: float, wrist_mm, velocity_mm_s, target: TargetCommand | None) -> ControlOutput:
+        """One control step at time ``t_s`` from the encoder state and the newest target."""
+        x = np.asarray(wrist_mm, dtype=float).reshape(3)
+        v = np.asarray(velocity_mm_s, dtype=float).reshape(3)
+        reason = ""
+        if target is None or not target.valid:
+            reason = "no valid target (tracking lost)"
+        elif t_s - target.timestamp_s > self.max_target_age_s:
+            reason = f"target {1e3 * (t_s - target.timestamp_s):.0f} ms old (limit {1e3 * self.max_target_age_s:.0f})"
+        if reason:
+            if self._hold_mm is None:
+                self._hold_mm = x.copy()
+            goal, mode = self._hold_mm, "hold"
+        else:
+            self._hold_mm = None
+            goal, mode = np.clip(np.asarray(target.wrist_mm, dtype=float), *self.workspace), "tracking"
+        speed = float(np.linalg.norm(v))
+        if speed > self.max_speed_mm_s:
+            f = -self.kd * v  # brake only
+            reason = reason or f"speed {speed:.0f} mm/s over the limit"
+        else:
+            f = self.kp * (goal - x) - self.kd * v  # Eq. 4.16
+        n = float(np.linalg.norm(f))
+        if n > self.max_force_N:
+            f = f * (self.max_force_N / n)
+        return ControlOutput(f, mode, reason)

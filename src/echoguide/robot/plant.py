@@ -1,0 +1,113 @@
+"""The robot interface and a simulated Phantom-like plant (thesis section 4.2).
+
+A :class:`Robot` reports its wrist position and velocity in its base frame and
+accepts a wrist force. :class:`SimulatedPhantom` stands in for the thesis'
+Phantom: a Cartesian point mass with viscous damping per axis, force
+saturation and quantised encoders, integrated in fixed sub-steps. With the
+thesis' gains (kp = 0.22 N/mm, kd = 0.005 N/(mm/s)) and the default mass the
+closed loop is underdamped (zeta ~ 0.35) with its -3 dB point at 7 Hz, as in
+Fig. 4.4.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RobotState", "Robot", "SimulatedPhantom"]
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """Wrist position (mm) and velocity (mm/s) in the robot base frame at ``t_s``."""
+
+    t_s: float
+    wrist_mm: np.ndarray
+    velocity_mm_s: np.ndarray
+
+    @property
+    def robot_from_wrist(self) -> np.ndarray:
+        """4x4 wrist pose (translation only: the port sets the instrument's orientation)."""
+        m = np.eye(4)
+        m[:3, 3] = self.wrist_mm
+        return m
+
+
+class Robot(ABC):
+    """A force-controlled robot arm: read the wrist state, command a wrist force."""
+
+    @abstractmethod
+    def read(self) -> RobotState:
+        """Current wrist state (encoder readings)."""
+
+    @abstractmethod
+    def command_force(self, force_N: np.ndarray) -> None:
+        """Set the wrist force (N, robot base frame) until the next command."""
+
+
+class SimulatedPhantom(Robot):
+    """Point-mass plant per axis: ``m a = F_sat - b v``; encoders quantise the position.
+
+    Parameters
+    ----------
+    mass_kg : effective moving mass at the wrist.
+    damping_N_s_per_m : viscous friction.
+    max_force_N : actuator saturation per axis (the Phantom Premium peaks near 8.5 N).
+    encoder_mm : position quantisation of the encoders (velocity is differenced from them).
+    wrist_mm : initial wrist position.
+    substeps : integration sub-steps per :meth:`advance` call.
+    """
+
+    def __init__(self, *, mass_kg: float = 0.228, damping_N_s_per_m: float = 0.0, max_force_N: float = 8.5,
+                 encoder_mm: float = 0.02, wrist_mm=(0.0, 0.0, 0.0), substeps: int = 10) -> None:
+        for name, v in (("mass_kg", mass_kg), ("max_force_N", max_force_N)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v}")
+        if damping_N_s_per_m < 0 or encoder_mm < 0:
+            raise ValueError("damping_N_s_per_m and encoder_mm must be >= 0")
+        self.mass_kg = float(mass_kg)
+        self.damping = float(damping_N_s_per_m)
+        self.max_force_N = float(max_force_N)
+        self.encoder_mm = float(encoder_mm)
+        self.substeps = int(substeps)
+        self._x_mm = np.asarray(wrist_mm, dtype=float).reshape(3).copy()
+        self._v_mm_s = np.zeros(3)
+        self._force = np.zeros(3)
+        self._t_s = 0.0
+        self._prev_reading: tuple[float, np.ndarray] | None = None
+
+    @property
+    def true_wrist_mm(self) -> np.ndarray:
+        """The plant's exact position (for experiments; a real robot only has :meth:`read`)."""
+        return self._x_mm.copy()
+
+    def read(self) -> RobotState:
+        q = self.encoder_mm
+        x = np.round(self._x_mm / q) * q if q > 0 else self._x_mm.copy()
+        if self._prev_reading is not None and self._t_s > self._prev_reading[0]:
+            v = (x - self._prev_reading[1]) / (self._t_s - self._prev_reading[0])
+        else:
+            v = np.zeros(3)
+        self._prev_reading = (self._t_s, x)
+        return RobotState(self._t_s, x, v)
+
+    def command_force(self, force_N) -> None:
+        f = np.asarray(force_N, dtype=float).reshape(3)
+        if not np.all(np.isfinite(f)):
+            raise ValueError("force_N must be finite")
+        self._force = np.clip(f, -self.max_force_N, self.max_force_N)
+
+    def advance(self, dt_s: float) -> None:
+        """Integrate the plant over ``dt_s`` (semi-implicit Euler in ``substeps`` steps)."""
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ValueError(f"dt_s must be positive, got {dt_s}")
+        h = dt_s / self.substeps
+        for _ in range(self.substeps):
+            # F [N] = m [kg] a [m/s^2]; positions in mm: a_mm = 1000 * a
+            acc_mm = 1000.0 * (self._force - self.damping * self._v_mm_s / 1000.0) / self.mass_kg
+            self._v_mm_s = self._v_mm_s + h * acc_mm
+            self._x_mm = self._x_mm + h * self._v_mm_s
+        self._t_s += dt_s

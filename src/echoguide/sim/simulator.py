@@ -207,7 +207,6 @@ class Simulator:
         self.add_tissue(echo, frame.tissue)
         rng = np.random.default_rng([self.seed, int(frame_index), 0xB100D])
         offsets = self._random_offsets(rng, 2)
-        k = self
         impl = _kernels if self.backend == "numba" else _reference
         if frame.blood_echogenicity > 0:
             amp = np.full(shape[0], frame.blood_echogenicity, dtype=np.float32)
@@ -215,13 +214,14 @@ class Simulator:
         if frame.target is not None:
             strings, boxes = self._pack_target(frame.target)
             impl.strings_pass(echo, strings, boxes, self.field, self._origin, self._spacing,
-                              k.sigma_axial_mm, k.sigma_lateral_mm, k.sigma_elevation_mm, self.probe.pyramidal)
+                              self.sigma_axial_mm, self.sigma_lateral_mm, self.sigma_elevation_mm,
+                              self.probe.pyramidal)
         if frame.instrument is not None:
             ip = self._pack_instrument(frame.instrument, frame.instrument_pose)
             box = self._instrument_box(frame.instrument, frame.instrument_pose)
             if box[1] > box[0] and box[3] > box[2] and box[5] > box[4]:
                 impl.instrument_pass(echo, ip, box, self.field, self._origin, self._spacing,
-                                     k.sigma_axial_mm, k.sigma_lateral_mm, self.probe.pyramidal)
+                                     self.sigma_axial_mm, self.sigma_lateral_mm, self.probe.pyramidal)
         power = np.empty(shape, dtype=np.float32)
         impl.power_pass(power, echo, self.field, self.attenuation, self.tgc,
                         np.float32(self.acoustics.noise_level), offsets[1])

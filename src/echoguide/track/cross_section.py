@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from echoguide.track.search import perturbation_basis
+
 __all__ = ["ncc", "shaft_template", "cross_section_grid", "cross_section_basis"]
 
 
@@ -30,8 +32,6 @@ def ncc(p: np.ndarray, q: np.ndarray) -> float:
 def cross_section_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(u, w): u toward the transducer perpendicular to the axis, w = d x u
     (:func:`echoguide.geometry.roll_reference`)."""
-    from echoguide.track.search import perturbation_basis
-
     return perturbation_basis(direction)
 
 

@@ -51,7 +51,6 @@ logger = logging.getLogger(__name__)
 __all__ = ["InstrumentModel", "InstrumentPose", "InstrumentTracker", "SEARCHES"]
 
 SEARCHES = ("coarse-to-fine", "exhaustive")
-_STATUSES = ("tracking", "reinitialized", "lost")
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,8 @@ import numpy as np
 
 from echoguide.track.instrument import InstrumentPose
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
-from echoguide.track.search import Line, coarse_candidates, fit_ridge_line, refine_line, ridge_contrast
+from echoguide.track.search import (Line, coarse_candidates, fit_ridge_line, perturbation_basis, refine_line,
+                                    ridge_contrast)
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
@@ -228,7 +229,7 @@ class TargetTracker:
         ijk = sampler.to_ijk(pts)
         inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
         q = sampler.sample(pts)
-        e1, e2 = _basis(line.direction)
+        e1, e2 = perturbation_basis(line.direction)
         side = np.max([sampler.sample(pts + 2.5 * e[None]) for e in (e1, -e1, e2, -e2)], axis=0)
         ridge = np.convolve(q - side, np.ones(5) / 5, mode="same")  # 2.5 mm box: noise must not bridge gaps
         c0 = len(s) // 2
@@ -403,8 +404,3 @@ class TargetTracker:
             d2 = -d2
         return d1, d2
 
-
-def _basis(d):
-    from echoguide.track.search import perturbation_basis
-
-    return perturbation_basis(d)

@@ -1,0 +1,301 @@
+"""The tracking server behind ``echoguide serve``.
+
+Modes
+-----
+listen (default)
+    An :class:`~echoguide.stream.transport.IgtlServer` on ``host:port``. Every
+    connected sender (PLUS, a scanner, pyigtl) gets its own trackers and a
+    worker thread fed through a newest-value slot; each IMAGE it sends is
+    answered on the same connection with the ``InstrumentToUS`` and
+    ``TargetToUS`` TRANSFORMs and a ``TrackingStatus`` STATUS
+    (:mod:`echoguide.stream.sinks`). ``GET_TRANSFORM`` (also ``GET_TRANS``)
+    and ``GET_STATUS`` are answered with the newest ones.
+connect (``source="igtl://HOST:PORT"``)
+    The same, as a client of a sender, reconnecting with backoff.
+playback (``source="FILE.seq.nrrd"``)
+    Volumes come from the recording (at its rate); the server broadcasts
+    each IMAGE (``Image``) and its poses to every connected client, e.g.
+    3D Slicer.
+
+A sender that is faster than tracking loses stale volumes (counted), never
+the link; a misbehaving client is dropped without disturbing the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+
+import numpy as np
+
+from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, ImageMessage, QueryMessage,
+                                    image_to_volume, volume_to_image)
+from echoguide.stream.sinks import pose_messages
+from echoguide.stream.transport import IgtlClient, IgtlServer, LatestSlot
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["TrackingServer", "ServeStats"]
+
+
+@dataclasses.dataclass
+class ServeStats:
+    """Counters of a :class:`TrackingServer` (approximate while running)."""
+
+    volumes_received: int = 0
+    volumes_tracked: int = 0
+    volumes_dropped: int = 0
+    invalid_images: int = 0
+    instrument_found: int = 0
+    target_found: int = 0
+    replies: int = 0
+    queries: int = 0
+    latency_ms: list = dataclasses.field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        lat = self.latency_ms[-1000:]
+        return {"volumes_received": self.volumes_received, "volumes_tracked": self.volumes_tracked,
+                "volumes_dropped": self.volumes_dropped, "invalid_images": self.invalid_images,
+                "instrument_found": self.instrument_found, "target_found": self.target_found,
+                "replies": self.replies, "queries": self.queries,
+                "receive_to_reply_ms_median": round(float(np.median(lat)), 2) if lat else None,
+                "receive_to_reply_ms_p99": round(float(np.percentile(lat, 99)), 2) if lat else None}
+
+
+def _default_trackers():
+    from echoguide.sim import Instrument
+    from echoguide.track import InstrumentModel, InstrumentTracker, TargetTracker
+
+    return InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver())), TargetTracker()
+
+
+class _Peer:
+    """One volume stream: its trackers, its newest-value slot, its worker thread, its reply path."""
+
+    def __init__(self, server, reply, name):
+        self.server = server
+        self.reply = reply
+        self.name = name
+        self.slot = LatestSlot()
+        self.trackers = server.tracker_factory()
+        self.frame = 0
+        self.last_messages: list = []
+        self.thread = threading.Thread(target=self._run, name=f"track {name}", daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        srv = self.server
+        while not self.slot.closed:
+            item = self.slot.get(0.25)
+            if item is None:
+                continue
+            vol, t_rx, header_version = item
+            msgs = srv.track(vol, self.trackers, header_version=header_version)
+            self.last_messages = msgs
+            for m in msgs:
+                self.reply(m)
+            srv._replied(t_rx)
+
+    def close(self):
+        self.slot.close()
+        self.thread.join(5.0)
+
+
+class TrackingServer:
+    """Track volumes received over OpenIGTLink (or played back) and send the poses back.
+
+    Parameters
+    ----------
+    host : str
+        Listen interface (default 127.0.0.1).
+    port : int
+        Listen port (default 18944; 0 picks one, see :attr:`port`).
+    source : str, optional
+        ``igtl://HOST:PORT`` to connect out to a sender instead of listening,
+        or ``FILE.seq.nrrd`` to play a recording back and broadcast it.
+    coordinates : {"ras", "lps"}
+        Wire convention of the poses (and played-back IMAGEs) sent, see
+        :mod:`echoguide.stream.sinks`. Received IMAGEs are read according to
+        their own coordinate field (``image_to_volume(coordinates="header")``).
+    realtime : bool
+        Playback pacing (recordings only).
+    tracker_factory : callable() -> (instrument_tracker, target_tracker), optional
+        Default: the anchor-driver instrument model and the X target.
+    max_body_bytes, accept_zero_crc, stall_timeout_s, max_clients
+        Transport limits, see :class:`~echoguide.stream.transport.IgtlServer`.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, source: str | None = None,
+                 coordinates: str = "ras", realtime: bool = True, tracker_factory=None,
+                 max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, accept_zero_crc: bool = False,
+                 stall_timeout_s: float = 5.0, max_clients: int = 8):
+        if coordinates not in ("ras", "lps"):
+            raise ValueError(f"coordinates must be 'ras' or 'lps', got {coordinates!r}")
+        self.coordinates = coordinates
+        self.tracker_factory = tracker_factory or _default_trackers
+        self.stats = ServeStats()
+        self._lock = threading.Lock()
+        self._peers: dict = {}
+        self._stop = threading.Event()
+        self._playback = None
+        self.source = source
+        kw = dict(max_body_bytes=max_body_bytes, accept_zero_crc=accept_zero_crc, stall_timeout_s=stall_timeout_s)
+        if source is None:
+            self.mode = "listen"
+            self.endpoint = IgtlServer(host, port, on_message=self._on_message, on_disconnect=self._on_disconnect,
+                                       max_clients=max_clients, **kw)
+        elif source.startswith("igtl://"):
+            from echoguide.stream.sources import parse_igtl_spec
+
+            h, p, listen = parse_igtl_spec(source)
+            if listen:
+                self.mode = "listen"
+                self.endpoint = IgtlServer(h, p, on_message=self._on_message, on_disconnect=self._on_disconnect,
+                                           max_clients=max_clients, **kw)
+            else:
+                self.mode = "connect"
+                self.endpoint = IgtlClient(h, p, on_message=self._on_message, **kw)
+        else:
+            from echoguide.stream.sources import open_source
+
+            self.mode = "playback"
+            self._playback = open_source(source, realtime=realtime)
+            self.endpoint = IgtlServer(host, port, max_clients=max_clients, **kw)
+        self.port = self.endpoint.port
+        self.host = getattr(self.endpoint, "host", host)
+
+    # ------------------------------------------------------------- tracking
+    def track(self, volume, trackers, *, header_version: int = 1) -> list:
+        """Track one volume with the given trackers; return the reply messages."""
+        itrack, ttrack = trackers
+        ip = itrack.update(volume)
+        tp = ttrack.update(volume, exclude=ip)
+        with self._lock:
+            self.stats.volumes_tracked += 1
+            self.stats.instrument_found += int(ip.found)
+            self.stats.target_found += int(tp.found)
+        return pose_messages(ip, tp, timestamp_s=volume.timestamp_s, coordinates=self.coordinates,
+                             header_version=header_version, frame_index=volume.frame_index)
+
+    def _replied(self, t_rx):
+        with self._lock:
+            self.stats.replies += 1
+            self.stats.latency_ms.append(1e3 * (time.perf_counter() - t_rx))
+            del self.stats.latency_ms[:-5000]
+
+    def _peer_for(self, conn):
+        key = "client" if self.mode == "connect" else conn
+        with self._lock:
+            peer = self._peers.get(key)
+            if peer is None and not self._stop.is_set():
+                reply = self.endpoint.post if self.mode == "connect" else conn.post
+                peer = self._peers[key] = _Peer(self, reply, conn.peer)
+            return peer
+
+    def _on_message(self, conn, msg):
+        if isinstance(msg, QueryMessage):
+            self._answer_query(conn, msg)
+            return
+        if not isinstance(msg, ImageMessage):
+            return
+        t_rx = conn.last_bytes_s or time.perf_counter()
+        peer = self._peer_for(conn)
+        if peer is None:
+            return
+        with self._lock:
+            self.stats.volumes_received += 1
+            index = peer.frame
+            peer.frame += 1
+        try:
+            vol = image_to_volume(msg, frame_index=index)
+        except (TypeError, ValueError) as exc:
+            with self._lock:
+                self.stats.invalid_images += 1
+            logger.warning("IMAGE %r from %s not usable: %s", msg.device_name, conn.peer, exc)
+            return
+        before = peer.slot.overwritten
+        peer.slot.put((vol, t_rx, msg.header_version))
+        if peer.slot.overwritten > before:
+            with self._lock:
+                self.stats.volumes_dropped += 1
+
+    def _answer_query(self, conn, msg):
+        with self._lock:
+            self.stats.queries += 1
+        if msg.prefix != "GET":
+            return
+        key = "client" if self.mode == "connect" else conn
+        with self._lock:
+            peer = self._peers.get(key)
+        last = peer.last_messages if peer is not None else []
+        wanted = {"TRANSFORM": "TRANSFORM", "STATUS": "STATUS"}.get(msg.data_type)
+        for m in last:
+            if m.TYPE == wanted and (not msg.device_name or msg.device_name == m.device_name):
+                conn.post(m)
+
+    def _on_disconnect(self, conn):
+        with self._lock:
+            peer = self._peers.pop(conn, None)
+        if peer is not None:
+            threading.Thread(target=peer.close, daemon=True).start()
+
+    # ------------------------------------------------------------- running
+    def run(self, *, max_volumes: int | None = None, duration_s: float | None = None) -> ServeStats:
+        """Serve until :meth:`stop`, ``max_volumes`` tracked, ``duration_s`` elapsed, or Ctrl-C."""
+        t0 = time.monotonic()
+        try:
+            if self.mode == "playback":
+                self._run_playback(max_volumes, duration_s, t0)
+            else:
+                while not self._stop.wait(0.1):
+                    if max_volumes is not None and self.stats.volumes_tracked >= max_volumes:
+                        break
+                    if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                        break
+        except KeyboardInterrupt:
+            logger.info("interrupted")
+        finally:
+            self.close()
+        return self.stats
+
+    def _run_playback(self, max_volumes, duration_s, t0):
+        trackers = self.tracker_factory()
+        for frame in self._playback:
+            if self._stop.is_set():
+                break
+            vol = frame.volume
+            t_rx = time.perf_counter()
+            with self._lock:
+                self.stats.volumes_received += 1
+            self.endpoint.broadcast(volume_to_image(vol, device_name="Image", coordinates=self.coordinates))
+            for m in self.track(vol, trackers):
+                self.endpoint.broadcast(m)
+            self._replied(t_rx)
+            if max_volumes is not None and self.stats.volumes_tracked >= max_volumes:
+                break
+            if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                break
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (thread-safe)."""
+        self._stop.set()
+        if self._playback is not None:
+            self._playback.close()
+
+    def close(self) -> None:
+        """Stop and release everything (bounded)."""
+        self.stop()
+        with self._lock:
+            peers = list(self._peers.values())
+            self._peers.clear()
+        for p in peers:
+            p.close()
+        self.endpoint.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,241 @@
+"""Transports: several clients, newest-value slots, reconnect with backoff, and the fault test."""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from echoguide.stream import codec as c
+from echoguide.stream.transport import Backoff, IgtlClient, IgtlServer, LatestSlot
+
+TIMEOUT = 10.0
+
+
+def _wait(pred, timeout=TIMEOUT):
+    deadline = time.monotonic() + timeout
+    ev = threading.Event()
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        ev.wait(0.01)
+    return True
+
+
+def test_latest_slot_keeps_newest_and_counts_overwrites():
+    slot = LatestSlot()
+    assert slot.get(0.01) is None
+    for i in range(5):
+        slot.put(i)
+    assert slot.get(1.0) == 4 and slot.overwritten == 4
+    assert slot.get(0.01) is None
+    t = threading.Thread(target=lambda: slot.put("x"))
+    t.start()
+    assert slot.get(TIMEOUT) == "x"
+    t.join()
+    slot.close()
+    assert slot.get(TIMEOUT) is None
+
+
+def test_backoff_doubles_and_caps():
+    b = Backoff(0.1, 0.5)
+    assert [b.next_delay() for _ in range(5)] == [0.1, 0.2, 0.4, 0.5, 0.5]
+    b.reset()
+    assert b.next_delay() == 0.1
+    with pytest.raises(ValueError):
+        Backoff(0.0, 1.0)
+
+
+def test_server_binds_localhost_by_default():
+    with IgtlServer(port=0) as srv:
+        assert srv.host == "127.0.0.1" and srv.port > 0
+
+
+def test_several_clients_and_replies():
+    received = []
+    lock = threading.Lock()
+
+    def on_msg(conn, msg):
+        with lock:
+            received.append((conn.peer, msg.device_name))
+        conn.post(c.StringMessage(text="ack " + msg.device_name, device_name="Ack"))
+
+    acks = {i: threading.Event() for i in range(3)}
+    with IgtlServer("127.0.0.1", 0, on_message=on_msg) as srv:
+        clients = [IgtlClient("127.0.0.1", srv.port, on_message=lambda conn, m, i=i: acks[i].set())
+                   for i in range(3)]
+        try:
+            for i, cl in enumerate(clients):
+                assert cl.wait_connected(TIMEOUT)
+                cl.send(c.StatusMessage(device_name=f"client{i}"))
+            for i in range(3):
+                assert acks[i].wait(TIMEOUT)
+            assert sorted(d for _, d in received) == ["client0", "client1", "client2"]
+            assert len({p for p, _ in received}) == 3
+        finally:
+            for cl in clients:
+                cl.close()
+
+
+def test_client_reconnects_with_backoff_after_server_restart():
+    with IgtlServer("127.0.0.1", 0) as srv:
+        port = srv.port
+    got = threading.Event()
+    cl = IgtlClient("127.0.0.1", port, backoff=Backoff(0.05, 0.2), on_message=lambda conn, m: got.set())
+    try:
+        assert _wait(lambda: cl.failed_attempts >= 2)  # nobody listening yet
+        with IgtlServer("127.0.0.1", port) as srv2:
+            assert cl.wait_connected(TIMEOUT)
+            assert _wait(lambda: len(srv2.connections) == 1)
+            srv2.broadcast(c.StringMessage(text="hi"))
+            assert got.wait(TIMEOUT)
+        assert _wait(lambda: cl.connection is None)
+        got.clear()
+        with IgtlServer("127.0.0.1", port) as srv3:
+            assert cl.wait_connected(TIMEOUT) and cl.connects == 2
+            assert _wait(lambda: len(srv3.connections) == 1)
+            srv3.broadcast(c.StringMessage(text="again"))
+            assert got.wait(TIMEOUT)
+    finally:
+        cl.close()
+
+
+def test_post_is_newest_value_per_device():
+    """A client that does not read gets only the newest pose per device once it does; the server never blocks."""
+    with IgtlServer("127.0.0.1", 0) as srv:
+        raw = socket.create_connection(("127.0.0.1", srv.port))
+        try:
+            assert _wait(lambda: len(srv.connections) == 1)
+            conn = srv.connections[0]
+            t0 = time.monotonic()
+            for i in range(2000):
+                conn.post(c.TransformMessage(matrix=np.eye(4), device_name="Pose", timestamp_s=float(i)))
+            assert time.monotonic() - t0 < TIMEOUT  # posting never waited for the peer
+            reader = c.MessageReader()
+            raw.settimeout(TIMEOUT)
+            last = None
+            while last is None or last.timestamp_s < 1999:
+                for m in reader.feed(raw.recv(65536)):
+                    last = m
+            assert conn.stats.sent < 2000 and conn.stats.outbox_replaced > 0
+        finally:
+            raw.close()
+
+
+def _image(i, rng):
+    vox = rng.integers(0, 255, (40, 16, 32), dtype=np.uint8)
+    return c.ImageMessage(voxels=vox, ijk_to_world=np.diag([0.5, 0.6, 0.4, 1]), device_name="Good",
+                          timestamp_s=float(i)), int(vox.sum())
+
+
+def test_fault_bad_clients_do_not_disturb_a_streaming_client():
+    """Clients that disconnect mid-message, send garbage, bad CRCs, oversized or unknown messages, or stall
+    mid-body are dropped; a well-behaved client streaming meanwhile loses nothing; the server keeps running."""
+    n_good = 60
+    good = []
+    closed = []
+    lock = threading.Lock()
+
+    def on_msg(conn, msg):
+        if isinstance(msg, c.ImageMessage) and msg.device_name == "Good":
+            with lock:
+                good.append((msg.timestamp_s, int(msg.voxels.sum())))
+
+    srv = IgtlServer("127.0.0.1", 0, on_message=on_msg, on_disconnect=lambda conn: closed.append(conn.stats),
+                     stall_timeout_s=0.5, max_body_bytes=4 << 20, max_clients=16)
+    rng = np.random.default_rng(0)
+    sent = []
+    errors = []
+
+    def stream():
+        cl = IgtlClient("127.0.0.1", srv.port)
+        try:
+            assert cl.wait_connected(TIMEOUT)
+            for i in range(n_good):
+                msg, checksum = _image(i, rng)
+                cl.send(msg, timeout_s=TIMEOUT)
+                sent.append((float(i), checksum))
+        except Exception as exc:  # reported below
+            errors.append(exc)
+        finally:
+            _wait(lambda: len(good) >= n_good)
+            cl.close()
+
+    img = c.encode(_image(0, np.random.default_rng(9))[0])
+    bad_crc = bytearray(img)
+    bad_crc[-1] ^= 0x55
+    unknown = struct.pack(">H12s20sIIQQ", 1, b"WEIRD", b"", 0, 0, 5, c.crc64(b"abcde")) + b"abcde"
+    huge = struct.pack(">H12s20sIIQQ", 1, b"IMAGE", b"", 0, 0, 2**40, 0)
+
+    def misbehave(kind):
+        s = socket.create_connection(("127.0.0.1", srv.port))
+        try:
+            if kind == "mid-message":
+                s.sendall(img[:len(img) // 2])
+            elif kind == "garbage":
+                s.sendall(np.random.default_rng(5).integers(0, 256, 5000, dtype=np.uint8).tobytes())
+            elif kind == "bad-crc+unknown":
+                s.sendall(bytes(bad_crc) + unknown + bytes(bad_crc))
+            elif kind == "huge":
+                s.sendall(huge)
+            elif kind == "stall":
+                s.sendall(img[:1000])
+                s.settimeout(TIMEOUT)
+                assert s.recv(1) == b""  # the server drops us after stall_timeout_s
+                return
+            elif kind == "header-only-stall":
+                s.sendall(img[:30])
+                s.settimeout(TIMEOUT)
+                assert s.recv(1) == b""
+                return
+        finally:
+            s.close()
+
+    try:
+        t = threading.Thread(target=stream)
+        t.start()
+        bad = [threading.Thread(target=misbehave, args=(k,)) for k in
+               ("mid-message", "garbage", "bad-crc+unknown", "huge", "stall", "header-only-stall") * 2]
+        for b in bad:
+            b.start()
+        for b in bad:
+            b.join(TIMEOUT)
+        t.join(3 * TIMEOUT)
+        assert not errors, errors
+        assert _wait(lambda: len(good) >= n_good)
+        assert good == sent  # nothing lost, nothing reordered, voxels intact
+        assert _wait(lambda: len(closed) >= 13)
+        reasons = " | ".join(str(s.closed_reason) for s in closed)
+        assert "stalled mid-message" in reasons and "disconnected mid-message" in reasons
+        assert "protocol error" in reasons  # garbage and the oversized header
+        assert sum(s.crc_errors for s in closed) == 4 and sum(s.unknown_skipped for s in closed) == 2
+        # still serving: a new client gets through
+        ok = threading.Event()
+        srv._user_on_message = lambda conn, m: ok.set()
+        cl = IgtlClient("127.0.0.1", srv.port)
+        try:
+            assert cl.wait_connected(TIMEOUT)
+            cl.send(c.StringMessage(text="still there?"))
+            assert ok.wait(TIMEOUT)
+        finally:
+            cl.close()
+    finally:
+        srv.close()
+
+
+def test_max_clients_refuses_extra_connections():
+    with IgtlServer("127.0.0.1", 0, max_clients=1) as srv:
+        a = socket.create_connection(("127.0.0.1", srv.port))
+        assert _wait(lambda: len(srv.connections) == 1)
+        b = socket.create_connection(("127.0.0.1", srv.port))
+        b.settimeout(TIMEOUT)
+        try:
+            assert b.recv(1) == b""
+            assert srv.rejected == 1
+        finally:
+            a.close()
+            b.close()

@@ -266,13 +266,70 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_experiment(args) -> int:
-    from echoguide.experiments.tank import run_tank_experiment
+    out = Path(args.out) if args.out else Path("echoguide-out") / args.name
+    if args.name == "tank":
+        from echoguide.experiments.tank import run_tank_experiment
 
-    result = run_tank_experiment(Path(args.out), quick=args.quick, seed=args.seed, progress=not args.quiet)
-    print(result.summary_text())
-    for name, path in result.paths.items():
-        print(f"  {name}: {path}")
+        result = run_tank_experiment(out, quick=args.quick, seed=args.seed, progress=not (args.quiet or args.json))
+        payload = {"experiment": "tank", "summary": result.summary, "paths": {k: str(v) for k, v in result.paths.items()}}
+    elif args.name == "servo":
+        from echoguide.experiments.servo import THESIS_CAM_STROKE_MM, run_servo_experiment
+
+        predictors = _predictor_names(args.predictor)
+        result = run_servo_experiment(out, bpms=args.bpm or (20.0, 40.0, 60.0), predictors=predictors, seed=args.seed,
+                                      quick=args.quick, stroke_mm=args.stroke_mm or THESIS_CAM_STROKE_MM,
+                                      variability=args.variability, premature_beat_rate=args.premature,
+                                      probe_drift_mm_s=args.probe_drift, duration_s=args.duration,
+                                      progress=not (args.quiet or args.json))
+        payload = {"experiment": "servo", "predictors": result.figures,
+                   "by_bpm": result.figures[predictors[0]], "settings": result.settings, "paths": result.paths}
+    elif args.name == "bode":
+        from echoguide.experiments.bode import run_bode_experiment
+
+        result = run_bode_experiment(out, quick=args.quick)
+        s = result.summary
+        payload = {"experiment": "bode", "bandwidth_hz": s["bandwidth_hz"], "peak_db": s["peak_db"],
+                   "peak_hz": s["peak_hz"], "delay_ms_range_0p5_15hz": s["delay_ms_range_0p5_15hz"],
+                   "thesis_bandwidth_hz": s["thesis_bandwidth_hz"], "paths": result.paths}
+    else:
+        from echoguide.experiments.mitral_pca import run_mitral_pca_experiment
+
+        result = run_mitral_pca_experiment(out, seed=args.seed)
+        s = result.summary
+        payload = {"experiment": "mitral-pca", **{k: s[k] for k in ("eigenvalues_mm2", "pc1_explained",
+                                                                    "pc1_rms_error_mm", "pc1_max_error_mm", "thesis")},
+                   "paths": result.paths}
+    if args.json:
+        print(json.dumps(payload, allow_nan=False, default=_json_default))
+    else:
+        print(result.summary_text())
+        for name, path in result.paths.items():
+            print(f"  {name}: {path}")
     return 0
+
+
+def _predictor_names(names) -> list[str]:
+    from echoguide.robot.predict import PREDICTORS
+
+    names = list(names or ["none"])
+    if "all" in names:
+        return list(dict.fromkeys(["none", *PREDICTORS]))
+    unknown = [n for n in names if n != "none" and n not in PREDICTORS]
+    if unknown:
+        raise ValueError(f"unknown predictor(s) {unknown}; choose from none, all, {', '.join(PREDICTORS)}")
+    return list(dict.fromkeys(names))
+
+
+def _json_default(v):
+    import numpy as np
+
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON-serialisable: {type(v).__name__}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -313,12 +370,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
 
-    e = sub.add_parser("experiment", help="reproduce a thesis experiment (JSON, PNG plots, markdown table)")
-    e.add_argument("name", choices=("tank",), help="tank: Figs. 3.6-3.8 (materials x phi x positions, anchor driver)")
-    e.add_argument("--out", default="echoguide-out/tank", help="output folder (default: ./echoguide-out/tank)")
-    e.add_argument("--quick", action="store_true", help="3 angles x 2 positions, 2 materials + anchor driver")
+    e = sub.add_parser("experiment", help="reproduce a thesis experiment (JSON, PNG plots, markdown table)",
+                       description="tank: Figs. 3.6-3.8 (materials x phi x positions, anchor driver); servo: Figs. "
+                                   "4.6-4.7 (robot keeps the tip at an offset from the cam-driven X target); bode: "
+                                   "Fig. 4.4 (closed-loop frequency response); mitral-pca: Fig. 4.3 (annulus motion "
+                                   "principal components).")
+    e.add_argument("name", choices=("tank", "servo", "bode", "mitral-pca"))
+    e.add_argument("--out", help="output folder (default: ./echoguide-out/NAME)")
+    e.add_argument("--quick", action="store_true", help="a short version (smoke test)")
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--json", action="store_true", help="print one JSON object with the figures")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = e.add_argument_group("servo")
+    g.add_argument("--bpm", type=float, nargs="+", help="cam rates (default 20 40 60)")
+    g.add_argument("--predictor", nargs="+", help="none (the thesis), all, or predictor names (default none)")
+    g.add_argument("--stroke-mm", type=float, help="cam travel peak to peak (default 5 mm, from the thesis' figures)")
+    g.add_argument("--variability", type=float, default=0.0, help="beat-to-beat RR variability (fraction)")
+    g.add_argument("--premature", type=float, default=0.0, help="fraction of premature beats")
+    g.add_argument("--probe-drift", type=float, default=0.0, help="probe drift relative to the robot (mm/s)")
+    g.add_argument("--duration", type=float, help="seconds per run (default 3 s settling + max(10 s, 4 cycles))")
     e.set_defaults(func=_cmd_experiment)
 
     r = sub.add_parser("render", help="ray-cast a recording to PNG frames (mono or stereo, with overlays)")
@@ -341,6 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="compact one-line JSON")
     b.add_argument("--quick", action="store_true", help="few repetitions (smoke test)")
     b.set_defaults(func=_cmd_bench)
+    from echoguide.stream.commands import add_commands as _add_stream_commands
+    _add_stream_commands(sub)
     return p
 
 

@@ -88,3 +88,36 @@ def test_bad_inputs():
         f.add(np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="robot_from_us"):
         f.add(np.eye(3))
+
+
+def test_thirty_percent_misidentified_markers_are_rejected():
+    """Issue 5 must-show: 30 % gross outliers (tip shifted 5-15 mm along the shaft by a misread marker)."""
+    rng = np.random.default_rng(7)
+    instr_from_wrist = geometry.make_transform(translation_mm=np.array([0.0, 0.0, 150.0]))
+    f = RegistrationFilter()
+    n, outliers, inside_gate = 200, 0, 0
+    for k in range(n):
+        # the robot moves about; the instrument pose follows from the true registration
+        wrist_from_robot = geometry.make_transform(geometry.axis_angle_to_rotation(rng.normal(size=3), 0.3),
+                                                   rng.normal(size=3) * 20.0)
+        us_from_instr = geometry.compose(geometry.invert_transform(TRUE), geometry.invert_transform(wrist_from_robot),
+                                         geometry.invert_transform(instr_from_wrist))
+        # tracking noise: 0.3 mm on the tip, 0.3 degrees on the axis and roll
+        noise = geometry.make_transform(geometry.axis_angle_to_rotation(rng.normal(size=3),
+                                                                        math.radians(0.3) * abs(rng.normal())),
+                                        rng.normal(scale=0.3, size=3))
+        measured = us_from_instr @ noise
+        if rng.random() < 0.3:  # a misidentified marker: the tip jumps 5-15 mm along the shaft (z of instr)
+            shift = rng.uniform(5, 15)
+            measured = measured @ geometry.make_transform(translation_mm=np.array([0.0, 0.0, shift
+                                                                                     * rng.choice([-1, 1])]))
+            outliers += 1
+            # within 3 sigma_t = 5.4 mm of the mean (give or take 1 mm of tracking noise): indistinguishable
+            inside_gate += shift < f.gate_t_mm + 1.0
+        est = f.add_pose(measured, instr_from_wrist, wrist_from_robot)
+    assert 45 <= outliers <= 75
+    assert inside_gate <= 10
+    assert est.cluster_size <= n - outliers + inside_gate  # no outlier beyond the gate joined the winner
+    assert est.cluster_size >= 0.9 * (n - outliers)
+    assert np.linalg.norm(est.translation_mm - TRUE[:3, 3]) < 0.5
+    assert math.degrees(geometry.rotation_angle_rad(est.robot_from_us[:3, :3], TRUE[:3, :3])) < 0.5

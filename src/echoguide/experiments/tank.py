@@ -38,13 +38,10 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import importlib.util
-import io
 import json
 import logging
 import math
 import numbers
-import os
-import secrets
 import sys
 import time
 from collections.abc import Sequence
@@ -53,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from echoguide import geometry
+from echoguide.experiments._output import new_figure, png_bytes, prepare_out_dir, write_bytes_atomic
 from echoguide.io import write_json_atomic
 from echoguide.sim import Instrument, TankScene, TankTrial, tank_protocol
 from echoguide.track import InstrumentModel, InstrumentPose, InstrumentTracker
@@ -282,7 +280,7 @@ def run_tank_experiment(out_dir, *, quick: bool = False, seed: int = 0, progress
         raise TypeError(f"seed must be an int, got {type(seed).__name__}")
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    out = _prepare_out_dir(out_dir)
+    out = prepare_out_dir(out_dir)
     if importlib.util.find_spec("matplotlib") is None:
         raise ModuleNotFoundError("the tank experiment's figures need matplotlib: pip install matplotlib")
     peer = importlib.util.find_spec("skimage") is not None
@@ -311,12 +309,12 @@ def run_tank_experiment(out_dir, *, quick: bool = False, seed: int = 0, progress
                          thesis=thesis, peer=peer)
 
     paths = {key: out / fname for key, fname in _FILES.items()}
-    _write_bytes_atomic(paths["fig3_6"], _plot_materials(records_t, summary))
-    _write_bytes_atomic(paths["fig3_7"], _plot_anchor_angle(records_t, summary))
-    _write_bytes_atomic(paths["fig3_8"], _plot_anchor_tip(records_t, summary))
+    write_bytes_atomic(paths["fig3_6"], _plot_materials(records_t, summary))
+    write_bytes_atomic(paths["fig3_7"], _plot_anchor_angle(records_t, summary))
+    write_bytes_atomic(paths["fig3_8"], _plot_anchor_tip(records_t, summary))
     elapsed = time.perf_counter() - t_start
     summary["elapsed_s"] = round(elapsed, 2)
-    _write_bytes_atomic(paths["markdown"], _markdown(summary).encode("utf-8"))
+    write_bytes_atomic(paths["markdown"], _markdown(summary).encode("utf-8"))
     write_json_atomic(paths["json"], {
         "experiment": "tank",
         "notes": ("Thesis sections 3.2.5-3.2.6, Figs. 3.6-3.8, on simulated volumes. Angles in degrees, "
@@ -329,21 +327,6 @@ def run_tank_experiment(out_dir, *, quick: bool = False, seed: int = 0, progress
     return TankExperimentResult(summary, records_t, paths, elapsed)
 
 
-def _prepare_out_dir(out_dir) -> Path:
-    if not isinstance(out_dir, (str, os.PathLike)):
-        raise TypeError(f"out_dir must be a str or os.PathLike, got {type(out_dir).__name__}")
-    path = Path(out_dir)
-    if str(out_dir) == "":
-        raise ValueError("out_dir must not be empty")
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"out_dir {str(path)!r} exists and is not a directory")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"out_dir {str(path)!r} cannot be created: {exc}") from exc
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise ValueError(f"out_dir {str(path)!r} is not writable")
-    return path
 
 
 def _run_instrument(name: str, inst: Instrument, trials: Sequence[TankTrial], *, seed: int, first_volume: int,
@@ -729,23 +712,15 @@ def _markdown(summary: dict) -> str:
 # figures (matplotlib without pyplot: no global state)
 # --------------------------------------------------------------------------
 
-def _new_figure(w_in: float, h_in: float):
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=(w_in, h_in), dpi=110, layout="constrained")
 
 
-def _png_bytes(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return buf.getvalue()
 
 
 def _plot_materials(records, summary) -> bytes:
     names = [n for n in _FIGURE_ORDER if n in summary["materials"]]
     ncols = min(3, len(names))
     nrows = math.ceil(len(names) / ncols)
-    fig = _new_figure(4.2 * ncols, 3.4 * nrows + 0.4)
+    fig = new_figure(4.2 * ncols, 3.4 * nrows + 0.4)
     axes = fig.subplots(nrows, ncols, squeeze=False)
     ylo, yhi = 0.03, 120.0
     peer = summary["ransac_available"]
@@ -800,7 +775,7 @@ def _plot_materials(records, summary) -> bytes:
                    fontsize=8)
     fig.suptitle(f"Fig. 3.6 (simulated): axis error vs φ_instr by material, "
                  f"{summary['n_positions']} positions per angle", fontsize=11)
-    return _png_bytes(fig)
+    return png_bytes(fig)
 
 
 def _anchor_rows(summary):
@@ -810,7 +785,7 @@ def _anchor_rows(summary):
 
 
 def _plot_anchor_angle(records, summary) -> bytes:
-    fig = _new_figure(5.6, 5.4)
+    fig = new_figure(5.6, 5.4)
     ax = fig.subplots()
     a, rows = _anchor_rows(summary)
     phis = np.array(summary["phis_deg"])
@@ -846,11 +821,11 @@ def _plot_anchor_angle(records, summary) -> bytes:
                  f"{summary['n_positions']} positions per angle", fontsize=11)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
-    return _png_bytes(fig)
+    return png_bytes(fig)
 
 
 def _plot_anchor_tip(records, summary) -> bytes:
-    fig = _new_figure(7.0, 5.6)
+    fig = new_figure(7.0, 5.6)
     ax = fig.subplots()
     recs = [r for r in records if r.instrument == ANCHOR_DRIVER]
     phis = np.array(summary["phis_deg"])
@@ -891,7 +866,7 @@ def _plot_anchor_tip(records, summary) -> bytes:
     ax.set_title("Fig. 3.8 (simulated): anchor driver tip error per trial", fontsize=11)
     ax.grid(True, alpha=0.3)
     fig.legend(loc="outside lower center", ncols=3, fontsize=8)
-    return _png_bytes(fig)
+    return png_bytes(fig)
 
 
 _POSITION_COLORS = ("C0", "C1", "C2", "C4", "C9")
@@ -910,32 +885,3 @@ def _position_label(pos: int) -> str:
 # --------------------------------------------------------------------------
 # files
 # --------------------------------------------------------------------------
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to a new temporary file beside ``path``, then ``os.replace`` it into place.
-
-    The temporary file is created with mode 0o666 less the umask (like a plain
-    ``open``), so the result has the usual permissions.
-    """
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
-    for _ in range(100):
-        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
-        try:
-            fd = os.open(tmp, flags, 0o666)
-            break
-        except FileExistsError:
-            continue
-    else:  # pragma: no cover - 100 collisions of 48 random bits
-        raise FileExistsError(f"cannot create a temporary file beside {path}")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise

@@ -39,11 +39,17 @@ def wrist_target_mm(target_mm, port_mm, shaft_length_mm: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TargetCommand:
-    """A desired wrist position (robot frame, mm) and the acquisition time of the volume it came from."""
+    """A desired wrist position (robot frame, mm) and the acquisition time of the volume it came from.
+
+    ``velocity_mm_s`` is an optional desired wrist velocity (robot frame, mm/s)
+    for feed-forward: with it the damping term becomes ``kd (v_target - v)``;
+    without it (the thesis' Eq. 4.16) ``kd (0 - v)``.
+    """
 
     wrist_mm: np.ndarray
     timestamp_s: float
     valid: bool = True
+    velocity_mm_s: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -65,17 +71,25 @@ class PDController:
     max_speed_mm_s : above this wrist speed the command brakes (-kd v, no attraction).
     workspace_min_mm, workspace_max_mm : (3,) box the commanded wrist is clamped into.
     max_target_age_s : older targets trigger the hold (default 200 ms).
+    hold_kd_N_per_mm_s : damping while holding. The tracking gains are
+        underdamped (damping ratio 0.35 on the 0.228 kg Phantom), so a hold
+        with them would overshoot by millimetres from a fast move; the
+        default 0.014 N/(mm/s) is close to critical damping,
+        ``2 sqrt(kp m)``, for that plant.
     """
 
     def __init__(self, *, kp_N_per_mm: float = 0.22, kd_N_per_mm_s: float = 0.005, max_force_N: float = 6.0,
                  max_speed_mm_s: float = 500.0, workspace_min_mm=(-150.0, -150.0, -150.0),
-                 workspace_max_mm=(150.0, 150.0, 150.0), max_target_age_s: float = 0.2) -> None:
+                 workspace_max_mm=(150.0, 150.0, 150.0), max_target_age_s: float = 0.2,
+                 hold_kd_N_per_mm_s: float = 0.014) -> None:
         for name, v in (("kp_N_per_mm", kp_N_per_mm), ("max_force_N", max_force_N),
                         ("max_speed_mm_s", max_speed_mm_s), ("max_target_age_s", max_target_age_s)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
-        if not (math.isfinite(kd_N_per_mm_s) and kd_N_per_mm_s >= 0):
-            raise ValueError(f"kd_N_per_mm_s must be >= 0, got {kd_N_per_mm_s}")
+        for name, v in (("kd_N_per_mm_s", kd_N_per_mm_s), ("hold_kd_N_per_mm_s", hold_kd_N_per_mm_s)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, got {v}")
+        self.hold_kd = float(hold_kd_N_per_mm_s)
         lo = np.asarray(workspace_min_mm, dtype=float).reshape(3)
         hi = np.asarray(workspace_max_mm, dtype=float).reshape(3)
         if not np.all(lo < hi):
@@ -91,6 +105,7 @@ class PDController:
         x = np.asarray(wrist_mm, dtype=float).reshape(3)
         v = np.asarray(velocity_mm_s, dtype=float).reshape(3)
         reason = ""
+        v_goal = 0.0
         if target is None or not target.valid:
             reason = "no valid target (tracking lost)"
         elif t_s - target.timestamp_s > self.max_target_age_s:
@@ -102,12 +117,16 @@ class PDController:
         else:
             self._hold_mm = None
             goal, mode = np.clip(np.asarray(target.wrist_mm, dtype=float), *self.workspace), "tracking"
+            if target.velocity_mm_s is not None:
+                v_goal = np.asarray(target.velocity_mm_s, dtype=float).reshape(3)
         speed = float(np.linalg.norm(v))
         if speed > self.max_speed_mm_s:
             f = -self.kd * v  # brake only
             reason = reason or f"speed {speed:.0f} mm/s over the limit"
+        elif mode == "hold":
+            f = self.kp * (goal - x) - self.hold_kd * v  # brake onto the held point without ringing
         else:
-            f = self.kp * (goal - x) - self.kd * v  # Eq. 4.16
+            f = self.kp * (goal - x) + self.kd * (v_goal - v)  # Eq. 4.16 (v_goal = 0 without feed-forward)
         n = float(np.linalg.norm(f))
         if n > self.max_force_N:
             f = f * (self.max_force_N / n)

@@ -256,7 +256,13 @@ class ServoTankScene(_WaterTank):
         The pose the (simulated) robot holds at acquisition time. Default: a
         fixed pose with the tip 6 mm above the target's mean position.
     bpm : float
-        Cam rate.
+        Cam rate (constant-rate motor, as in the thesis' tank).
+    rhythm : CardiacRhythm, optional
+        Drive the cam from this rhythm instead (beat-to-beat variability,
+        premature beats); ``bpm`` is then ignored.
+    cam_stroke_mm : float, optional
+        Peak-to-peak travel of the follower (mm). Default: the full PC1 of
+        the human mitral motion (14.4 mm, variance 21.75 mm^2).
     cam_axis : (3,) direction of the cam's travel in the us frame (default +x,
         "left to right" as in Fig. 4.5).
     target_center_mm : (3,) mean target position.
@@ -265,9 +271,15 @@ class ServoTankScene(_WaterTank):
     name = "servo-tank"
 
     def __init__(self, instrument_pose: PoseSpec = None, *, instrument: Instrument | None = None,
-                 bpm: float = 60.0, cam_axis=(1.0, 0.0, 0.0), target_center_mm=None, **kw) -> None:
+                 bpm: float = 60.0, rhythm: CardiacRhythm | None = None, cam_stroke_mm: float | None = None,
+                 cam_axis=(1.0, 0.0, 0.0), target_center_mm=None, **kw) -> None:
         probe = kw.get("probe", THESIS_PROBE)
-        self.cam = CamProfile(bpm)
+        scale = 1.0
+        if cam_stroke_mm is not None:
+            if not (math.isfinite(cam_stroke_mm) and cam_stroke_mm > 0):
+                raise ValueError(f"cam_stroke_mm must be positive, got {cam_stroke_mm}")
+            scale = float(cam_stroke_mm) / CamProfile(60.0).stroke_mm
+        self.cam = CamProfile(bpm, scale=scale) if rhythm is None else CamProfile(rhythm=rhythm, scale=scale)
         axis = np.asarray(cam_axis, dtype=float)
         if axis.shape != (3,) or np.linalg.norm(axis) == 0:
             raise ValueError("cam_axis must be a non-zero 3-vector")

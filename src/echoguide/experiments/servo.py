@@ -1,0 +1,311 @@
+"""The chapter 4 servo experiment (thesis section 4.2, Figs. 4.6 and 4.7), in simulated time.
+
+A simulated Phantom-like robot holds the anchor driver through a port and
+keeps its tip at a constant offset from the X target, which a cam moves
+left to right like PC1 of the mitral valve, at 20, 40 and 60 cycles per
+minute. Both are tracked by the real trackers on simulated volumes; the
+pipeline has the thesis' structure and latencies (:mod:`echoguide.pipeline`:
+25 volumes/s, 30 ms imaging and transfer, 30 ms per tracker, 1 kHz PD loop
+with kp = 0.22 N/mm, kd = 0.005 N/(mm/s)). Runs are in simulated time, so
+the numbers are the same on every run and machine for a seed.
+
+Measured per rate, over the steady state after registration and settling:
+
+* ``rms_mm`` / ``max_mm``: 3-D distance between the true tip and the true
+  target plus the offset (the thesis measured the target with a
+  potentiometer and the tip with the robot's encoders);
+* ``lag_ms``: delay of the tip's motion behind the target's along the cam
+  axis, at the peak of their cross-correlation;
+* ``target_rms_mm`` / ``target_max_mm``: tracked target against the true
+  target at its volume's acquisition time (Fig. 4.6).
+
+The cam's stroke. The thesis does not give it. A cam following the full
+PC1 of its human data (variance 21.75 mm^2) would travel 14.4 mm peak to
+peak with peak speeds near 130 mm/s at 60 bpm; with the thesis' own 130 ms
+lag that alone gives errors near 4.5 mm RMS and 10 mm maximum, three times
+what the thesis measured (1.5 / 3.9 mm). Its figures are consistent only
+with a smaller stroke: scaling our run linearly, its 60 bpm RMS implies
+4.7 mm and its maximum 5.7 mm. We therefore default to
+:data:`THESIS_CAM_STROKE_MM` = 5 mm, one number calibrated on the 60 bpm
+figures; the 20 and 40 bpm results and all lags are then predictions.
+``stroke_mm=14.4`` runs the full human amplitude.
+
+Outputs (``out_dir``, each written atomically): ``servo.json``,
+``servo.md`` (side-by-side with the thesis), ``fig4_6_target.png``,
+``fig4_7_servo.png`` and, with several predictors, ``prediction.png``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from echoguide.experiments._output import new_figure, png_bytes, prepare_out_dir, thesis_figures, write_bytes_atomic
+from echoguide.io import write_json_atomic
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["THESIS_CAM_STROKE_MM", "TIP_OFFSET_US_MM", "ServoExperimentResult", "run_servo_case",
+           "run_servo_experiment"]
+
+THESIS_CAM_STROKE_MM = 5.0
+"""Peak-to-peak cam travel implied by the thesis' 60 bpm figures (see the module docstring)."""
+
+TIP_OFFSET_US_MM = (-4.0, 0.0, -5.0)
+"""Desired tip position relative to the target (us frame): above it and 4 mm to the side of the
+shaft, so that the shaft's acoustic shadow does not fall on the crossing of the strings."""
+
+SETTLE_S = 3.0
+"""Registration (about 0.4 s) and the robot's first approach are excluded from the figures."""
+
+
+@dataclass(frozen=True)
+class ServoCase:
+    """One run: its figures and the logs the plots need (decimated to 200 Hz)."""
+
+    predictor: str
+    bpm: float
+    metrics: dict
+    t_s: np.ndarray = field(repr=False)
+    target_mm: np.ndarray = field(repr=False)  # along the cam axis, robot frame, mean removed
+    tip_mm: np.ndarray = field(repr=False)
+    volume_t_s: np.ndarray = field(repr=False)
+    tracked_mm: np.ndarray = field(repr=False)  # tracked target along the cam axis (us frame), NaN if lost
+    true_mm: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class ServoExperimentResult:
+    """``figures[predictor][bpm]`` holds the metrics; ``paths`` the files written."""
+
+    figures: dict
+    settings: dict
+    paths: dict
+    cases: tuple = field(repr=False, default=())
+
+    def summary_text(self) -> str:
+        lines = []
+        for pred, by in self.figures.items():
+            for bpm, m in by.items():
+                lines.append(f"{pred:>12s} {bpm:>4s} bpm: tip error RMS {m['rms_mm']:.2f} mm, max {m['max_mm']:.2f} mm, "
+                             f"lag {m['lag_ms']:.0f} ms; target tracking RMS {m['target_rms_mm']:.2f} mm")
+        return "\n".join(lines)
+
+
+def _predictor(name: str):
+    if name == "none":
+        return None
+    from echoguide.robot.predict import make_predictor
+
+    return make_predictor(name)
+
+
+def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, duration_s: float = 15.0,
+                   stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
+                   premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0, lead_s: float = 0.0,
+                   registration_window: int | None = None, progress: bool = False) -> tuple[ServoCase, object]:
+    """Run one closed-loop case; returns the case and the full :class:`~echoguide.pipeline.ServoRun`."""
+    from echoguide import geometry
+    from echoguide.pipeline import servo_metrics, servo_tank_rig, simulate_servo
+    from echoguide.robot import RegistrationFilter
+    from echoguide.robot.servo import UltrasoundServo
+    from echoguide.sim.cardiac import CardiacRhythm
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.target import TargetTracker
+
+    if not (math.isfinite(duration_s) and duration_s > SETTLE_S + 1.0):
+        raise ValueError(f"duration_s must exceed {SETTLE_S + 1.0} s, got {duration_s}")
+    rhythm = None
+    if variability > 0 or premature_beat_rate > 0:
+        rhythm = CardiacRhythm.generate(duration_s + 2.0, bpm=bpm, variability=variability,
+                                        premature_beat_rate=premature_beat_rate, seed=seed)
+    drift = None
+    if probe_drift_mm_s:
+        # the probe, and the scene it images, slide relative to the robot (us frame x and z)
+        base = servo_tank_rig(bpm=bpm, seed=seed).robot_from_us_at(0.0)
+        v = float(probe_drift_mm_s) * np.array([0.6, 0.0, 0.8])
+        drift = lambda t_s: base @ geometry.make_transform(None, v * t_s)  # noqa: E731
+    rig = servo_tank_rig(bpm=bpm, rhythm=rhythm, seed=seed, cam_stroke_mm=stroke_mm,
+                         tip_offset_us_mm=TIP_OFFSET_US_MM, robot_from_us=drift)
+    servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=_predictor(predictor),
+                            lead_s=lead_s, registration=RegistrationFilter(window=registration_window))
+    run = simulate_servo(rig, duration_s, servo=servo,
+                         instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
+                         target_tracker=TargetTracker(), progress=progress)
+    metrics = servo_metrics(run, start_s=SETTLE_S).as_dict()
+    metrics["tracking_compute_ms"] = run.tracking_compute_ms
+    axis_r = run.motion_axis_robot
+    axis_us = rig.motion_axis_us
+    sl = slice(None, None, 5)
+    tgt = run.desired_tip_mm @ axis_r
+    mean = float(np.mean(tgt[run.t_s >= SETTLE_S]))
+    case = ServoCase(predictor, float(bpm), metrics, run.t_s[sl], tgt[sl] - mean, (run.tip_mm @ axis_r)[sl] - mean,
+                     run.volume_t_s, run.target_us_mm @ axis_us, run.target_true_us_mm @ axis_us)
+    return case, run
+
+
+def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
+                         predictors: Sequence[str] = ("none",), seed: int = 0, quick: bool = False,
+                         stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
+                         premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0,
+                         duration_s: float | None = None, progress: bool = True) -> ServoExperimentResult:
+    """Run every predictor at every rate (same seed, same scene), write JSON, plots and a table.
+
+    Parameters
+    ----------
+    out_dir : str or os.PathLike
+    bpms : rates (cycles per minute), each in [20, 200].
+    predictors : names from :data:`echoguide.robot.predict.PREDICTORS`, or "none" (the thesis).
+    seed : scene, speckle and rhythm seed.
+    quick : shorter runs (settling plus 4 s).
+    stroke_mm : cam travel peak to peak (default :data:`THESIS_CAM_STROKE_MM`).
+    variability, premature_beat_rate : beat-to-beat RR variability and premature-beat fraction
+        (0: the thesis' constant-speed motor).
+    probe_drift_mm_s : speed of a probe drifting relative to the robot (0: clamped, as in the thesis).
+    duration_s : run length; default settling plus max(10 s, 4 cycles).
+    """
+    out = prepare_out_dir(out_dir)
+    bpms = [float(b) for b in bpms]
+    if not bpms or any(not (20.0 <= b <= 200.0) for b in bpms):
+        raise ValueError(f"bpms must be rates in [20, 200], got {bpms}")
+    if not predictors:
+        raise ValueError("predictors must not be empty")
+    if not (math.isfinite(stroke_mm) and stroke_mm > 0):
+        raise ValueError(f"stroke_mm must be positive, got {stroke_mm}")
+    figures: dict = {}
+    cases = []
+    settings = {"seed": int(seed), "quick": bool(quick), "stroke_mm": float(stroke_mm), "bpms": bpms,
+                "predictors": list(predictors), "variability": float(variability),
+                "premature_beat_rate": float(premature_beat_rate), "probe_drift_mm_s": float(probe_drift_mm_s),
+                "tip_offset_us_mm": list(TIP_OFFSET_US_MM), "settle_s": SETTLE_S,
+                "timing": {"rate_hz": 25.0, "imaging_delay_s": 0.03, "tracking_s": 0.03, "control_hz": 1000.0},
+                "gains": {"kp_N_per_mm": 0.22, "kd_N_per_mm_s": 0.005}}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(bpms) * len(predictors), unit="run", desc="servo")
+    for pred in predictors:
+        figures[pred] = {}
+        for bpm in bpms:
+            dur = duration_s if duration_s is not None else SETTLE_S + (4.0 if quick else max(10.0, 4 * 60.0 / bpm))
+            case, _ = run_servo_case(bpm, predictor=pred, seed=seed, duration_s=dur, stroke_mm=stroke_mm,
+                                     variability=variability, premature_beat_rate=premature_beat_rate,
+                                     probe_drift_mm_s=probe_drift_mm_s,
+                                     registration_window=25 if probe_drift_mm_s else None)
+            figures[pred][_bpm_key(bpm)] = case.metrics
+            cases.append(case)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    thesis = thesis_figures("robot_servo")
+    thesis_target = thesis_figures("target_tracking")
+    paths = {"json": out / "servo.json", "markdown": out / "servo.md", "fig4_6": out / "fig4_6_target.png",
+             "fig4_7": out / "fig4_7_servo.png"}
+    if len(predictors) > 1:
+        paths["prediction"] = out / "prediction.png"
+    write_bytes_atomic(paths["fig4_6"], _plot_target(cases))
+    write_bytes_atomic(paths["fig4_7"], _plot_servo(cases, predictors[0]))
+    if "prediction" in paths:
+        write_bytes_atomic(paths["prediction"], _plot_prediction(cases, predictors))
+    write_bytes_atomic(paths["markdown"], _markdown(figures, settings, thesis, thesis_target).encode("utf-8"))
+    write_json_atomic(paths["json"], {"experiment": "servo", "settings": settings, "predictors": figures,
+                                      "thesis": {"robot_servo": thesis, "target_tracking": thesis_target}})
+    return ServoExperimentResult(figures, settings, {k: str(v) for k, v in paths.items()}, tuple(cases))
+
+
+def _bpm_key(bpm: float) -> str:
+    return f"{bpm:g}"
+
+
+def _fmt(v, nd=2):
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def _markdown(figures: dict, settings: dict, thesis: dict, thesis_target: dict) -> str:
+    lines = ["# Servo experiment (thesis section 4.2, Figs. 4.6-4.7)", "",
+             f"Simulated tank, cam stroke {settings['stroke_mm']:g} mm peak to peak, seed {settings['seed']}; "
+             "25 volumes/s, 30 ms imaging + 30 ms tracking, 1 kHz PD (kp 0.22 N/mm, kd 0.005 N/(mm/s)). "
+             f"Figures over the steady state after {settings['settle_s']:g} s.", ""]
+    if settings["variability"] or settings["premature_beat_rate"]:
+        lines.append(f"Rhythm: RR variability {settings['variability']:g}, premature beats "
+                     f"{settings['premature_beat_rate']:g} of beats.")
+    if settings["probe_drift_mm_s"]:
+        lines.append(f"Probe drifting {settings['probe_drift_mm_s']:g} mm/s relative to the robot.")
+    lines += ["", "| predictor | bpm | tip RMS (mm) | thesis | tip max (mm) | thesis | lag (ms) | thesis "
+              "| target RMS (mm) | target max (mm) | registration error (mm) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    by_t = thesis["by_bpm"]
+    for pred, by in figures.items():
+        for bpm, m in by.items():
+            t = by_t.get(bpm, {})
+            lines.append(f"| {pred} | {bpm} | {_fmt(m['rms_mm'])} | {_fmt(t.get('rms_mm'), 1)} | {_fmt(m['max_mm'])} | "
+                         f"{_fmt(t.get('max_mm'), 1)} | {_fmt(m['lag_ms'], 0)} | {_fmt(t.get('lag_ms'), 0)} | "
+                         f"{_fmt(m['target_rms_mm'])} | {_fmt(m['target_max_mm'])} | "
+                         f"{_fmt(m['registration_error_mm'])} |")
+    lines += ["", f"Thesis target tracking (Fig. 4.6, 60 bpm): RMS {thesis_target['rms_mm']} mm, max "
+              f"{thesis_target['max_mm']} mm, {thesis_target['imaging_transfer_ms']} + "
+              f"{thesis_target['compute_ms']} ms delay.", ""]
+    return "\n".join(lines)
+
+
+def _plot_target(cases) -> bytes:
+    """Fig. 4.6: tracked vs actual target along the cam axis at the highest rate (first predictor)."""
+    c = max((c for c in cases if c.predictor == cases[0].predictor), key=lambda c: c.bpm)
+    fig = new_figure(7.0, 3.0)
+    ax = fig.add_subplot(1, 1, 1)
+    span = (c.volume_t_s >= SETTLE_S) & (c.volume_t_s <= SETTLE_S + 3 * 60.0 / c.bpm)
+    t = c.volume_t_s[span]
+    mean = np.nanmean(c.true_mm[span])
+    ax.plot(t, c.true_mm[span] - mean, "--", color="0.3", label="actual target")
+    ax.plot(t, c.tracked_mm[span] - mean, "-", color="C3", label="tracked target")
+    m = c.metrics
+    ax.set_title(f"Target tracking at {c.bpm:g} bpm (RMS {m['target_rms_mm']:.2f} mm, max {m['target_max_mm']:.2f} mm)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("position along cam axis (mm)")
+    ax.legend(loc="upper right", fontsize=8)
+    return png_bytes(fig)
+
+
+def _plot_servo(cases, predictor: str) -> bytes:
+    """Fig. 4.7: target and tip along the cam axis, one panel per rate."""
+    mine = [c for c in cases if c.predictor == predictor]
+    fig = new_figure(7.0, 2.3 * len(mine))
+    for i, c in enumerate(mine):
+        ax = fig.add_subplot(len(mine), 1, i + 1)
+        span = (c.t_s >= SETTLE_S) & (c.t_s <= SETTLE_S + min(3 * 60.0 / c.bpm, c.t_s[-1] - SETTLE_S))
+        ax.plot(c.t_s[span], c.target_mm[span], "--", color="0.3", label="target (+ offset)")
+        ax.plot(c.t_s[span], c.tip_mm[span], "-", color="C0", label="robot tip")
+        m = c.metrics
+        ax.set_title(f"{c.bpm:g} bpm ({predictor}): max {m['max_mm']:.1f} mm, RMS {m['rms_mm']:.1f} mm, "
+                     f"lag {m['lag_ms']:.0f} ms", fontsize=9)
+        ax.set_ylabel("mm")
+        if i == 0:
+            ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel("time (s)")
+    return png_bytes(fig)
+
+
+def _plot_prediction(cases, predictors) -> bytes:
+    """Target, tip without prediction and tip with each predictor over a few beats, at the highest rate."""
+    top = max(c.bpm for c in cases)
+    fig = new_figure(7.5, 3.2)
+    ax = fig.add_subplot(1, 1, 1)
+    first = True
+    for j, pred in enumerate(predictors):
+        c = next(c for c in cases if c.predictor == pred and c.bpm == top)
+        span = (c.t_s >= SETTLE_S) & (c.t_s <= SETTLE_S + 3 * 60.0 / c.bpm)
+        if first:
+            ax.plot(c.t_s[span], c.target_mm[span], "--", color="0.2", lw=1.5, label="target (+ offset)")
+            first = False
+        ax.plot(c.t_s[span], c.tip_mm[span], "-", color=f"C{j}", lw=1.0,
+                label=f"tip, {pred} (RMS {c.metrics['rms_mm']:.2f} mm, lag {c.metrics['lag_ms']:.0f} ms)")
+    ax.set_title(f"Robot tip with and without motion prediction, {top:g} bpm")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("position along cam axis (mm)")
+    ax.legend(loc="upper right", fontsize=7)
+    return png_bytes(fig)

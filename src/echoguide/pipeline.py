@@ -1,0 +1,740 @@
+"""The servo pipeline with the thesis' structure: volumes, two tracking workers, a 1 kHz control loop.
+
+Thesis section 4.2: volumes stream from the scanner (30 ms to produce and
+transfer each), the instrument tracker and the target tracker run in their
+own asynchronous threads (30 ms each), and a third thread runs the 1 kHz
+robot control loop on their newest results. Both drivers here run exactly
+that structure around one :class:`~echoguide.robot.servo.UltrasoundServo`:
+
+* :func:`simulate_servo` runs it in *simulated time*: a discrete-event loop
+  on the 1 ms control grid. A volume is acquired every ``1 / rate_hz``,
+  rendered with the instrument at the pose the simulated robot holds at that
+  instant (so tracking sees the robot's own motion), handed to the workers
+  ``imaging_delay_s`` later; each worker, when idle, takes the newest volume
+  it has not seen (older ones are skipped, latest-value semantics) and
+  publishes its result ``*_tracking_s`` after it started. The trackers are
+  the real ones; only their duration is modelled (the thesis' 30 ms by
+  default), so a run is deterministic for a seed: the same numbers every
+  run, on any machine. Pass ``None`` for a tracking duration to use the
+  measured compute time instead (then runs are no longer reproducible).
+* :class:`RealtimeServo` runs it in *real time* with threads (see its
+  docstring), for the demo and the viewer.
+
+Every target result records where its latency went: ``acquired_s`` (the
+volume's acquisition), ``received_s`` (handed to the trackers), ``tracked_s``
+(result published) and the first control step that used it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from echoguide import geometry
+from echoguide.robot.kinematics import PortKinematics
+from echoguide.robot.plant import Robot, SimulatedPhantom
+from echoguide.robot.servo import UltrasoundServo
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PipelineTiming", "ServoRig", "servo_tank_rig", "ServoRun", "ServoMetrics", "simulate_servo",
+           "servo_metrics", "lag_by_xcorr_s", "RealtimeServo", "LatestSlot"]
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class PipelineTiming:
+    """Rates and latencies of the pipeline (s, Hz); defaults are the thesis' (section 4.3).
+
+    ``instrument_tracking_s`` / ``target_tracking_s``: modelled duration of
+    each tracker in simulated time; None uses the measured compute time.
+    """
+
+    rate_hz: float = 25.0
+    imaging_delay_s: float = 0.030
+    instrument_tracking_s: float | None = 0.030
+    target_tracking_s: float | None = 0.030
+    control_hz: float = 1000.0
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "control_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v}")
+        for name in ("imaging_delay_s", "instrument_tracking_s", "target_tracking_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0 or None, got {v}")
+        ratio = self.control_hz / self.rate_hz
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(f"control_hz ({self.control_hz}) must be a multiple of rate_hz ({self.rate_hz})")
+
+
+@dataclass
+class ServoRig:
+    """A simulated servo set-up: the scene, the true registration, the robot's kinematics.
+
+    Parameters
+    ----------
+    scene : Scene
+        Its instrument pose must be ``rig.instrument_placement`` (a callable
+        reading the pose the rig was last told, see :meth:`hold`).
+    robot_from_us : (4, 4) array or callable t_s -> (4, 4)
+        The true registration (a callable for a moving probe).
+    kinematics : PortKinematics
+    tip_offset_us_mm : (3,) desired tip position relative to the target, us frame.
+    wrist0_mm : (3,) initial wrist position (robot frame).
+    target_center_us : callable t_s -> (3,) true target position in the us frame.
+    motion_axis_us : (3,) the target's direction of travel (us frame), for the 1-D plots and the lag.
+    r_peaks_s : (n,) times of the EKG R-peaks (for predictors that use them), or None.
+    """
+
+    scene: object
+    robot_from_us: np.ndarray | Callable
+    kinematics: PortKinematics
+    tip_offset_us_mm: np.ndarray
+    wrist0_mm: np.ndarray
+    target_center_us: Callable
+    motion_axis_us: np.ndarray
+    r_peaks_s: np.ndarray | None = None
+    _placement: object = field(default=None, repr=False)
+
+    def robot_from_us_at(self, t_s: float) -> np.ndarray:
+        T = self.robot_from_us
+        return T(t_s) if callable(T) else T
+
+    def placement_for_wrist(self, wrist_mm, t_s: float):
+        """The instrument's true pose in the us frame for a true wrist position at ``t_s``."""
+        from echoguide.sim import InstrumentPlacement
+
+        us_from_instr = geometry.invert_transform(self.robot_from_us_at(t_s)) @ self.kinematics.robot_from_instr(wrist_mm)
+        return InstrumentPlacement(us_from_instr[:3, 3], us_from_instr[:3, 2], float(geometry.roll_from_frame(us_from_instr)))
+
+    def hold(self, placement) -> None:
+        """Set the pose that :meth:`instrument_placement` returns (the next render uses it)."""
+        self._placement = placement
+
+    def instrument_placement(self, t_s: float):
+        return self._placement
+
+    def desired_tip_robot(self, t_s: float) -> np.ndarray:
+        """True desired tip (robot frame): the true target plus the offset, through the true registration."""
+        p_us = np.asarray(self.target_center_us(t_s), dtype=float) + self.tip_offset_us_mm
+        return geometry.apply_transform(self.robot_from_us_at(t_s), p_us)
+
+
+def servo_tank_rig(*, bpm: float = 60.0, rhythm=None, seed: int = 0, cam_stroke_mm: float | None = None,
+                   shaft_length_mm: float = 150.0,
+                   port_distance_mm: float = 75.0, tip_offset_us_mm=(0.0, 0.0, -6.0),
+                   shaft_elevation_deg: float = 25.0, roll_rad: float = math.pi,
+                   robot_from_us: np.ndarray | Callable | None = None, probe=None) -> ServoRig:
+    """The thesis' chapter 4 tank (Fig. 4.5): X target on a cam, robot-held anchor driver through a port.
+
+    The target moves along the probe's x axis ("left to right") following PC1
+    of the mitral motion (:class:`~echoguide.sim.CamProfile`). The tip rests
+    ``tip_offset_us_mm`` from the target's mean position; the shaft leaves
+    toward -x, ``shaft_elevation_deg`` above the plane of the transducer face
+    (the thesis' phi of Fig. 3.5), with the helical marker's mid-turn facing
+    the probe (``roll_rad`` = pi: near roll 0 the helix's two ends both face
+    it and the roll read-out is ambiguous), and the port is
+    ``port_distance_mm`` up the shaft from the resting tip, the wrist
+    ``shaft_length_mm`` up. The robot base frame is rotated 30 degrees from
+    the us frame about (1, 1, 0) and offset, so that registration errors in
+    rotation matter, with its origin near the resting wrist. ``cam_stroke_mm``:
+    the follower's peak-to-peak travel (default the full human PC1, 14.4 mm).
+    """
+    from echoguide.sim import THESIS_PROBE, ServoTankScene
+
+    probe = THESIS_PROBE if probe is None else probe
+    offset = np.asarray(tip_offset_us_mm, dtype=float)
+    centre = np.array([0.0, 0.0, 0.6 * probe.extent_mm[2]])
+    el = math.radians(shaft_elevation_deg)
+    d_us = np.array([-math.cos(el), 0.0, -math.sin(el)])  # tip -> handle, toward -x and the probe
+    tip0_us = centre + offset
+    port_us = tip0_us + port_distance_mm * d_us
+    wrist_us = tip0_us + shaft_length_mm * d_us
+    if robot_from_us is None:
+        R = geometry.axis_angle_to_rotation(np.array([1.0, 1.0, 0.0]) / math.sqrt(2), math.radians(30.0))
+        robot_from_us = geometry.make_transform(R, -R @ wrist_us + np.array([10.0, -5.0, 20.0]))
+    T0 = robot_from_us(0.0) if callable(robot_from_us) else robot_from_us
+    port_robot = geometry.apply_transform(T0, port_us)
+    # gimbal roll in the robot frame that gives the instrument a roll of roll_rad in the us frame at rest
+    us_instr = geometry.frame_from_axis(tip0_us, d_us, roll_rad)
+    roll_robot = float(geometry.roll_from_frame(T0 @ us_instr))
+    kin = PortKinematics(port_robot, shaft_length_mm, roll_robot)
+    rig = ServoRig(scene=None, robot_from_us=robot_from_us, kinematics=kin, tip_offset_us_mm=offset,
+                   wrist0_mm=geometry.apply_transform(T0, wrist_us), target_center_us=lambda t: None,
+                   motion_axis_us=np.array([1.0, 0.0, 0.0]))
+    scene = ServoTankScene(rig.instrument_placement, bpm=bpm, rhythm=rhythm, cam_stroke_mm=cam_stroke_mm,
+                           target_center_mm=centre, seed=seed, probe=probe)
+    rig.scene = scene
+    rig.target_center_us = lambda t: scene.target_at(t).center_mm
+    rig.motion_axis_us = scene.cam_axis.copy()
+    if rhythm is not None:
+        rig.r_peaks_s = np.asarray(rhythm.r_peaks_s, dtype=float)
+    else:
+        period = 60.0 / float(bpm)
+        rig.r_peaks_s = np.arange(0.0, 3600.0, period)  # cam phase 0 at t = 0
+    rig.hold(rig.placement_for_wrist(rig.wrist0_mm, 0.0))
+    return rig
+
+
+# --------------------------------------------------------------------------- simulated-time run
+
+
+@dataclass(frozen=True)
+class ServoRun:
+    """Everything a simulated run logged. Times in s, positions in mm (robot frame unless ``_us``).
+
+    Control-rate logs (shape (n,) or (n, 3)): ``t_s``, ``tip_mm`` (true tip),
+    ``desired_tip_mm`` (true target plus offset), ``wrist_mm`` (true wrist),
+    ``force_N``, ``tracking`` (controller mode was "tracking").
+    Per-volume logs (shape (m,) or (m, 3)): ``volume_t_s``, ``target_us_mm``
+    (tracked, NaN if lost), ``target_true_us_mm``, ``instrument_tip_us_mm`` (tracked, NaN if lost),
+    ``instrument_tip_true_us_mm``, ``target_latency_s`` (acquisition to
+    first use by the control loop, NaN if never used).
+    ``registration_error_mm`` / ``registration_error_deg``: per volume, the
+    estimate's error against the true ``robot_from_us`` (NaN before the first sample).
+    """
+
+    t_s: np.ndarray
+    tip_mm: np.ndarray
+    desired_tip_mm: np.ndarray
+    wrist_mm: np.ndarray
+    force_N: np.ndarray
+    tracking: np.ndarray
+    volume_t_s: np.ndarray
+    target_us_mm: np.ndarray
+    target_true_us_mm: np.ndarray
+    instrument_tip_us_mm: np.ndarray
+    instrument_tip_true_us_mm: np.ndarray
+    target_latency_s: np.ndarray
+    registration_error_mm: np.ndarray
+    registration_error_deg: np.ndarray
+    motion_axis_robot: np.ndarray
+    timing: PipelineTiming
+    tracking_compute_ms: dict
+
+
+def _registration_error(est, T_true) -> tuple[float, float]:
+    if est is None:
+        return math.nan, math.nan
+    T = est.robot_from_us
+    # error at the us-frame origin region that matters: compare the transforms' effect on the field centre
+    p = np.array([0.0, 0.0, 48.0])
+    d_mm = float(np.linalg.norm(geometry.apply_transform(T, p) - geometry.apply_transform(T_true, p)))
+    return d_mm, math.degrees(geometry.rotation_angle_rad(T[:3, :3], T_true[:3, :3]))
+
+
+class _Worker:
+    """A tracking worker in simulated time: busy from start to start + duration."""
+
+    def __init__(self, name: str, duration_s: float | None) -> None:
+        self.name = name
+        self.duration_s = duration_s
+        self.last_volume = -1
+        self.busy_until = -1
+        self.pending = None  # (result, volume index, start step)
+        self.compute_ms: list[float] = []
+
+
+def simulate_servo(rig: ServoRig, duration_s: float, *, servo: UltrasoundServo, instrument_tracker,
+                   target_tracker, robot: SimulatedPhantom | None = None,
+                   timing: PipelineTiming = PipelineTiming(), ekg_delay_s: float = 0.0,
+                   progress: bool = False) -> ServoRun:
+    """Run the closed loop in simulated time; see the module docstring.
+
+    Parameters
+    ----------
+    rig : ServoRig
+    duration_s : float
+        Length of the run (s, simulated).
+    servo : UltrasoundServo
+        Registration filter, controller and optional predictor.
+    instrument_tracker, target_tracker : the trackers (``update(volume)``,
+        ``update(volume, exclude=instrument_pose)``).
+    robot : SimulatedPhantom, optional
+        The plant; default a Phantom-like plant at ``rig.wrist0_mm``.
+    timing : PipelineTiming
+    ekg_delay_s : float
+        Delay from an R-peak to its detection (forwarded to the predictor).
+    progress : bool
+        Show a tqdm progress bar.
+    """
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be positive, got {duration_s}")
+    robot = robot if robot is not None else SimulatedPhantom(wrist_mm=rig.wrist0_mm)
+    dt = 1.0 / timing.control_hz
+    n = int(round(duration_s * timing.control_hz))
+    period = int(round(timing.control_hz / timing.rate_hz))
+    delay = int(round(timing.imaging_delay_s * timing.control_hz))
+    workers = {"instrument": _Worker("instrument", timing.instrument_tracking_s),
+               "target": _Worker("target", timing.target_tracking_s)}
+    n_vol = (n + period - 1) // period
+
+    t_log = np.arange(n) * dt
+    tip = np.empty((n, 3))
+    desired = np.empty((n, 3))
+    wrist_true = np.empty((n, 3))
+    wrist_read = np.empty((n, 3))
+    force = np.empty((n, 3))
+    tracking = np.zeros(n, dtype=bool)
+    v_t = np.arange(n_vol) * period * dt
+    tgt_us = np.full((n_vol, 3), np.nan)
+    tgt_true = np.full((n_vol, 3), np.nan)
+    ins_us = np.full((n_vol, 3), np.nan)
+    ins_true = np.full((n_vol, 3), np.nan)
+    latency = np.full(n_vol, np.nan)
+    reg_mm = np.full(n_vol, np.nan)
+    reg_deg = np.full(n_vol, np.nan)
+
+    volumes: dict[int, object] = {}  # index -> Volume, only the newest few are kept
+    acq_step: dict[int, int] = {}
+    newest_instrument = None
+    r_peaks = rig.r_peaks_s if rig.r_peaks_s is not None else np.empty(0)
+    next_peak = int(np.searchsorted(r_peaks + ekg_delay_s, -1e-12))
+    awaiting_use: int | None = None  # volume index of the newest target not yet used by control
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_vol, unit="vol", desc="servo", leave=False)
+    for k in range(n):
+        t = k * dt
+        # --- acquisition: render with the instrument where the robot holds it now
+        if k % period == 0:
+            i = k // period
+            rig.hold(rig.placement_for_wrist(robot.true_wrist_mm, t))
+            sim = rig.scene.simulate(t, i)
+            volumes[i] = sim.volume
+            acq_step[i] = k
+            for old in [j for j in volumes if j < i - 4]:
+                del volumes[old], acq_step[old]
+            tgt_true[i] = rig.target_center_us(t)
+            ins_true[i] = sim.truth.instrument_tip_mm
+            if bar is not None:
+                bar.update(1)
+        # --- workers: publish finished results, then start on the newest ready volume
+        for w in workers.values():
+            if w.pending is not None and k >= w.busy_until:
+                result, vi, start = w.pending
+                w.pending = None
+                if w.name == "instrument":
+                    newest_instrument = result
+                    servo.add_instrument(result, wrist_read[acq_step[vi]] if vi in acq_step else robot.read().wrist_mm)
+                    if result.found:
+                        ins_us[vi] = result.tip_mm
+                else:
+                    servo.add_target(result, received_s=(acq_step.get(vi, start) + delay) * dt, tracked_s=t)
+                    if result.found:
+                        tgt_us[vi] = result.position_mm
+                        awaiting_use = vi
+                est = servo.registration_estimate
+                reg_mm[vi], reg_deg[vi] = _registration_error(est, rig.robot_from_us_at(vi * period * dt))
+        ready = [j for j in volumes if acq_step[j] + delay <= k]
+        newest = max(ready) if ready else -1
+        for w in workers.values():
+            if w.pending is None and newest > w.last_volume:
+                w.last_volume = newest
+                c0 = time.perf_counter()
+                if w.name == "instrument":
+                    result = instrument_tracker.update(volumes[newest])
+                else:
+                    result = target_tracker.update(volumes[newest], exclude=newest_instrument)
+                c_ms = 1e3 * (time.perf_counter() - c0)
+                w.compute_ms.append(c_ms)
+                dur = w.duration_s if w.duration_s is not None else c_ms / 1e3
+                w.busy_until = k + max(1, int(math.ceil(dur * timing.control_hz - 1e-9)))
+                w.pending = (result, newest, k)
+        # --- EKG
+        while next_peak < r_peaks.size and r_peaks[next_peak] + ekg_delay_s <= t:
+            servo.observe_r_peak(float(r_peaks[next_peak]))
+            next_peak += 1
+        # --- the 1 kHz control step
+        state = robot.read()
+        wrist_read[k] = state.wrist_mm
+        out = servo.command(t, state)
+        robot.command_force(out.force_N)
+        tracking[k] = out.mode == "tracking"
+        if awaiting_use is not None and tracking[k]:
+            latency[awaiting_use] = t - v_t[awaiting_use]
+            awaiting_use = None
+        force[k] = out.force_N
+        wrist_true[k] = robot.true_wrist_mm
+        tip[k] = rig.kinematics.tip_for_wrist(wrist_true[k])
+        desired[k] = rig.desired_tip_robot(t)
+        robot.advance(dt)
+    if bar is not None:
+        bar.close()
+    axis = geometry.apply_rotation(rig.robot_from_us_at(0.0), rig.motion_axis_us)
+    compute = {name: {"median_ms": round(float(np.median(w.compute_ms)), 3) if w.compute_ms else None,
+                      "p99_ms": round(float(np.percentile(w.compute_ms, 99)), 3) if w.compute_ms else None,
+                      "runs": len(w.compute_ms)} for name, w in workers.items()}
+    return ServoRun(t_log, tip, desired, wrist_true, force, tracking, v_t, tgt_us, tgt_true, ins_us, ins_true,
+                    latency, reg_mm, reg_deg, axis, timing, compute)
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def lag_by_xcorr_s(reference, delayed, dt_s: float, *, max_lag_s: float = 0.5) -> float:
+    """Delay of ``delayed`` behind ``reference`` (s) at the peak of their cross-correlation.
+
+    Both are 1-D signals on the same uniform grid; means are removed. The
+    correlation coefficient is computed on the overlap at each lag and its
+    peak refined by a parabola through its neighbours. A positive result
+    means ``delayed`` lags.
+    """
+    a = np.asarray(reference, dtype=float)
+    b = np.asarray(delayed, dtype=float)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError("reference and delayed must be 1-D arrays of the same length")
+    max_lag = int(min(round(max_lag_s / dt_s), a.size // 2))
+    a = a - a.mean()
+    b = b - b.mean()
+    lags = np.arange(-max_lag, max_lag + 1)
+    c = np.empty(lags.size)
+    for j, L in enumerate(lags):
+        if L >= 0:
+            x, y = a[: a.size - L], b[L:]
+        else:
+            x, y = a[-L:], b[: b.size + L]
+        c[j] = float(np.dot(x, y)) / max(1e-300, math.sqrt(float(np.dot(x, x)) * float(np.dot(y, y))))
+    j = int(np.argmax(c))
+    frac = 0.0
+    if 0 < j < c.size - 1:
+        den = c[j - 1] - 2 * c[j] + c[j + 1]
+        if den < 0:
+            frac = 0.5 * (c[j - 1] - c[j + 1]) / den
+    return float((lags[j] + frac) * dt_s)
+
+
+@dataclass(frozen=True)
+class ServoMetrics:
+    """Figures of one run over its evaluation window (mm, ms)."""
+
+    rms_mm: float
+    max_mm: float
+    lag_ms: float
+    target_rms_mm: float
+    target_max_mm: float
+    target_tracked_fraction: float
+    instrument_tracked_fraction: float
+    tracking_fraction: float
+    latency_ms_median: float
+    latency_ms_p99: float
+    registration_error_mm: float
+    registration_error_deg: float
+    rms_1d_mm: float
+    window_s: tuple[float, float]
+
+    def as_dict(self) -> dict:
+        def r(v):
+            return None if isinstance(v, float) and not math.isfinite(v) else (round(v, 4) if isinstance(v, float) else v)
+        return {k: (r(v) if not isinstance(v, tuple) else [r(x) for x in v]) for k, v in self.__dict__.items()}
+
+
+def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None) -> ServoMetrics:
+    """Tip-to-target error (true tip vs true target plus offset, 3-D norm), lag and tracking figures.
+
+    ``lag_ms``: the delay of the tip's motion along the target's axis of travel
+    behind the target's, by cross-correlation. ``target_*``: the tracked
+    target against the true target at the acquisition time of its volume
+    (the tracker's own accuracy; the 60 ms delay shows in the lag instead).
+    """
+    end_s = run.t_s[-1] + 1e-9 if end_s is None else end_s
+    m = (run.t_s >= start_s) & (run.t_s <= end_s)
+    if m.sum() < 10:
+        raise ValueError(f"evaluation window [{start_s}, {end_s}] s holds too few samples")
+    e = run.tip_mm[m] - run.desired_tip_mm[m]
+    en = np.linalg.norm(e, axis=1)
+    axis = run.motion_axis_robot
+    dt = 1.0 / run.timing.control_hz
+    lag = lag_by_xcorr_s(run.desired_tip_mm[m] @ axis, run.tip_mm[m] @ axis, dt)
+    vm = (run.volume_t_s >= start_s) & (run.volume_t_s <= end_s)
+    te = np.linalg.norm(run.target_us_mm[vm] - run.target_true_us_mm[vm], axis=1)
+    tf = np.isfinite(te)
+    lat = run.target_latency_s[vm]
+    lat = lat[np.isfinite(lat)]
+    inst = np.isfinite(run.instrument_tip_us_mm[vm, 0])
+    rm = run.registration_error_mm[vm]
+    rd = run.registration_error_deg[vm]
+    return ServoMetrics(
+        rms_mm=float(np.sqrt(np.mean(en ** 2))), max_mm=float(en.max()), lag_ms=1e3 * lag,
+        target_rms_mm=float(np.sqrt(np.mean(te[tf] ** 2))) if tf.any() else math.nan,
+        target_max_mm=float(te[tf].max()) if tf.any() else math.nan,
+        target_tracked_fraction=float(tf.mean()) if tf.size else math.nan,
+        instrument_tracked_fraction=float(inst.mean()) if inst.size else math.nan,
+        tracking_fraction=float(run.tracking[m].mean()),
+        latency_ms_median=1e3 * float(np.median(lat)) if lat.size else math.nan,
+        latency_ms_p99=1e3 * float(np.percentile(lat, 99)) if lat.size else math.nan,
+        registration_error_mm=float(np.nanmax(rm)) if np.isfinite(rm).any() else math.nan,
+        registration_error_deg=float(np.nanmax(rd)) if np.isfinite(rd).any() else math.nan,
+        rms_1d_mm=float(np.sqrt(np.mean((e @ axis) ** 2))),
+        window_s=(float(start_s), float(min(end_s, run.t_s[-1]))))
+
+
+# --------------------------------------------------------------------------- real time
+
+
+class LatestSlot:
+    """A one-item mailbox: ``put`` replaces the value, ``get`` waits (bounded) for one newer than seen.
+
+    Latest-value semantics: a slow consumer never queues; it gets the newest
+    value and ``dropped`` counts the ones it never saw.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._value = None
+        self._seq = 0
+        self.dropped = 0
+        self._taken = 0
+
+    def put(self, value) -> None:
+        with self._cond:
+            if self._seq > self._taken:
+                self.dropped += 1
+            self._value = value
+            self._seq += 1
+            self._cond.notify_all()
+
+    def get(self, after: int, timeout_s: float) -> tuple[int, object] | None:
+        """The newest value if its sequence number is above ``after``, waiting up to ``timeout_s``."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._seq > after, timeout=timeout_s):
+                return None
+            self._taken = self._seq
+            return self._seq, self._value
+
+    def peek(self):
+        with self._cond:
+            return self._value
+
+
+class RealtimeServo:
+    """The same loop in real time: an acquisition thread, two tracker threads, a 1 kHz control thread.
+
+    Threads rather than asyncio: the work is numba kernels that release the
+    GIL (``nogil=True``) and a control loop that must tick at 1 kHz; threads
+    let the trackers run truly in parallel with the loop. Hand-offs are
+    :class:`LatestSlot` mailboxes (no queue anywhere); the servo state is
+    guarded by one lock, held only for the short servo calls.
+
+    The acquisition thread renders the rig's scene at ``rate_hz`` on the wall
+    clock with the instrument where the robot is, waits out the modelled
+    imaging delay, and posts the volume. Tracking durations are whatever the
+    trackers take. The control thread advances the simulated robot by the
+    measured wall-clock step. ``on_volume(volume, truth)`` and
+    ``on_state(dict)`` callbacks (e.g. the web viewer's hub) are called from
+    the acquisition and tracking threads; keep them fast.
+    """
+
+    def __init__(self, rig: ServoRig, *, servo: UltrasoundServo, instrument_tracker, target_tracker,
+                 robot: Robot | None = None, timing: PipelineTiming = PipelineTiming(),
+                 on_volume: Callable | None = None, on_state: Callable | None = None,
+                 history_s: float = 2.0) -> None:
+        self.rig = rig
+        self.servo = servo
+        self.instrument_tracker = instrument_tracker
+        self.target_tracker = target_tracker
+        self.robot = robot if robot is not None else SimulatedPhantom(wrist_mm=rig.wrist0_mm)
+        self.timing = timing
+        self.on_volume = on_volume
+        self.on_state = on_state
+        self._lock = threading.Lock()  # servo + robot
+        self._stop = threading.Event()
+        self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}  # one mailbox per worker
+        self._instrument = None
+        self._threads: list[threading.Thread] = []
+        self._t0 = 0.0
+        self._errors: list[BaseException] = []
+        n_hist = int(history_s * timing.control_hz)
+        self._hist_t = np.full(n_hist, -np.inf)
+        self._hist_w = np.zeros((n_hist, 3))
+        self._hist_i = 0
+        self._metrics_lock = threading.Lock()
+        self.latencies_ms: list[float] = []  # acquisition -> target result published
+        self.errors_mm: list[float] = []  # |tip - desired| at each control step (decimated)
+        self.frames = 0
+        self.control_overruns = 0
+
+    # -- clock
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def start(self) -> "RealtimeServo":
+        self._t0 = time.monotonic()
+        for name, fn in (("acquire", self._acquire), ("track-instrument", self._track_instrument),
+                         ("track-target", self._track_target), ("control", self._control)):
+            th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
+            th.start()
+            self._threads.append(th)
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        deadline = time.monotonic() + timeout_s
+        for th in self._threads:
+            th.join(max(0.0, deadline - time.monotonic()))
+        self._threads = []
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def failed(self) -> BaseException | None:
+        return self._errors[0] if self._errors else None
+
+    def _guard(self, fn):
+        def run():
+            try:
+                fn()
+            except BaseException as exc:  # a dead worker must stop the robot, not vanish
+                logger.exception("pipeline thread failed")
+                self._errors.append(exc)
+                self._stop.set()
+        return run
+
+    def _wrist_at(self, t_s: float) -> np.ndarray:
+        with self._lock:
+            i = int(np.argmin(np.abs(self._hist_t - t_s)))
+            return self._hist_w[i].copy()
+
+    def _acquire(self) -> None:
+        period = 1.0 / self.timing.rate_hz
+        n = 0
+        while not self._stop.is_set():
+            t_acq = n * period
+            wait = t_acq - self.now()
+            if wait > 0 and self._stop.wait(wait):
+                break
+            if self.now() - t_acq > period:  # fell behind: skip to the present
+                n = int(self.now() / period) + 1
+                continue
+            with self._lock:
+                w = self.robot.true_wrist_mm if hasattr(self.robot, "true_wrist_mm") else self.robot.read().wrist_mm
+            self.rig.hold(self.rig.placement_for_wrist(w, t_acq))
+            sim = self.rig.scene.simulate(t_acq, n)
+            ready = t_acq + self.timing.imaging_delay_s
+            wait = ready - self.now()
+            if wait > 0 and self._stop.wait(wait):
+                break
+            item = (sim.volume, sim.truth, t_acq, self.now())
+            for slot in self._volumes.values():
+                slot.put(item)
+            self.frames += 1
+            if self.on_volume is not None:
+                self.on_volume(sim.volume, sim.truth)
+            n += 1
+
+    def _track_instrument(self) -> None:
+        seen = 0
+        while not self._stop.is_set():
+            got = self._volumes["instrument"].get(seen, 0.2)
+            if got is None:
+                continue
+            seen, (volume, truth, t_acq, t_recv) = got
+            pose = self.instrument_tracker.update(volume)
+            self._instrument = pose
+            w = self._wrist_at(t_acq)
+            with self._lock:
+                self.servo.add_instrument(pose, w)
+            self._publish_state(t_acq, truth)
+
+    def _track_target(self) -> None:
+        seen = 0
+        while not self._stop.is_set():
+            got = self._volumes["target"].get(seen, 0.2)
+            if got is None:
+                continue
+            seen, (volume, truth, t_acq, t_recv) = got
+            pose = self.target_tracker.update(volume, exclude=self._instrument)
+            t_done = self.now()
+            with self._lock:
+                self.servo.add_target(pose, received_s=t_recv, tracked_s=t_done)
+            if pose.found:
+                with self._metrics_lock:
+                    self.latencies_ms.append(1e3 * (t_done - t_acq))
+                    del self.latencies_ms[:-2000]
+            self._publish_state(t_acq, truth, target=pose)
+
+    def _publish_state(self, t_acq, truth, target=None) -> None:
+        if self.on_state is None:
+            return
+        with self._lock:
+            wrist = self.robot.read().wrist_mm if not hasattr(self.robot, "true_wrist_mm") else self.robot.true_wrist_mm
+            est = self.servo.registration_estimate
+        inst = self._instrument
+        state = {"t_s": self.now(), "acquired_s": t_acq,
+                 "instrument": None if inst is None or not inst.found else
+                 {"tip_mm": inst.tip_mm.tolist(), "direction": inst.direction.tolist(), "status": inst.status},
+                 "registered": est is not None}
+        if target is not None and target.found:
+            state["target"] = {"position_mm": target.position_mm.tolist(), "normal": target.normal.tolist(),
+                               "status": target.status}
+        if est is not None:
+            us_from_robot = geometry.invert_transform(est.robot_from_us)
+            state["port_us_mm"] = geometry.apply_transform(us_from_robot, self.rig.kinematics.port_mm).tolist()
+            state["wrist_us_mm"] = geometry.apply_transform(us_from_robot, wrist).tolist()
+        self.on_state(state)
+
+    def _control(self) -> None:
+        dt = 1.0 / self.timing.control_hz
+        next_t = self.now()
+        last = next_t
+        k = 0
+        while not self._stop.is_set():
+            next_t += dt
+            wait = next_t - self.now()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                self.control_overruns += 1
+                if wait < -0.05:  # far behind (process stalled): resynchronise
+                    next_t = self.now()
+            t = self.now()
+            step = max(1e-5, t - last)
+            last = t
+            with self._lock:
+                if isinstance(self.robot, SimulatedPhantom):
+                    self.robot.advance(step)
+                state = self.robot.read()
+                out = self.servo.command(t, state)
+                self.robot.command_force(out.force_N)
+                i = self._hist_i % self._hist_t.size
+                self._hist_t[i] = t
+                self._hist_w[i] = state.wrist_mm
+                self._hist_i += 1
+            k += 1
+            if k % 10 == 0:
+                tip = self.rig.kinematics.tip_for_wrist(state.wrist_mm)
+                err = float(np.linalg.norm(tip - self.rig.desired_tip_robot(t)))
+                with self._metrics_lock:
+                    self.errors_mm.append(err)
+                    del self.errors_mm[:-5000]
+        with self._lock:  # stopping: no force left on the robot
+            self.robot.command_force(np.zeros(3))
+
+    def metrics(self) -> dict:
+        """Snapshot: volume count, latency percentiles (ms), tip error RMS over the last seconds (mm)."""
+        with self._metrics_lock:
+            lat = np.asarray(self.latencies_ms)
+            err = np.asarray(self.errors_mm[-500:])
+        return {"frames": self.frames,
+                "dropped_volumes": {k: v.dropped for k, v in self._volumes.items()},
+                "latency_ms_median": float(np.median(lat)) if lat.size else None,
+                "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+                "tip_error_rms_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
+                "control_overruns": self.control_overruns}

@@ -1,0 +1,128 @@
+"""The servo pipeline: simulated-time determinism, thesis latencies, closed-loop following; real time; helpers."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from echoguide.pipeline import (LatestSlot, PipelineTiming, RealtimeServo, lag_by_xcorr_s, servo_metrics,
+                                servo_tank_rig, simulate_servo)
+from echoguide.robot.servo import UltrasoundServo
+from echoguide.track import InstrumentModel, InstrumentTracker
+from echoguide.track.target import TargetTracker
+
+OFFSET = (-4.0, 0.0, -5.0)
+
+
+def _run(duration_s=3.0, bpm=60.0, seed=1, timing=PipelineTiming()):
+    rig = servo_tank_rig(bpm=bpm, seed=seed, cam_stroke_mm=5.0, tip_offset_us_mm=OFFSET)
+    servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm)
+    run = simulate_servo(rig, duration_s, servo=servo,
+                         instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
+                         target_tracker=TargetTracker(), timing=timing)
+    return rig, servo, run
+
+
+@pytest.fixture(scope="module")
+def run60():
+    return _run()
+
+
+def test_simulated_time_is_deterministic(run60):
+    _, _, a = run60
+    _, _, b = _run()
+    for name in ("tip_mm", "force_N", "target_us_mm", "registration_error_mm"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_thesis_latencies_and_following(run60):
+    rig, servo, run = run60
+    m = servo_metrics(run, start_s=1.5)
+    # 30 ms imaging + 30 ms tracking: every target result is 60 ms old when the loop first uses it
+    assert m.latency_ms_median == pytest.approx(60.0, abs=1.0)
+    assert m.latency_ms_p99 <= 61.0
+    assert servo.registered and m.registration_error_mm < 1.0
+    assert m.target_tracked_fraction > 0.9 and m.target_rms_mm < 0.5
+    # the robot follows a 5 mm cam stroke with a lag above the 60 ms of imaging and tracking
+    assert m.tracking_fraction > 0.95
+    assert 60.0 < m.lag_ms < 200.0
+    assert m.rms_mm < 2.5
+    # the volumes show the instrument where the robot held it at acquisition
+    err = np.linalg.norm(run.instrument_tip_us_mm - run.instrument_tip_true_us_mm, axis=1)
+    assert np.nanmedian(err[25:]) < 0.6
+
+
+def test_volumes_render_the_robot_pose():
+    rig = servo_tank_rig(bpm=60.0, seed=2, tip_offset_us_mm=OFFSET)
+    w = rig.wrist0_mm + np.array([3.0, -2.0, 1.0])
+    pl = rig.placement_for_wrist(w, 0.0)
+    rig.hold(pl)
+    sim = rig.scene.simulate(0.0, 0)
+    np.testing.assert_allclose(sim.truth.instrument_tip_mm, pl.tip_mm)
+    # and that placement is the robot's tip through the true registration
+    from echoguide import geometry
+    np.testing.assert_allclose(geometry.apply_transform(rig.robot_from_us_at(0.0), pl.tip_mm),
+                               rig.kinematics.tip_for_wrist(w), atol=1e-9)
+
+
+def test_lag_by_cross_correlation_recovers_a_known_delay():
+    dt = 1e-3
+    t = np.arange(0, 6, dt)
+    x = np.sin(2 * np.pi * t) + 0.3 * np.sin(2 * np.pi * 3 * t + 0.4)
+    delayed = np.sin(2 * np.pi * (t - 0.0874)) + 0.3 * np.sin(2 * np.pi * 3 * (t - 0.0874) + 0.4)
+    assert lag_by_xcorr_s(x, delayed, dt) == pytest.approx(0.0874, abs=5e-4)
+    assert lag_by_xcorr_s(delayed, x, dt) == pytest.approx(-0.0874, abs=5e-4)
+
+
+def test_latest_slot_keeps_only_the_newest_and_bounds_the_wait():
+    slot = LatestSlot()
+    assert slot.get(0, timeout_s=0.01) is None  # bounded wait, nothing there
+    for v in range(5):
+        slot.put(v)
+    seq, value = slot.get(0, timeout_s=0.01)
+    assert value == 4 and slot.dropped == 4
+    assert slot.get(seq, timeout_s=0.01) is None
+    got = []
+    th = threading.Thread(target=lambda: got.append(slot.get(seq, timeout_s=5.0)))
+    th.start()
+    slot.put("new")
+    th.join(5.0)
+    assert got and got[0][1] == "new"
+
+
+def test_timing_validation():
+    with pytest.raises(ValueError, match="multiple"):
+        PipelineTiming(rate_hz=30.0, control_hz=1000.0)
+    with pytest.raises(ValueError, match="imaging_delay_s"):
+        PipelineTiming(imaging_delay_s=-0.01)
+    rig = servo_tank_rig(bpm=60.0, seed=1)
+    with pytest.raises(ValueError, match="duration_s"):
+        simulate_servo(rig, 0.0, servo=UltrasoundServo(rig.kinematics), instrument_tracker=None, target_tracker=None)
+
+
+def test_realtime_servo_runs_and_stops_cleanly():
+    """Real time: volumes flow, results arrive, the loop commands the robot; stop() ends every thread."""
+    rig = servo_tank_rig(bpm=60.0, seed=1, cam_stroke_mm=5.0, tip_offset_us_mm=OFFSET)
+    servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm)
+    states = []
+    done = threading.Event()
+
+    def on_state(s):
+        states.append(s)
+        if s.get("registered") and "target" in s and len(states) > 40:
+            done.set()
+
+    rt = RealtimeServo(rig, servo=servo,
+                       instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
+                       target_tracker=TargetTracker(), on_state=on_state)
+    with rt:
+        assert done.wait(60.0), "no registered target state within 60 s"
+    assert rt.failed is None
+    assert not any(th.is_alive() for th in threading.enumerate() if th.name.startswith("echoguide-"))
+    m = rt.metrics()
+    assert m["frames"] > 10 and m["latency_ms_median"] is not None
+    assert m["latency_ms_median"] >= 30.0  # at least the modelled imaging delay
+    assert math.isfinite(m["tip_error_rms_mm"])

@@ -1,0 +1,282 @@
+"""The viewer in a real headless Chromium (system package, software WebGL2), against the CPU reference renderer.
+
+Every wait is on a page condition (frames drawn, mode applied, socket state) with a timeout; nothing sleeps.
+Screenshots go to pytest's tmp dir (``viewer-screenshots*``); representative ones to docs/images/viewer-*.png.
+"""
+
+import shutil
+
+import numpy as np
+import pytest
+from echoguide.render import Camera, project, render, stereo_cameras, to_uint8
+from echoguide.web import WebServer
+
+from web_support import DOCS_IMAGES, capture, make_test_volume, save_shot, wait_rendered
+
+SIZE = (320, 240)
+FULL_SCALE = 255.0
+OVERLAYS_OFF = {"instrument": False, "target": False, "port": False, "slices": False}
+
+
+def open_viewer(page, server, size=SIZE):
+    page.goto(f"{server.url}?size={size[0]}x{size[1]}")
+    page.wait_for_function("window.echoguide !== undefined")
+    assert page.evaluate("window.echoguide.webgl2"), f"no WebGL2 in the test browser: {page.evaluate('window.echoguide.errors')}"
+
+
+def cpu_reference(volume, camera, settings):
+    r = render(volume, camera, transfer=settings.transfer_lut(), early_termination=True)
+    return to_uint8(r.image).astype(np.float64)
+
+
+def page_camera(page, name="mono"):
+    cams = {c["name"]: c for c in page.evaluate("window.echoguide.cameras()")}
+    c = cams[name]["camera"]
+    return Camera(tuple(c["eye_mm"]), tuple(c["look_at_mm"]), tuple(c["up"]), c["fov_y_deg"], c["width"], c["height"])
+
+
+def test_webgl_render_matches_cpu_reference(hub_server, page, test_volume, shots_dir):
+    hub, server = hub_server
+    hub.update_settings({"stereo_mode": "mono", "overlays": OVERLAYS_OFF})
+    hub.publish_volume(test_volume, frame_index=11)
+    open_viewer(page, server)
+    wait_rendered(page, frame_index=11, mode="mono")
+    img = capture(page)
+    cam = Camera.for_volume(test_volume, width=SIZE[0], height=SIZE[1])
+    # the page built exactly the reference camera
+    pc = page_camera(page)
+    np.testing.assert_allclose(pc.eye_mm, cam.eye_mm, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(pc.look_at_mm, cam.look_at_mm, rtol=0, atol=1e-9)
+    assert (pc.width, pc.height, pc.fov_y_deg) == (cam.width, cam.height, cam.fov_y_deg)
+    ref = cpu_reference(test_volume, cam, hub.settings)
+    gpu = img[:, :, 0].astype(np.float64)
+    assert np.array_equal(img[:, :, 0], img[:, :, 1]) and np.array_equal(img[:, :, 0], img[:, :, 2])  # grey
+    mad = np.mean(np.abs(gpu - ref)) / FULL_SCALE
+    print(f"over the non-black pixels: {100 * np.mean(np.abs(gpu - ref)[ref > 0]) / 255:.4f} %")
+    print(f"WebGL2 vs CPU reference: MAD {100 * mad:.4f} % of full scale ({np.mean(np.abs(gpu - ref)):.4f} grey levels), max {np.abs(gpu - ref).max():.0f} "
+          f"grey levels, mean image {ref.mean():.1f}")
+    assert ref.std() > 10 and (ref > 20).mean() > 0.05  # the reference itself is a real picture
+    assert mad < 0.02
+    save_shot(page, shots_dir, "cpu-match-webgl")
+    # a transfer-function change takes effect live and still matches the reference with the new LUT
+    before = page.evaluate("window.echoguide.renderCount")
+    hub.update_settings({"tissue_opacity": 0.06, "bright": [0.75, 0.95]})
+    wait_rendered(page, after_render=before)
+    gpu2 = capture(page)[:, :, 0].astype(np.float64)
+    ref2 = cpu_reference(test_volume, cam, hub.settings)
+    assert np.mean(np.abs(ref2 - ref)) > 2.0  # the new transfer function changes the picture...
+    assert np.mean(np.abs(gpu2 - ref2)) / FULL_SCALE < 0.02  # ...and the page follows it
+    from PIL import Image
+
+    side = np.concatenate([gpu, np.full((SIZE[1], 4), 128.0), ref, np.full((SIZE[1], 4), 128.0),
+                           np.abs(gpu - ref) * 8], axis=1)
+    Image.fromarray(side.clip(0, 255).astype(np.uint8)).save(shots_dir / "cpu-match.png")
+    DOCS_IMAGES.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(shots_dir / "cpu-match.png", DOCS_IMAGES / "viewer-cpu-match.png")  # WebGL2 | CPU | |diff| x 8
+
+
+def test_webgl_render_matches_cpu_on_simulated_heart(hub_server, page):
+    from echoguide.sim import make_scene
+
+    hub, server = hub_server
+    volume = make_scene("beating-heart", seed=3).simulate(0.3, 7).volume
+    hub.update_settings({"stereo_mode": "mono", "overlays": OVERLAYS_OFF})
+    hub.publish_volume(volume, frame_index=7)
+    open_viewer(page, server)
+    wait_rendered(page, frame_index=7, mode="mono")
+    gpu = capture(page)[:, :, 0].astype(np.float64)
+    ref = cpu_reference(volume, Camera.for_volume(volume, width=SIZE[0], height=SIZE[1]), hub.settings)
+    inside = ref > 0
+    mad = np.mean(np.abs(gpu - ref)) / FULL_SCALE
+    print(f"beating heart: MAD {100 * mad:.4f} % of full scale, {100 * np.mean(np.abs(gpu - ref)[inside]) / 255:.4f} % "
+          f"over the {inside.mean():.0%} non-black pixels, max {np.abs(gpu - ref).max():.0f} grey levels")
+    assert ref.std() > 10 and inside.mean() > 0.1
+    assert mad < 0.02
+
+
+def test_anaglyph_shows_red_cyan_disparity(hub_server, page, test_volume, shots_dir):
+    hub, server = hub_server
+    hub.update_settings({"stereo_mode": "anaglyph", "overlays": OVERLAYS_OFF, "eye_separation_mm": 63.0})
+    hub.publish_volume(test_volume, frame_index=3)
+    open_viewer(page, server)
+    wait_rendered(page, frame_index=3, mode="anaglyph")
+    img = capture(page).astype(np.float64)
+    red, green, blue = img[:, :, 0], img[:, :, 1], img[:, :, 2]
+    np.testing.assert_array_equal(green, blue)  # cyan = green + blue from the right eye
+    base = Camera.for_volume(test_volume, width=SIZE[0], height=SIZE[1])
+    left, right = stereo_cameras(base, viewing_distance_m=0.5, eye_separation_mm=63.0)
+    ref_l, ref_r = (cpu_reference(test_volume, c, hub.settings) for c in (left, right))
+    assert np.mean(np.abs(red - ref_l)) / FULL_SCALE < 0.02  # red channel = left eye
+    assert np.mean(np.abs(green - ref_r)) / FULL_SCALE < 0.02  # cyan channels = right eye
+    # there is disparity: the two eyes differ far more than the renderers do, with red and cyan fringes
+    eye_diff = np.mean(np.abs(red - green))
+    assert eye_diff > 3 * max(np.mean(np.abs(red - ref_l)), np.mean(np.abs(green - ref_r)), 0.3)
+    assert ((red - green) > 40).sum() > 30 and ((green - red) > 40).sum() > 30
+    save_shot(page, shots_dir, "anaglyph", docs=True)
+    # eye separation and viewing distance apply live: the red channel follows the new left eye
+    before = page.evaluate("window.echoguide.renderCount")
+    hub.update_settings({"eye_separation_mm": 20.0, "viewing_distance_m": 1.0})
+    wait_rendered(page, after_render=before)
+    img2 = capture(page).astype(np.float64)
+    left2, right2 = stereo_cameras(base, viewing_distance_m=1.0, eye_separation_mm=20.0)
+    assert np.mean(np.abs(img2[:, :, 0] - cpu_reference(test_volume, left2, hub.settings))) / FULL_SCALE < 0.02
+    assert np.mean(np.abs(img2[:, :, 1] - cpu_reference(test_volume, right2, hub.settings))) / FULL_SCALE < 0.02
+    assert np.mean(np.abs(img2[:, :, 0] - img2[:, :, 1])) < 0.5 * eye_diff  # less separation, less disparity
+    assert not page.errors
+
+
+def _blob_centroid(rgb, color, tol=40):
+    """Centroid [col, row] of the pixels within ``tol`` of an overlay colour (grey volume pixels never match)."""
+    d = np.abs(rgb[:, :, :3].astype(int) - np.asarray(color)[None, None, :]).max(axis=2)
+    rows, cols = np.nonzero(d <= tol)
+    assert rows.size >= 10, f"no overlay pixels of colour {color}"
+    return np.array([cols.mean(), rows.mean()]), rows.size
+
+
+def test_tip_overlay_lands_on_projected_tip(hub_server, page, test_volume, shots_dir):
+    hub, server = hub_server
+    tip = np.array([6.5, -1.0, 20.0])
+    hub.update_settings({"stereo_mode": "mono", "overlays": {"instrument": True, "target": False, "port": False,
+                                                             "slices": True}})
+    hub.publish_volume(test_volume, frame_index=5)
+    hub.publish_state({"frame_index": 5, "instrument": {"tip_mm": tip.tolist(), "direction": None,
+                                                        "status": "tracking"}})
+    open_viewer(page, server)
+    wait_rendered(page, frame_index=5, mode="mono")
+    page.wait_for_function("window.echoguide.projectTip() !== null")
+    img = capture(page)
+    cam = Camera.for_volume(test_volume, width=SIZE[0], height=SIZE[1])
+    (expected,), _ = project(cam, tip)
+    js = page.evaluate("window.echoguide.projectTip()")[0]["pixel"]
+    np.testing.assert_allclose(js, expected, atol=1e-3)  # the page's projection is the reference's
+    centroid, n = _blob_centroid(img, (255, 230, 40))
+    print(f"tip overlay centroid {centroid}, projected {expected}, {n} px")
+    assert np.linalg.norm(centroid - expected) < 2.0  # within a few pixels (disc of radius 4 px)
+    # now with the axis, target and port: the tip pixel itself carries the instrument colour
+    hub.update_settings({"overlays": {"target": True, "port": True}})
+    before = page.evaluate("window.echoguide.renderCount")
+    hub.publish_state({"frame_index": 5,
+                       "instrument": {"tip_mm": tip.tolist(), "direction": [-0.6, 0.0, -0.8], "status": "tracking"},
+                       "target": {"position_mm": [-6.0, 0.0, 30.0], "normal": [0, 0, -1], "direction1": [1, 0, 0],
+                                  "direction2": [0, 1, 0], "status": "tracking"},
+                       "robot": {"port_mm": [-20.0, 0.0, 8.0], "error_mm": 1.2, "status": "servo"}})
+    wait_rendered(page, after_render=before)
+    img = capture(page)
+    c, r = np.rint(expected).astype(int)
+    assert np.abs(img[r, c, :3].astype(int) - [255, 230, 40]).max() <= 40
+    save_shot(page, shots_dir, "overlays", docs=True)
+    # the settings panel's own controls reach the server and come back applied
+    page.locator("input[name='overlays.port']").uncheck()
+    page.locator("input[name=tissue_opacity]").fill("0.05")
+    page.wait_for_function("window.echoguide.settings.overlays.port === false"
+                           " && Math.abs(window.echoguide.settings.tissue_opacity - 0.05) < 1e-9")
+    assert hub.settings.overlays["port"] is False and hub.settings.tissue_opacity == pytest.approx(0.05)
+    assert page.locator("#tracking").inner_text().count("tracking") == 2 and "1.20 mm" in page.locator("#tracking").inner_text()
+    assert not page.errors
+
+
+def test_switching_stereo_modes(hub_server, page, test_volume, shots_dir):
+    hub, server = hub_server
+    tip = np.array([6.5, -1.0, 20.0])
+    hub.update_settings({"stereo_mode": "mono", "overlays": {"instrument": True, "target": False, "port": False}})
+    hub.publish_volume(test_volume, frame_index=8)
+    hub.publish_state({"frame_index": 8, "instrument": {"tip_mm": tip.tolist(), "direction": None}})
+    open_viewer(page, server, size=(480, 240))
+    wait_rendered(page, frame_index=8, mode="mono")
+    mono = capture(page)
+    # the page's own control (the radio button) -> POST /api/settings -> broadcast -> applied live
+    before = page.evaluate("window.echoguide.renderCount")
+    page.locator("input[name=stereo_mode][value=side-by-side]").check()
+    wait_rendered(page, mode="side-by-side", after_render=before)
+    assert hub.settings.stereo_mode == "side-by-side"
+    sbs = capture(page)
+    assert np.mean(np.abs(sbs.astype(float) - mono.astype(float))) > 2.0
+    # each half is that eye's view, 240 x 240, with the tip where the reference stereo cameras put it
+    left, right = stereo_cameras(Camera.for_volume(test_volume, width=240, height=240))
+    for cam, half, dx in ((left, sbs[:, :240], 0), (right, sbs[:, 240:], 240)):
+        (expected,), _ = project(cam, tip)
+        centroid, _ = _blob_centroid(half, (255, 230, 40))
+        assert np.linalg.norm(centroid - expected) < 2.0
+        vol_only = half[:, :, 0].astype(float)
+        ref = cpu_reference(test_volume, cam, hub.settings)
+        mask = np.abs(half[:, :, :3].astype(int) - [255, 230, 40]).max(axis=2) > 40  # leave out the overlay
+        assert np.mean(np.abs(vol_only - ref)[mask]) / FULL_SCALE < 0.02
+    save_shot(page, shots_dir, "side-by-side", docs=True)
+    # the server side (e.g. the pipeline or another viewer) switches to the anaglyph: pushed to the page
+    before = page.evaluate("window.echoguide.renderCount")
+    hub.update_settings({"stereo_mode": "anaglyph"})
+    wait_rendered(page, mode="anaglyph", after_render=before)
+    assert page.locator("input[name=stereo_mode][value=anaglyph]").is_checked()
+    ana = capture(page)
+    assert not np.array_equal(ana[:, :, 0], ana[:, :, 1])
+    before = page.evaluate("window.echoguide.renderCount")
+    page.evaluate("window.echoguide.setMode('mono')")
+    wait_rendered(page, mode="mono", after_render=before)
+    np.testing.assert_array_equal(capture(page), mono)  # back to the same mono picture
+    assert not page.errors
+
+
+def test_page_reconnects_after_server_restart(page, test_volume):
+    from echoguide.web import LiveHub
+
+    hub = LiveHub()
+    hub.update_settings({"stereo_mode": "mono", "overlays": OVERLAYS_OFF})
+    server = WebServer(hub, port=0).start()
+    port = server.port
+    try:
+        hub.publish_volume(test_volume, frame_index=1)
+        open_viewer(page, server, size=(160, 120))
+        wait_rendered(page, frame_index=1)
+    finally:
+        server.stop()
+    page.wait_for_function("!window.echoguide.connected.volumes && !window.echoguide.connected.state")
+    assert "reconnecting" in page.locator("#connection").inner_text()
+    hub2 = LiveHub()
+    hub2.update_settings({"stereo_mode": "mono", "overlays": OVERLAYS_OFF})
+    hub2.publish_volume(make_test_volume(frame_index=0), frame_index=777)
+    with WebServer(hub2, port=port):
+        page.wait_for_function("window.echoguide.lastFrameIndex === 777", timeout=30_000)
+        page.wait_for_function("window.echoguide.connected.volumes && window.echoguide.connected.state")
+        assert page.locator("#connection").inner_text() == "live"
+        assert page.evaluate("window.echoguide.connects.volumes") == 2
+
+
+def test_live_simulation_renders_beating_heart(hub_server, page, shots_dir):
+    from echoguide.web import SimulationFeed
+
+    hub, server = hub_server
+    hub.update_settings({"stereo_mode": "anaglyph"})
+    with SimulationFeed(hub, seed=1) as feed:
+        page.set_viewport_size({"width": 1280, "height": 820})
+        page.goto(server.url)
+        page.wait_for_function("window.echoguide && window.echoguide.frames >= 2", timeout=60_000)
+        first = page.evaluate("window.echoguide.lastFrameIndex")
+        page.wait_for_function(f"window.echoguide.frames >= 4 && window.echoguide.lastFrameIndex > {first}",
+                               timeout=60_000)
+        page.wait_for_function("window.echoguide.status && window.echoguide.status.viewer.sent > 0")
+        img = capture(page)
+        grey = img[:, :, :3].astype(float).mean(axis=2)
+        assert grey.std() > 10 and (grey > 30).mean() > 0.03  # a real, non-blank ray-cast image
+        assert page.evaluate("window.echoguide.projectTip()") is not None
+        save_shot(page, shots_dir, "demo", docs=True, full_page=True)
+        assert feed.error is None and feed.frames_published >= 4
+    st = server.status()
+    assert st["viewer"]["display_latency_ms"] is not None and st["hub"]["volumes_published"] >= 4
+    assert not page.errors
+
+
+def test_clear_message_without_webgl2(hub_server, page, test_volume):
+    hub, server = hub_server
+    page.add_init_script("""
+      const orig = HTMLCanvasElement.prototype.getContext;
+      HTMLCanvasElement.prototype.getContext = function (kind, ...rest) {
+        return kind === 'webgl2' ? null : orig.call(this, kind, ...rest);
+      };""")
+    hub.publish_state({"frame_index": 0, "instrument": {"status": "searching"}})
+    page.goto(server.url)
+    page.wait_for_function("window.echoguide !== undefined && window.echoguide.connected.state")
+    msg = page.locator("#message")
+    assert msg.is_visible() and "WebGL2 is not available" in msg.inner_text()
+    assert page.evaluate("window.echoguide.webgl2") is False
+    page.wait_for_function("document.querySelector('#tracking').textContent.includes('searching')")
+    assert not page.errors

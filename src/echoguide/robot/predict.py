@@ -1,0 +1,1007 @@
+"""Target motion prediction that cancels the imaging latency (issue 6; thesis 4.4, future work).
+
+The thesis' robot lagged the valve by 100-130 ms: a target measured in a
+volume is ~60 ms old when it reaches the controller, and the robot needs
+another 30-50 ms to respond. A :class:`Predictor` takes the late measurements
+(``update(t_s, position_mm)`` with ``t_s`` the acquisition time of the
+volume) and, optionally, R-peaks of the EKG as they happen
+(``observe_r_peak(t_s)``), and answers ``predict(t_s)`` for any future time:
+the caller asks for ``t_s = now + expected robot response delay``, so the
+horizon past the newest measurement follows the measured latency of each
+result instead of a constant.
+
+Predictors (:data:`PREDICTORS`, built by :func:`make_predictor`):
+
+``"none"`` -- :class:`NoPrediction`
+    The thesis' baseline: the newest measurement, zero velocity.
+``"fourier-ekf"`` -- :class:`FourierEKF`
+    A Fourier series of ``n_harmonics`` harmonics per axis in a cardiac
+    phase whose rate (the heart rate) and value are estimated online, jointly
+    with the coefficients, by an extended Kalman filter (in the style of
+    Yuen et al., IJRR 2009). Start-up by a batch least-squares search over
+    the heart rate; innovation gating; re-lock after rhythm disturbances.
+``"ekg-fourier"`` -- :class:`EKGAidedFourier`
+    The same model with the phase locked to R-peaks: phase ``k`` at the k-th
+    R-peak, the phase rate reset to a robust running RR estimate at every
+    R-peak and refined within the beat by the measurements, and no
+    contraction predicted while an R-peak is overdue.
+
+Model
+-----
+``p(t) = c + sum_h a_h cos(2 pi h theta(t)) + b_h sin(2 pi h theta(t))``,
+``h = 1 .. n_harmonics``, with ``c, a_h, b_h`` (3,)-vectors (mm) and
+``theta`` the phase in cycles. The EKF state is
+``[theta, omega, c_x, a_x1, b_x1, ..., c_y, ..., c_z, ...]`` (``omega`` =
+d theta / dt in cycles/s), size ``2 + 3 (1 + 2 n_harmonics)``; phase and
+rate follow a constant-rate model with white phase and rate noise, the
+coefficients random walks. Positions, velocities and accelerations are in
+the frame of the measurements (robot or us; mm, mm/s, mm/s^2).
+
+Real time
+---------
+``predict`` runs at up to 1 kHz: after every ``update`` the model is
+tabulated on a 1024-point phase grid (value and first two phase
+derivatives), so ``predict`` is a handful of float operations and a linear
+interpolation in pure Python (a few microseconds; interpolation error below
+0.01 mm for the 10-harmonic mitral template). ``update`` (25 Hz) costs one
+EKF step on a 50-70-dimensional state, well under a millisecond; the
+one-off start-up search (a batched least-squares fit over a heart-rate grid)
+takes a few milliseconds.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import math
+import numbers
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "PREDICTORS",
+    "EKGAidedFourier",
+    "FourierEKF",
+    "NoPrediction",
+    "Prediction",
+    "Predictor",
+    "make_predictor",
+]
+
+PREDICTORS = ("none", "fourier-ekf", "ekg-fourier")
+"""Names accepted by :func:`make_predictor`."""
+
+_TWO_PI = 2.0 * math.pi
+_TABLE_SIZE = 1024
+_HOLD_EPS = 0.02  # cycles before the next R-peak where an overdue beat waits
+_REFRACTORY_S = 0.15  # R-peaks closer than this to the previous one are ignored
+_RATE_RANGE_HZ = (0.5, 3.4)  # heart rates searched at start-up (30..204 bpm)
+_ACQUIRE_EVERY_S = 0.2  # start-up / re-acquisition attempts at most this often (s)
+_PRIOR_MM = 8.0  # prior sd (mm) of a first-harmonic coefficient at start-up; harmonic h: /h
+
+
+# --------------------------------------------------------------------------
+# results
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A predicted target state.
+
+    Attributes
+    ----------
+    t_s : float
+        The time the prediction is for (s).
+    position_mm : ndarray, shape (3,)
+        Predicted position (mm), in the frame of the measurements.
+    velocity_mm_s : ndarray, shape (3,)
+        Predicted velocity (mm/s), same frame; zero for a fallback.
+    acceleration_mm_s2 : ndarray, shape (3,)
+        Predicted acceleration (mm/s^2), same frame; zero for a fallback.
+    valid : bool
+        True when the position comes from the predictor's model. False for
+        a fallback: the newest measurement (a model that has not converged,
+        has lost lock, or has been without measurements for longer than its
+        ``max_gap_s``), or NaN before the first measurement.
+        :class:`NoPrediction` is valid as soon as it has a measurement.
+    """
+
+    t_s: float
+    position_mm: np.ndarray
+    velocity_mm_s: np.ndarray
+    acceleration_mm_s2: np.ndarray
+    valid: bool
+
+
+_NAN3 = (math.nan, math.nan, math.nan)
+
+
+def _prediction(t_s, p, v, a, valid):
+    return Prediction(t_s, np.array(p), np.array(v), np.array(a), valid)
+
+
+# --------------------------------------------------------------------------
+# validation
+
+
+def _time(value, name):
+    """A finite float time, else TypeError/ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number (s), got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return value
+
+
+def _position(value, name="position_mm"):
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be an array_like of 3 real numbers (mm)") from exc
+    if arr.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must be an array_like of 3 real numbers (mm), got dtype {arr.dtype}")
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), got {arr.shape}")
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite (no NaN or inf)")
+    return arr
+
+
+def _positive(value, name, *, allow_zero=False):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{name} must be finite and {'>=' if allow_zero else '>'} 0, got {value}")
+    return value
+
+
+def _count(value, name, lo, hi):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    value = int(value)
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} must be in [{lo}, {hi}], got {value}")
+    return value
+
+
+# --------------------------------------------------------------------------
+# interface
+
+
+class Predictor(abc.ABC):
+    """A target-motion predictor: late measurements in, predicted target state out.
+
+    Call :meth:`update` with each tracked target position and the acquisition
+    time of its volume (in any order of arrival; measurements older than the
+    newest are dropped), :meth:`observe_r_peak` when the EKG detects an
+    R-peak, and :meth:`predict` (up to 1 kHz, cheap) for the time the robot
+    will act, ``now + response delay``. No global state; one instance per
+    target.
+    """
+
+    name: str = ""
+
+    @abc.abstractmethod
+    def update(self, t_s, position_mm) -> bool:
+        """Add a measurement of the target.
+
+        Parameters
+        ----------
+        t_s : float
+            Acquisition time (s) of the volume the position was tracked in.
+        position_mm : array_like, shape (3,)
+            Tracked target position (mm), robot or us frame (any one frame).
+
+        Returns
+        -------
+        bool
+            True if the measurement was used; False if it was dropped (not
+            newer than the newest measurement, or rejected as an outlier).
+
+        Raises
+        ------
+        TypeError, ValueError
+            ``t_s`` not a finite real number; ``position_mm`` not 3 finite reals.
+        """
+
+    def observe_r_peak(self, t_s) -> bool:
+        """An R-peak the EKG detected at time ``t_s`` (s). Ignored by default.
+
+        Returns True if the predictor used it.
+        """
+        _time(t_s, "t_s")
+        return False
+
+    @abc.abstractmethod
+    def predict(self, t_s, *, now_s=None) -> Prediction:
+        """The predicted target state at time ``t_s`` (s).
+
+        Meant for ``t_s`` at or after the newest measurement; earlier times
+        return the model's estimate there. Deterministic: the same calls in
+        the same order give the same predictions.
+
+        Parameters
+        ----------
+        t_s : float
+            Time (s) to predict for, typically ``now + response delay``.
+        now_s : float, optional
+            The current time (s): R-peaks are known up to it. Only
+            :class:`EKGAidedFourier` uses it (to tell an overdue R-peak from
+            one still to come); default ``t_s - assumed_horizon_s``.
+        """
+
+    @abc.abstractmethod
+    def reset(self) -> None:
+        """Forget all measurements and R-peaks."""
+
+
+class NoPrediction(Predictor):
+    """The thesis' baseline: the newest measurement, zero velocity and acceleration.
+
+    ``valid`` is False (and the position NaN) only before the first
+    measurement.
+    """
+
+    name = "none"
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._t_last = -math.inf
+        self._p = _NAN3
+
+    def update(self, t_s, position_mm) -> bool:
+        t_s = _time(t_s, "t_s")
+        p = _position(position_mm)
+        if t_s <= self._t_last:
+            return False
+        self._t_last = t_s
+        self._p = (float(p[0]), float(p[1]), float(p[2]))
+        return True
+
+    def predict(self, t_s, *, now_s=None) -> Prediction:
+        t_s = _time(t_s, "t_s")
+        return _prediction(t_s, self._p, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), self._t_last > -math.inf)
+
+
+# --------------------------------------------------------------------------
+# the periodic model and its EKF
+
+
+def _basis(theta, n_harmonics):
+    """Basis ``[1, cos 2pi h theta, sin 2pi h theta, ...]`` and its theta-derivative, shape (1+2N,) each."""
+    h = np.arange(1, n_harmonics + 1)
+    ang = _TWO_PI * h * theta
+    c, s = np.cos(ang), np.sin(ang)
+    b = np.empty(1 + 2 * n_harmonics)
+    db = np.empty(1 + 2 * n_harmonics)
+    b[0], db[0] = 1.0, 0.0
+    b[1::2], b[2::2] = c, s
+    db[1::2], db[2::2] = -_TWO_PI * h * s, _TWO_PI * h * c
+    return b, db
+
+
+def _design(theta, n_harmonics):
+    """Design matrix, shape ``theta.shape + (1 + 2N,)``."""
+    theta = np.asarray(theta, dtype=np.float64)
+    h = np.arange(1, n_harmonics + 1)
+    ang = _TWO_PI * theta[..., None] * h
+    out = np.empty(theta.shape + (1 + 2 * n_harmonics,))
+    out[..., 0] = 1.0
+    out[..., 1::2] = np.cos(ang)
+    out[..., 2::2] = np.sin(ang)
+    return out
+
+
+def _phase_tables(n_harmonics):
+    """Basis value, d/dtheta and d2/dtheta2 on the table grid, each (M+1, 1+2N)."""
+    u = np.arange(_TABLE_SIZE + 1) / _TABLE_SIZE
+    h = np.arange(1, n_harmonics + 1)
+    w = _TWO_PI * h
+    b0 = _design(u, n_harmonics)
+    b1 = np.zeros_like(b0)
+    b2 = np.zeros_like(b0)
+    b1[:, 1::2], b1[:, 2::2] = -w * b0[:, 2::2], w * b0[:, 1::2]
+    b2[:, 1::2], b2[:, 2::2] = -(w**2) * b0[:, 1::2], -(w**2) * b0[:, 2::2]
+    return b0, b1, b2
+
+
+class _PeriodicEKF:
+    """EKF on ``[theta, omega, coef_x, coef_y, coef_z]``; coef = ``[c, a1, b1, ..., aN, bN]``."""
+
+    def __init__(self, n_harmonics, meas_var, q_theta, q_omega, q_offset, q_coef):
+        self.nh = n_harmonics
+        self.p = 1 + 2 * n_harmonics
+        self.n = 2 + 3 * self.p
+        self.R = meas_var * np.eye(3)
+        q_block = np.full(self.p, q_coef)
+        q_block[0] = q_offset
+        self.q = np.concatenate(([q_theta, q_omega], q_block, q_block, q_block))
+        self.x = np.zeros(self.n)
+        self.P = np.zeros((self.n, self.n))
+        self.t = math.nan
+
+    def init(self, t, theta, omega, coef, var_theta, var_omega, coef_cov):
+        """Start at time t. coef: (3, p); coef_cov: (p, p), shared by the axes."""
+        self.t = t
+        self.x[:] = 0.0
+        self.x[0], self.x[1] = theta, omega
+        self.x[2:] = coef.reshape(-1)
+        self.P[:] = 0.0
+        self.P[0, 0], self.P[1, 1] = var_theta, var_omega
+        for d in range(3):
+            s = slice(2 + d * self.p, 2 + (d + 1) * self.p)
+            self.P[s, s] = coef_cov
+
+    @property
+    def coef(self):
+        return self.x[2:].reshape(3, self.p)
+
+    def propagate(self, t, integrate=True):
+        """Advance to time t: ``x0 += x1 dt`` if ``integrate`` (phase and rate), random walks."""
+        dt = t - self.t
+        if dt <= 0.0:
+            return
+        P = self.P
+        if integrate:
+            self.x[0] += self.x[1] * dt
+            P[0, :] += dt * P[1, :]
+            P[:, 0] += dt * P[:, 1]
+        P[np.diag_indices(self.n)] += self.q * dt
+        self.t = t
+
+    def innovation(self, y, theta, j0, j1):
+        """Innovation (3,), measurement Jacobian (3, n), innovation covariance (3, 3).
+
+        ``theta`` is the phase at the measurement, ``j0, j1`` its derivatives
+        with respect to ``x[0]`` and ``x[1]``.
+        """
+        b, db = _basis(theta, self.nh)
+        C = self.coef
+        H = np.zeros((3, self.n))
+        g = C @ db
+        H[:, 0] = g * j0
+        H[:, 1] = g * j1
+        for d in range(3):
+            H[d, 2 + d * self.p : 2 + (d + 1) * self.p] = b
+        nu = y - C @ b
+        S = H @ self.P @ H.T + self.R
+        return nu, H, S
+
+    def correct(self, nu, H, S, r_scale=1.0, phase_only=False):
+        """Kalman correction; ``phase_only`` updates ``x[0], x[1]`` and keeps the coefficients."""
+        R = self.R
+        if r_scale != 1.0:
+            S = S + (r_scale - 1.0) * R
+            R = r_scale * R
+        PHt = self.P @ H.T
+        K = np.linalg.solve(S, PHt.T).T
+        if phase_only:  # coefficients as "consider" states: Joseph form with their gain zeroed
+            K[2:] = 0.0
+            IKH = np.eye(self.n) - K @ H
+            self.x += K @ nu
+            self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
+        else:
+            self.x += K @ nu
+            self.P -= K @ PHt.T
+        self.P = 0.5 * (self.P + self.P.T)
+
+    def inflate(self, var_theta, var_omega):
+        self.P[0, 0] += var_theta
+        self.P[1, 1] += var_omega
+
+
+def _ls_fit(theta, y, n_harmonics, sigma_mm, prior_mm=_PRIOR_MM):
+    """Bayesian least-squares Fourier fit at known phases.
+
+    Gaussian prior: offset free, harmonic ``h`` coefficients zero-mean with
+    standard deviation ``prior_mm / h`` (regularises a fit from few samples).
+    Returns coef (3, p), residual rms (mm) and the posterior covariance of
+    one axis' coefficients (p, p), shared by the three axes.
+    """
+    A = _design(theta, n_harmonics)
+    h = np.repeat(np.arange(1, n_harmonics + 1), 2)
+    prior_var = np.concatenate(([1e6], (prior_mm / h) ** 2))
+    J = A.T @ A / sigma_mm**2 + np.diag(1.0 / prior_var)
+    cov = np.linalg.inv(J)
+    cov = 0.5 * (cov + cov.T)
+    coef = (cov @ (A.T @ y) / sigma_mm**2).T
+    resid = y - A @ coef.T
+    return coef, float(np.sqrt(np.mean(np.sum(resid**2, axis=1) / 3.0))), cov
+
+
+def _search_rate(t, y, n_harmonics, span_cycles_min):
+    """Batch LS search of the fundamental frequency (Hz) of the samples; None if none fits."""
+    T = t[-1] - t[0]
+    tt = t - t[-1]
+    f_hi = min(_RATE_RANGE_HZ[1], 0.5 * len(t) / T / 2.0)  # at least 2 samples per period (per 2 harmonics)
+    f_lo = max(_RATE_RANGE_HZ[0], span_cycles_min / T)
+    if f_hi <= f_lo:
+        return None
+    nc = min(4, n_harmonics)
+    df = 1.0 / (6.0 * T * nc)
+    fs = np.arange(f_lo, f_hi, df)
+
+    def residuals(freqs, nh):
+        A = _design(freqs[:, None] * tt[None, :], nh)  # (G, n, p)
+        AtA = np.einsum("gni,gnj->gij", A, A)
+        AtA += 1e-6 * len(t) * np.eye(A.shape[-1])
+        Aty = np.einsum("gni,nd->gid", A, y)
+        coef = np.linalg.solve(AtA, Aty)
+        return float(np.sum(y * y)) - np.einsum("gid,gid->g", coef, Aty)
+
+    coarse = residuals(fs, nc)
+    f0 = fs[int(np.argmin(coarse))]
+    fine = np.linspace(f0 - 1.5 * df, f0 + 1.5 * df, 25)
+    fine = fine[(fine >= f_lo) & (fine <= f_hi)]
+    nh = n_harmonics
+    while nh > 1 and 2 * (1 + 2 * nh) > len(t):
+        nh -= 1
+    r = residuals(fine, nh)
+    return float(fine[int(np.argmin(r))])
+
+
+class _FourierBase(Predictor):
+    """Shared machinery of the Fourier-series predictors (EKF, gating, tables, fallback)."""
+
+    def __init__(self, *, n_harmonics=10, measurement_noise_mm=0.2, phase_noise=2e-4,
+                 rate_noise_hz=0.05, offset_noise_mm=0.3, coef_noise_mm=0.05, gate=25.0,
+                 max_rejections=3, max_gap_s=1.0, assumed_horizon_s=0.1):
+        self.n_harmonics = _count(n_harmonics, "n_harmonics", 1, 20)
+        self.measurement_noise_mm = _positive(measurement_noise_mm, "measurement_noise_mm")
+        self.phase_noise = _positive(phase_noise, "phase_noise", allow_zero=True)
+        self.rate_noise_hz = _positive(rate_noise_hz, "rate_noise_hz", allow_zero=True)
+        self.offset_noise_mm = _positive(offset_noise_mm, "offset_noise_mm", allow_zero=True)
+        self.coef_noise_mm = _positive(coef_noise_mm, "coef_noise_mm", allow_zero=True)
+        self.gate = _positive(gate, "gate")
+        self.max_rejections = _count(max_rejections, "max_rejections", 1, 1000)
+        self.max_gap_s = _positive(max_gap_s, "max_gap_s")
+        self.assumed_horizon_s = _positive(assumed_horizon_s, "assumed_horizon_s", allow_zero=True)
+        self._tables = _phase_tables(self.n_harmonics)
+        self.reset()
+
+    # ---- state
+
+    def reset(self) -> None:
+        self._ekf = _PeriodicEKF(self.n_harmonics, self.measurement_noise_mm**2, self.phase_noise,
+                                 self.rate_noise_hz**2, self.offset_noise_mm**2, self.coef_noise_mm**2)
+        self._buf = deque(maxlen=200)  # (t, y) of recent measurements
+        self._t_last = -math.inf
+        self._p_last = _NAN3
+        self._locked = False
+        self._rejections = 0
+        self._nis = 3.0  # running mean of the normalised innovation squared
+        self._tab = None
+        self.n_rejected = 0
+        self.n_relocks = 0
+        self._t_relock = -math.inf
+        self._t_next_try = -math.inf
+
+    @property
+    def locked(self) -> bool:
+        """True while the model is converged and used for predictions."""
+        return self._locked
+
+    def _make_table(self):
+        b0, b1, b2 = self._tables
+        C = self._ekf.coef
+        self._tab = np.hstack([b0 @ C.T, b1 @ C.T, b2 @ C.T]).tolist()
+        self._tab_theta = float(self._ekf.x[0])
+        self._tab_omega = float(self._ekf.x[1])
+        self._tab_t = self._ekf.t
+
+    def _unlock(self, why):
+        if self._locked:
+            logger.debug("%s: lost lock (%s)", self.name, why)
+        self._locked = False
+        self._tab = None
+
+    # ---- measurement
+
+    def update(self, t_s, position_mm) -> bool:
+        t_s = _time(t_s, "t_s")
+        y = _position(position_mm)
+        if t_s <= self._t_last:
+            return False
+        self._t_last = t_s
+        self._p_last = (float(y[0]), float(y[1]), float(y[2]))
+        self._buf.append((t_s, y))
+        if self._locked and t_s - self._ekf.t > self.max_gap_s:
+            self._unlock("measurement gap")
+        if not self._locked:
+            if t_s < self._t_next_try:
+                return False
+            self._t_next_try = t_s + _ACQUIRE_EVERY_S  # the batch start-up fit is the costly step
+            if self._acquire():
+                self._locked = True
+                self._rejections = 0
+                self._nis = 3.0
+                self._make_table()
+            return self._locked
+        self._advance(t_s)
+        self._before_correct()
+        nu, H, S = self._ekf.innovation(y, *self._theta_jac())
+        d2 = float(nu @ np.linalg.solve(S, nu))
+        accepted = True
+        if d2 > self.gate:
+            self._rejections += 1
+            self.n_rejected += 1
+            if self._rejections < self.max_rejections:
+                accepted = False
+            else:  # persistent: the rhythm changed, not an outlier -- re-lock on the phase
+                self._relock()
+                nu, H, S = self._ekf.innovation(y, *self._theta_jac())
+                d2 = float(nu @ np.linalg.solve(S, nu))
+        if accepted:
+            self._rejections = 0
+            self._ekf.correct(nu, H, S, r_scale=max(1.0, d2 / self.gate), phase_only=self._irregular())
+        self._nis += 0.1 * (min(d2, 100.0) - self._nis)
+        if self._nis > 4.0 * self.gate:
+            self._unlock("innovations persistently large")
+        else:
+            self._make_table()
+        return accepted
+
+    def _relock(self):
+        om = self._ekf.x[1]
+        self._ekf.inflate(0.05**2, (0.1 * om) ** 2)
+        self.n_relocks += 1
+        self._t_relock = self._ekf.t
+
+    def _irregular(self):
+        """True while the rhythm is disturbed: the template is then not learned from the data."""
+        # one beat after a re-lock: learn phase and rate, not the template
+        return self._ekf.t - self._t_relock < 1.0 / max(self._ekf.x[1], 0.3)
+
+    def _advance(self, t_s):
+        self._ekf.propagate(t_s)
+
+    def _before_correct(self):
+        """Hook run after the propagation to a measurement, before its EKF correction."""
+
+    def _theta_jac(self):
+        """Phase at the EKF's time and its derivatives with respect to x[0], x[1]."""
+        return float(self._ekf.x[0]), 1.0, 0.0
+
+    # ---- prediction
+
+    def _evaluate(self, t_s, theta, rate):
+        tab = self._tab
+        u = (theta - math.floor(theta)) * _TABLE_SIZE
+        i = int(u)
+        if i >= _TABLE_SIZE:
+            i = _TABLE_SIZE - 1
+        w = u - i
+        a, b = tab[i], tab[i + 1]
+        w0 = 1.0 - w
+        r2 = rate * rate
+        return _prediction(
+            t_s,
+            (a[0] * w0 + b[0] * w, a[1] * w0 + b[1] * w, a[2] * w0 + b[2] * w),
+            ((a[3] * w0 + b[3] * w) * rate, (a[4] * w0 + b[4] * w) * rate, (a[5] * w0 + b[5] * w) * rate),
+            ((a[6] * w0 + b[6] * w) * r2, (a[7] * w0 + b[7] * w) * r2, (a[8] * w0 + b[8] * w) * r2),
+            True,
+        )
+
+    def _fallback(self, t_s):
+        return _prediction(t_s, self._p_last, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), False)
+
+    def predict(self, t_s, *, now_s=None) -> Prediction:
+        t_s = _time(t_s, "t_s")
+        if self._tab is None or t_s - self._tab_t > self.max_gap_s:
+            return self._fallback(t_s)
+        theta, rate = self._phase_at(t_s, now_s)
+        return self._evaluate(t_s, theta, rate)
+
+    def _phase_at(self, t_s, now_s):
+        return self._tab_theta + self._tab_omega * (t_s - self._tab_t), self._tab_omega
+
+    @abc.abstractmethod
+    def _acquire(self) -> bool:
+        """Try to initialise the EKF from the buffered measurements."""
+
+
+class FourierEKF(_FourierBase):
+    """Fourier-series motion model with heart rate, phase and coefficients estimated by an EKF.
+
+    Parameters
+    ----------
+    n_harmonics : int
+        Harmonics per axis (default 10: the mitral motion has content up to
+        ~10x the heart rate). Fewer are fitted while the data are too few.
+    measurement_noise_mm : float
+        Standard deviation (mm) of the tracking noise per axis (default 0.2).
+    phase_noise : float
+        Phase random-walk intensity (cycles^2/s, default 2e-4).
+    rate_noise_hz : float
+        Heart-rate random walk (Hz/sqrt(s), default 0.05).
+    offset_noise_mm, coef_noise_mm : float
+        Random walks (mm/sqrt(s)) of the mean position (default 0.3) and of
+        each Fourier coefficient (default 0.05).
+    gate : float
+        Innovation gate on the squared Mahalanobis distance (3 dof, default
+        25, p ~ 1.5e-5 for a consistent filter). A gated measurement is
+        dropped; after ``max_rejections`` (default 3) in a row the rhythm is
+        taken to have changed: the phase and rate covariances are inflated
+        and the measurement used (re-lock).
+    max_gap_s : float
+        Without measurements for this long (default 1 s), predictions fall
+        back to the newest measurement and the model re-acquires.
+    acquire_s : float
+        Data span (s) the start-up search needs (default 2.5 s); at least
+        1.5 periods of the found rate must be in it.
+    assumed_horizon_s : float
+        Unused here (see :class:`EKGAidedFourier`).
+
+    Notes
+    -----
+    Start-up: once ``acquire_s`` of measurements are buffered, a batch
+    least-squares fit of a 4-harmonic series on a grid of heart rates
+    (30-204 bpm) picks the rate, which is refined with the full series; the
+    EKF starts from that fit. Until then, and whenever lock is lost
+    (measurement gap; running mean of the normalised innovation squared
+    above ``4 * gate``), predictions are the newest measurement with
+    ``valid=False``.
+    """
+
+    name = "fourier-ekf"
+
+    def __init__(self, *, acquire_s=2.5, **kwargs):
+        self.acquire_s = _positive(acquire_s, "acquire_s")
+        super().__init__(**kwargs)
+
+    def _acquire(self) -> bool:
+        if len(self._buf) < 12:
+            return False
+        t_end = self._buf[-1][0]
+        pts = [(t, y) for t, y in self._buf if t >= t_end - max(self.acquire_s, 4.0)]
+        t = np.array([p[0] for p in pts])
+        if t[-1] - t[0] < self.acquire_s:
+            return False
+        y = np.array([p[1] for p in pts])
+        f = _search_rate(t, y, self.n_harmonics, 1.5)
+        if f is None:
+            return False
+        return self._init_from_fit(f * (t - t[-1]), y, t[-1], f)
+
+    def _init_from_fit(self, theta, y, t_end, f):
+        nh = self.n_harmonics
+        while nh > 1 and 1.5 * (1 + 2 * nh) > len(theta):
+            nh -= 1
+        sig = self.measurement_noise_mm
+        coef_nh, rms, cov_nh = _ls_fit(theta, y, nh, sig)
+        motion_rms = float(np.sqrt(np.mean(np.sum((y - y.mean(0)) ** 2, axis=1) / 3.0)))
+        if motion_rms < 3.0 * sig or rms > max(2.0 * sig, 0.25 * motion_rms):
+            return False  # no periodic motion to predict, or it does not fit
+        p = 1 + 2 * self.n_harmonics
+        q = coef_nh.shape[1]
+        coef = np.zeros((3, p))
+        coef[:, :q] = coef_nh
+        cov = np.diag(np.concatenate(([0.0], (_PRIOR_MM / np.repeat(np.arange(1, self.n_harmonics + 1), 2)) ** 2)))
+        cov[:q, :q] = cov_nh
+        theta_end = float(theta[-1])
+        self._ekf.init(t_end, theta_end, f, coef, 0.01**2, (0.03 * f) ** 2, cov)
+        return True
+
+
+def _warp(tau, rr, systole_s_at_60bpm):
+    """Phase within a beat at ``tau`` s after its R-peak, for a beat of ``rr`` s.
+
+    Two linear segments: systole, lasting ``systole_s_at_60bpm * sqrt(rr / 1 s)``
+    (Bazett-like: systole barely changes with the heart rate), spans phase
+    ``[0, sigma)`` with ``sigma = systole_s_at_60bpm / 1 s`` (so phase equals
+    time at 60 bpm); diastole fills the rest of the beat. ``None``: phase
+    linear in time, ``tau / rr``. Capped at ``1 - _HOLD_EPS`` (end-diastole)
+    for an overdue beat. Returns ``(phase, d phase/d tau, d phase/d rr)``.
+    """
+    tau = max(0.0, tau)
+    if systole_s_at_60bpm is None:
+        w, w_tau, w_rr = tau / rr, 1.0 / rr, -tau / (rr * rr)
+    else:
+        sigma = systole_s_at_60bpm
+        ts = systole_s_at_60bpm * math.sqrt(rr)
+        dts = 0.5 * ts / rr
+        if ts > 0.8 * rr:
+            ts, dts = 0.8 * rr, 0.8
+        if tau < ts:
+            w = sigma * tau / ts
+            w_tau, w_rr = sigma / ts, -w * dts / ts
+        else:
+            d = rr - ts
+            n = tau - ts
+            w = sigma + (1.0 - sigma) * n / d
+            w_tau = (1.0 - sigma) / d
+            w_rr = (1.0 - sigma) * (-dts * d - n * (1.0 - dts)) / (d * d)
+    if w >= 1.0 - _HOLD_EPS:
+        return 1.0 - _HOLD_EPS, 0.0, 0.0
+    return w, w_tau, w_rr
+
+
+def _warp_array(tau, rr, systole_s_at_60bpm):
+    """Vectorised phase of :func:`_warp` only; ``tau`` (n,), ``rr`` (g, 1) -> (g, n)."""
+    tau = np.maximum(tau, 0.0)
+    if systole_s_at_60bpm is None:
+        w = tau / rr
+    else:
+        sigma = systole_s_at_60bpm
+        ts = np.minimum(systole_s_at_60bpm * np.sqrt(rr), 0.8 * rr)
+        w = np.where(tau < ts, sigma * tau / ts, sigma + (1.0 - sigma) * (tau - ts) / (rr - ts))
+    return np.minimum(w, 1.0 - _HOLD_EPS)
+
+
+_RR_GRID = np.exp(np.linspace(math.log(0.45), math.log(1.8), 81))  # relative beat lengths searched
+
+
+class EKGAidedFourier(_FourierBase):
+    """Fourier-series motion model phase-locked to the EKG's R-peaks.
+
+    The motion is modelled as a function of the time since the last R-peak
+    and of the length of the beat: phase ``k + W(t - r_k; RR_k) + delta`` in
+    beat ``k`` (R-peak at ``r_k``), with ``W`` the two-segment warp of
+    :func:`_warp` (systole of nearly constant duration, diastole filling the
+    rest) and the Fourier series of :class:`FourierEKF` in that phase. The
+    EKF state is ``[delta, RR_k, coefficients]``: at each R-peak ``delta``
+    is reset to 0 (a premature beat simply starts the next cycle early) and
+    ``RR_k`` to its prior, the median of the last five RR intervals (robust
+    to a premature beat and its compensatory pause) with a standard
+    deviation from their spread (at least 3 %); within the beat the
+    measurements refine ``RR_k`` -- a short beat shows in a fast systolic
+    upstroke long before its R-peak ends it. A beat longer than ``RR_k``
+    waits at end-diastole instead of predicting a contraction that has not
+    been triggered; the next contraction is anticipated only while the
+    expected R-peak is not yet overdue at ``now_s``.
+
+    Causal: only R-peaks already observed (and measurements) are used.
+    R-peaks arrive in real time, measurements ~60 ms late; an R-peak newer
+    than the newest measurement phase-locks predictions at once and enters
+    the EKF when the measurements catch up.
+
+    Parameters
+    ----------
+    systole_s_at_60bpm : float or None
+        Duration of systole (s) in a 1 s beat, scaled by ``sqrt(RR)``
+        (default 0.35 s, the textbook electromechanical systole); None for a
+        phase linear in the time since the R-peak.
+    r_peak_jitter_s : float
+        Standard deviation (s) of the R-peak detection time (default 0.005).
+    rr_noise_s : float
+        Random walk (s/sqrt(s)) of the current beat's RR within the beat
+        (default 0.02).
+    overdue_tolerance_s : float
+        An R-peak is overdue this long (s) after its expected time (default
+        0.03).
+    assumed_horizon_s : float
+        ``now_s`` when :meth:`predict` is not given it is
+        ``t_s - assumed_horizon_s`` (default 0.1 s). Pass ``now_s`` for the
+        best handling of late beats.
+    **kwargs
+        As for :class:`FourierEKF` (``n_harmonics``, noises, ``gate``, ...;
+        ``phase_noise`` is the random walk of ``delta``).
+
+    Notes
+    -----
+    Start-up: after two R-peaks and measurements covering every sixteenth of
+    the cycle (and at least 1.5 samples per coefficient), a Bayesian
+    least-squares fit at the R-peak phases (over the actual RR of completed
+    beats) starts the EKF. Without R-peaks it never locks (use
+    :class:`FourierEKF`).
+    """
+
+    name = "ekg-fourier"
+
+    def __init__(self, *, systole_s_at_60bpm=0.35, r_peak_jitter_s=0.005, rr_noise_s=0.02,
+                 overdue_tolerance_s=0.03, **kwargs):
+        if systole_s_at_60bpm is not None:
+            systole_s_at_60bpm = _positive(systole_s_at_60bpm, "systole_s_at_60bpm")
+            if systole_s_at_60bpm >= 0.8:
+                raise ValueError(f"systole_s_at_60bpm must be < 0.8 s, got {systole_s_at_60bpm}")
+        self.systole_s_at_60bpm = systole_s_at_60bpm
+        self.r_peak_jitter_s = _positive(r_peak_jitter_s, "r_peak_jitter_s")
+        self.rr_noise_s = _positive(rr_noise_s, "rr_noise_s", allow_zero=True)
+        self.overdue_tolerance_s = _positive(overdue_tolerance_s, "overdue_tolerance_s", allow_zero=True)
+        super().__init__(**kwargs)
+
+    def reset(self) -> None:
+        super().reset()
+        self._ekf.q[1] = self.rr_noise_s**2
+        self._peaks = deque(maxlen=12)  # observed R-peak times
+        self._n_peaks = 0  # R-peaks observed in all; the k-th (0-based) has phase k
+        self._rr = math.nan  # prior RR of a new beat (s)
+        self._rr_sd = math.nan
+        self._beat = -1  # index of the beat the EKF is in
+        self._r_beat = math.nan  # its R-peak time
+
+    # ---- R-peaks
+
+    def observe_r_peak(self, t_s) -> bool:
+        t_s = _time(t_s, "t_s")
+        if self._peaks and t_s < self._peaks[-1] + _REFRACTORY_S:
+            return False
+        self._peaks.append(t_s)
+        self._n_peaks += 1
+        if len(self._peaks) >= 2:
+            rr = np.diff(np.array(self._peaks))
+            med = float(np.median(rr[-5:]))
+            recent = rr[-8:]
+            recent = recent[np.abs(recent - med) <= 0.25 * med]  # sinus intervals only
+            spread = 1.4826 * float(np.median(np.abs(recent - np.median(recent)))) / med if len(recent) else 0.0
+            self._rr = med
+            self._rr_sd = med * min(max(spread, 0.03), 0.3)
+        return True
+
+    def _pending(self, t_from, t_to):
+        """Observed R-peaks (global index, time) after beat ``self._beat`` with t_from < r <= t_to."""
+        first = self._n_peaks - len(self._peaks)
+        return [(first + j, r) for j, r in enumerate(self._peaks)
+                if t_from < r <= t_to and first + j > self._beat]
+
+    # ---- EKF with R-peak events
+
+    def _advance(self, t_s):
+        ekf = self._ekf
+        for k, r in self._pending(ekf.t, t_s):
+            ekf.propagate(r, integrate=False)
+            self._apply_peak(k, r)
+        ekf.propagate(t_s, integrate=False)
+        ekf.x[1] = max(ekf.x[1], 0.2)
+
+    def _apply_peak(self, k, r):
+        ekf = self._ekf
+        ekf.x[0] = 0.0
+        ekf.x[1] = self._rr
+        for i in (0, 1):
+            ekf.P[i, :] = 0.0
+            ekf.P[:, i] = 0.0
+        ekf.P[0, 0] = (self.r_peak_jitter_s / self._rr) ** 2
+        ekf.P[1, 1] = self._rr_sd**2
+        self._beat = k
+        self._r_beat = r
+
+    def _check_beat_length(self):
+        """Robust search of the current beat's length over a grid; resets the EKF's RR if far better.
+
+        The EKF refines RR only locally; a beat much shorter than expected
+        (the one a premature R-peak will end) or longer (a compensatory
+        pause) shows as a systolic upstroke or an E wave well off the
+        predicted time. The cost is the clipped squared normalised residual
+        of the measurements since the R-peak (robust to tracking outliers)
+        plus a clipped Gaussian prior on RR.
+        """
+        ekf = self._ekf
+        r0 = self._r_beat
+        pts = [(t, y) for t, y in self._buf if t > r0]
+        if len(pts) < 3:
+            return
+        nu, _, S = ekf.innovation(pts[-1][1], *self._theta_jac())
+        if float(nu @ np.linalg.solve(S, nu)) < 4.0:
+            return  # the EKF is not surprised: no search
+        tau = np.array([p[0] for p in pts]) - r0
+        y = np.array([p[1] for p in pts])
+        rr_now = float(ekf.x[1])
+        cand = np.concatenate(([rr_now], self._rr * _RR_GRID))[:, None]
+        theta = _warp_array(tau, cand, self.systole_s_at_60bpm)
+        theta[0] += float(ekf.x[0])
+        model = _design(self._beat + theta, self.n_harmonics) @ ekf.coef.T  # (g, n, 3)
+        r2 = np.sum((model - y) ** 2, axis=2) / self.measurement_noise_mm**2
+        z2 = ((cand[:, 0] - self._rr) / self._rr_sd) ** 2
+        cost = np.sum(np.minimum(r2, 25.0), axis=1) + np.minimum(z2, 16.0)
+        best = int(np.argmin(cost))
+        if best and cost[0] - cost[best] > 16.0:
+            ekf.x[0] = 0.0
+            ekf.x[1] = float(cand[best, 0])
+            for i in (0, 1):
+                ekf.P[i, :] = 0.0
+                ekf.P[:, i] = 0.0
+            ekf.P[0, 0] = (self.r_peak_jitter_s / self._rr) ** 2
+            ekf.P[1, 1] = (0.02 * ekf.x[1]) ** 2
+            self.n_relocks += 1
+
+    def _theta_jac(self):
+        ekf = self._ekf
+        w, _, w_rr = _warp(ekf.t - self._r_beat, float(ekf.x[1]), self.systole_s_at_60bpm)
+        theta = w + float(ekf.x[0])
+        if theta >= 1.0 - _HOLD_EPS:
+            return self._beat + 1.0 - _HOLD_EPS, 0.0, 0.0
+        return self._beat + theta, 1.0, w_rr
+
+    def _before_correct(self):
+        self._check_beat_length()
+
+    def _irregular(self):
+        # a beat much shorter or longer than the sinus RR (premature beat, compensatory pause)
+        return abs(self._ekf.x[1] - self._rr) > max(0.15 * self._rr, 2.0 * self._rr_sd)
+
+    def _relock(self):
+        # the phase is pinned by R-peaks: loosen the beat's length and offset
+        self._ekf.inflate(0.02**2, (0.2 * self._ekf.x[1]) ** 2)
+        self.n_relocks += 1
+
+    def _make_table(self):
+        super()._make_table()
+        self._tab_beat = self._beat
+        self._tab_r = self._r_beat
+
+    def _acquire(self) -> bool:
+        if len(self._peaks) < 2 or not math.isfinite(self._rr):
+            return False
+        peaks = np.array(self._peaks)
+        t = np.array([p[0] for p in self._buf])
+        y = np.array([p[1] for p in self._buf])
+        keep = t >= peaks[0]
+        t, y = t[keep], y[keep]
+        p = 1 + 2 * self.n_harmonics
+        if len(t) < 1.5 * p:
+            return False
+        j = np.searchsorted(peaks, t, side="right") - 1
+        rr = np.append(np.diff(peaks), self._rr)
+        sys60 = self.systole_s_at_60bpm
+        w = np.array([_warp(ti - peaks[ji], rr[ji], sys60)[0] for ti, ji in zip(t, j)])
+        if len(np.unique(np.floor(w * 16).astype(int))) < 16:
+            return False
+        first = self._n_peaks - len(self._peaks)
+        sig = self.measurement_noise_mm
+        coef, rms, cov = _ls_fit(first + j + w, y, self.n_harmonics, sig)
+        motion_rms = float(np.sqrt(np.mean(np.sum((y - y.mean(0)) ** 2, axis=1) / 3.0)))
+        if motion_rms < 3.0 * sig or rms > max(2.0 * sig, 0.25 * motion_rms):
+            return False
+        jl = int(j[-1])
+        self._ekf.init(float(t[-1]), 0.0, float(rr[jl]), coef,
+                       (self.r_peak_jitter_s / self._rr) ** 2, self._rr_sd**2, cov)
+        self._beat = first + jl
+        self._r_beat = float(peaks[jl])
+        return True
+
+    # ---- prediction
+
+    def _phase_at(self, t_s, now_s):
+        sys60 = self.systole_s_at_60bpm
+        k_new = self._n_peaks - 1
+        if k_new > self._tab_beat and t_s >= self._peaks[-1]:
+            # an R-peak newer than the EKF's beat: phase-lock to it now
+            k, r, delta, rr = k_new, self._peaks[-1], 0.0, self._rr
+        else:
+            k, r, delta, rr = self._tab_beat, self._tab_r, self._tab_theta, self._tab_omega
+        tau = t_s - r
+        if tau < rr:
+            w, w_tau, _ = _warp(tau, rr, sys60)
+            theta = w + delta
+            if theta >= 1.0 - _HOLD_EPS:
+                return k + 1.0 - _HOLD_EPS, 0.0
+            return k + theta, w_tau
+        # past the expected end of the beat: its R-peak has not been observed
+        r_expected = r + rr
+        now = t_s - self.assumed_horizon_s if now_s is None else now_s
+        if now <= r_expected + self.overdue_tolerance_s:
+            w, w_tau, _ = _warp(t_s - r_expected, self._rr, sys60)
+            return k + 1.0 + w, w_tau  # anticipate the contraction
+        return k + 1.0 - _HOLD_EPS, 0.0  # overdue: wait at end-diastole
+
+
+def make_predictor(name: str, **kwargs) -> Predictor:
+    """Build a predictor by name.
+
+    Parameters
+    ----------
+    name : {"none", "fourier-ekf", "ekg-fourier"}
+        See :data:`PREDICTORS`.
+    **kwargs
+        Keyword options of the predictor's class.
+
+    Returns
+    -------
+    Predictor
+    """
+    if not isinstance(name, str):
+        raise TypeError(f"name must be a str, got {type(name).__name__}")
+    classes = {"none": NoPrediction, "fourier-ekf": FourierEKF, "ekg-fourier": EKGAidedFourier}
+    if name not in classes:
+        raise ValueError(f"name must be one of {PREDICTORS}, got {name!r}")
+    return classes[name](**kwargs)

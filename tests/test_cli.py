@@ -36,7 +36,7 @@ def test_simulate_rejects_bad_output_name(capsys):
 
 
 def test_demo_runs(tmp_path, capsys):
-    rc = main(["demo", "--out", str(tmp_path), "--seconds", "0.2", "--quiet"])
+    rc = main(["demo", "--offline", "--out", str(tmp_path), "--seconds", "0.2", "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "demo.seq.nrrd" in text and "preview" in text

@@ -133,6 +133,18 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    if not args.offline:
+        from echoguide.demo import run_demo
+
+        m = run_demo(host=args.host, port=args.port, bpm=args.bpm, seed=args.seed, predictor=args.predictor,
+                     duration_s=args.duration, headless=args.headless, print_metrics=not (args.quiet or args.json))
+        if args.json:
+            print(json.dumps(m, allow_nan=False, default=_json_default))
+        return 0
+    return _offline_demo(args)
+
+
+def _offline_demo(args) -> int:
     from echoguide.sim import BeatingHeartScene
 
     out_dir = Path(args.out)
@@ -341,12 +353,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"echoguide {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="simulate a short beating-heart sequence, write it with a preview, track it")
-    d.add_argument("--out", default="echoguide-out", help="output folder (default: ./echoguide-out)")
-    d.add_argument("--seconds", type=float, default=2.0, help="length of the sequence (default 2 s)")
+    d = sub.add_parser("demo", help="the closed loop in real time on the simulator, with the browser viewer",
+                       description="Runs the simulated servo tank in real time (25 volumes/s, both trackers, "
+                                   "registration, EKG-aided prediction, 1 kHz control of a simulated robot), serves "
+                                   "the stereo viewer and prints live metrics; Ctrl-C stops. --offline instead "
+                                   "simulates a short beating-heart recording, tracks it and writes the files.")
+    d.add_argument("--host", default="127.0.0.1", help="viewer address (default 127.0.0.1)")
+    d.add_argument("--port", type=int, default=8000, help="viewer port (default 8000; 0 picks a free one)")
     d.add_argument("--bpm", type=float, default=60.0)
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--predictor", default="ekg-fourier", help="none, fourier-ekf or ekg-fourier (default)")
+    d.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    d.add_argument("--headless", action="store_true", help="no viewer")
+    d.add_argument("--json", action="store_true", help="print the final metrics as one JSON object")
+    d.add_argument("--offline", action="store_true", help="the recording demo (files, no viewer)")
+    d.add_argument("--out", default="echoguide-out", help="--offline: output folder (default: ./echoguide-out)")
+    d.add_argument("--seconds", type=float, default=2.0, help="--offline: length of the sequence (default 2 s)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar / metrics lines")
     d.set_defaults(func=_cmd_demo)
 
     s = sub.add_parser("simulate", help="simulate a scene into a Slicer .seq.nrrd recording",

@@ -442,11 +442,14 @@ class ServoMetrics:
         return {k: (r(v) if not isinstance(v, tuple) else [r(x) for x in v]) for k, v in self.__dict__.items()}
 
 
-def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None) -> ServoMetrics:
+def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None,
+                  max_lag_s: float = 0.5) -> ServoMetrics:
     """Tip-to-target error (true tip vs true target plus offset, 3-D norm), lag and tracking figures.
 
     ``lag_ms``: the delay of the tip's motion along the target's axis of travel
-    behind the target's, by cross-correlation. ``target_*``: the tracked
+    behind the target's, by cross-correlation, searched within ``max_lag_s``
+    (keep it under half a motion period: the correlation of periodic motion
+    peaks again one period away). ``target_*``: the tracked
     target against the true target at the acquisition time of its volume
     (the tracker's own accuracy; the 60 ms delay shows in the lag instead).
     """
@@ -458,7 +461,7 @@ def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None) 
     en = np.linalg.norm(e, axis=1)
     axis = run.motion_axis_robot
     dt = 1.0 / run.timing.control_hz
-    lag = lag_by_xcorr_s(run.desired_tip_mm[m] @ axis, run.tip_mm[m] @ axis, dt)
+    lag = lag_by_xcorr_s(run.desired_tip_mm[m] @ axis, run.tip_mm[m] @ axis, dt, max_lag_s=max_lag_s)
     vm = (run.volume_t_s >= start_s) & (run.volume_t_s <= end_s)
     te = np.linalg.norm(run.target_us_mm[vm] - run.target_true_us_mm[vm], axis=1)
     tf = np.isfinite(te)
@@ -671,23 +674,32 @@ class RealtimeServo:
             self._publish_state(t_acq, truth, target=pose)
 
     def _publish_state(self, t_acq, truth, target=None) -> None:
+        """Report the newest poses in the us frame (the schema of :mod:`echoguide.web.hub`)."""
         if self.on_state is None:
             return
         with self._lock:
-            wrist = self.robot.read().wrist_mm if not hasattr(self.robot, "true_wrist_mm") else self.robot.true_wrist_mm
+            wrist = self.robot.true_wrist_mm if hasattr(self.robot, "true_wrist_mm") else self.robot.read().wrist_mm
             est = self.servo.registration_estimate
+            registered = self.servo.registered
         inst = self._instrument
-        state = {"t_s": self.now(), "acquired_s": t_acq,
-                 "instrument": None if inst is None or not inst.found else
-                 {"tip_mm": inst.tip_mm.tolist(), "direction": inst.direction.tolist(), "status": inst.status},
-                 "registered": est is not None}
-        if target is not None and target.found:
-            state["target"] = {"position_mm": target.position_mm.tolist(), "normal": target.normal.tolist(),
+        state = {"t_s": float(t_acq), "frame_index": None if truth is None else int(truth.frame_index),
+                 "source": "pipeline", "registered": registered}
+        if inst is not None:
+            state["instrument"] = {"tip_mm": None if not inst.found else inst.tip_mm.tolist(),
+                                   "direction": None if not inst.found else inst.direction.tolist(),
+                                   "status": inst.status}
+        if target is not None:
+            state["target"] = {"position_mm": target.position_mm.tolist() if target.found else None,
+                               "normal": target.normal.tolist() if target.found else None,
                                "status": target.status}
         if est is not None:
             us_from_robot = geometry.invert_transform(est.robot_from_us)
-            state["port_us_mm"] = geometry.apply_transform(us_from_robot, self.rig.kinematics.port_mm).tolist()
-            state["wrist_us_mm"] = geometry.apply_transform(us_from_robot, wrist).tolist()
+            tip_us = geometry.apply_transform(us_from_robot, self.rig.kinematics.tip_for_wrist(wrist))
+            with self._metrics_lock:
+                err = self.errors_mm[-1] if self.errors_mm else None
+            state["robot"] = {"port_mm": geometry.apply_transform(us_from_robot, self.rig.kinematics.port_mm).tolist(),
+                              "tip_mm": tip_us.tolist(), "error_mm": err,
+                              "status": "registered" if registered else "registering"}
         self.on_state(state)
 
     def _control(self) -> None:
@@ -695,6 +707,8 @@ class RealtimeServo:
         next_t = self.now()
         last = next_t
         k = 0
+        peaks = self.rig.r_peaks_s if self.rig.r_peaks_s is not None else np.empty(0)
+        i_peak = int(np.searchsorted(peaks, next_t))
         while not self._stop.is_set():
             next_t += dt
             wait = next_t - self.now()
@@ -708,6 +722,9 @@ class RealtimeServo:
             step = max(1e-5, t - last)
             last = t
             with self._lock:
+                while i_peak < peaks.size and peaks[i_peak] <= t:  # the simulated EKG
+                    self.servo.observe_r_peak(float(peaks[i_peak]))
+                    i_peak += 1
                 if isinstance(self.robot, SimulatedPhantom):
                     self.robot.advance(step)
                 state = self.robot.read()

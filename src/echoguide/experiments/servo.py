@@ -59,6 +59,10 @@ TIP_OFFSET_US_MM = (-4.0, 0.0, -5.0)
 """Desired tip position relative to the target (us frame): above it and 4 mm to the side of the
 shaft, so that the shaft's acoustic shadow does not fall on the crossing of the strings."""
 
+PREDICTOR_LEAD_S = 0.010
+"""Look-ahead past "now" for predictors: the residual delay of the PD loop with velocity feed-forward
+(the lag crosses zero between 10 and 15 ms in a sweep of 0, 10, 15 and 30 ms at 60 bpm, seed 0)."""
+
 SETTLE_S = 3.0
 """Registration (about 0.4 s) and the robot's first approach are excluded from the figures."""
 
@@ -106,9 +110,12 @@ def _predictor(name: str):
 
 def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, duration_s: float = 15.0,
                    stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
-                   premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0, lead_s: float = 0.0,
+                   premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0, lead_s: float | None = None,
                    registration_window: int | None = None, progress: bool = False) -> tuple[ServoCase, object]:
-    """Run one closed-loop case; returns the case and the full :class:`~echoguide.pipeline.ServoRun`."""
+    """Run one closed-loop case; returns the case and the full :class:`~echoguide.pipeline.ServoRun`.
+
+    ``lead_s``: how far past "now" a predictor is asked; default :data:`PREDICTOR_LEAD_S`.
+    """
     from echoguide import geometry
     from echoguide.pipeline import servo_metrics, servo_tank_rig, simulate_servo
     from echoguide.robot import RegistrationFilter
@@ -132,11 +139,11 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
     rig = servo_tank_rig(bpm=bpm, rhythm=rhythm, seed=seed, cam_stroke_mm=stroke_mm,
                          tip_offset_us_mm=TIP_OFFSET_US_MM, robot_from_us=drift)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=_predictor(predictor),
-                            lead_s=lead_s, registration=RegistrationFilter(window=registration_window))
+                            lead_s=PREDICTOR_LEAD_S if lead_s is None else lead_s, registration=RegistrationFilter(window=registration_window))
     run = simulate_servo(rig, duration_s, servo=servo,
                          instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
                          target_tracker=TargetTracker(), progress=progress)
-    metrics = servo_metrics(run, start_s=SETTLE_S).as_dict()
+    metrics = servo_metrics(run, start_s=SETTLE_S, max_lag_s=min(0.5, 0.45 * 60.0 / bpm)).as_dict()
     metrics["tracking_compute_ms"] = run.tracking_compute_ms
     axis_r = run.motion_axis_robot
     axis_us = rig.motion_axis_us

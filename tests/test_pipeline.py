@@ -8,9 +8,10 @@ import threading
 import numpy as np
 import pytest
 
-from echoguide.pipeline import (LatestSlot, PipelineTiming, RealtimeServo, lag_by_xcorr_s, servo_metrics,
+from echoguide.pipeline import (PipelineTiming, RealtimeServo, lag_by_xcorr_s, servo_metrics,
                                 servo_tank_rig, simulate_servo)
 from echoguide.robot.servo import UltrasoundServo
+from echoguide.slots import LatestSlot
 from echoguide.track import InstrumentModel, InstrumentTracker
 from echoguide.track.target import TargetTracker
 
@@ -79,18 +80,17 @@ def test_lag_by_cross_correlation_recovers_a_known_delay():
 
 def test_latest_slot_keeps_only_the_newest_and_bounds_the_wait():
     slot = LatestSlot()
-    assert slot.get(0, timeout_s=0.01) is None  # bounded wait, nothing there
+    assert slot.get(timeout=0.01) is None  # bounded wait, nothing there
     for v in range(5):
         slot.put(v)
-    seq, value = slot.get(0, timeout_s=0.01)
-    assert value == 4 and slot.dropped == 4
-    assert slot.get(seq, timeout_s=0.01) is None
+    assert slot.get(timeout=0.01) == 4 and slot.overwritten == 4
+    assert slot.get(timeout=0.01) is None
     got = []
-    th = threading.Thread(target=lambda: got.append(slot.get(seq, timeout_s=5.0)))
+    th = threading.Thread(target=lambda: got.append(slot.get(timeout=5.0)))
     th.start()
     slot.put("new")
     th.join(5.0)
-    assert got and got[0][1] == "new"
+    assert got == ["new"]
 
 
 def test_timing_validation():

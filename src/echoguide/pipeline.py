@@ -40,11 +40,12 @@ from echoguide import geometry
 from echoguide.robot.kinematics import PortKinematics
 from echoguide.robot.plant import Robot, SimulatedPhantom
 from echoguide.robot.servo import UltrasoundServo
+from echoguide.slots import LatestSlot
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["PipelineTiming", "ServoRig", "servo_tank_rig", "ServoRun", "ServoMetrics", "simulate_servo",
-           "servo_metrics", "lag_by_xcorr_s", "RealtimeServo", "LatestSlot"]
+           "servo_metrics", "lag_by_xcorr_s", "RealtimeServo"]
 
 
 # --------------------------------------------------------------------------- configuration
@@ -135,7 +136,8 @@ def servo_tank_rig(*, bpm: float = 60.0, rhythm=None, seed: int = 0, cam_stroke_
                    shaft_length_mm: float = 150.0,
                    port_distance_mm: float = 75.0, tip_offset_us_mm=(0.0, 0.0, -6.0),
                    shaft_elevation_deg: float = 25.0, roll_rad: float = math.pi,
-                   robot_from_us: np.ndarray | Callable | None = None, probe=None) -> ServoRig:
+                   robot_from_us: np.ndarray | Callable | None = None, probe_drift_mm_s: float = 0.0,
+                   probe=None) -> ServoRig:
     """The thesis' chapter 4 tank (Fig. 4.5): X target on a cam, robot-held anchor driver through a port.
 
     The target moves along the probe's x axis ("left to right") following PC1
@@ -150,6 +152,9 @@ def servo_tank_rig(*, bpm: float = 60.0, rhythm=None, seed: int = 0, cam_stroke_
     the us frame about (1, 1, 0) and offset, so that registration errors in
     rotation matter, with its origin near the resting wrist. ``cam_stroke_mm``:
     the follower's peak-to-peak travel (default the full human PC1, 14.4 mm).
+    ``probe_drift_mm_s``: the probe, and the scene it images, slide relative
+    to the robot at this speed along us (0.6, 0, 0.8) (with the default
+    registration only; 0: clamped, as in the thesis).
     """
     from echoguide.sim import THESIS_PROBE, ServoTankScene
 
@@ -164,6 +169,11 @@ def servo_tank_rig(*, bpm: float = 60.0, rhythm=None, seed: int = 0, cam_stroke_
     if robot_from_us is None:
         R = geometry.axis_angle_to_rotation(np.array([1.0, 1.0, 0.0]) / math.sqrt(2), math.radians(30.0))
         robot_from_us = geometry.make_transform(R, -R @ wrist_us + np.array([10.0, -5.0, 20.0]))
+        if probe_drift_mm_s:
+            base, v = robot_from_us, float(probe_drift_mm_s) * np.array([0.6, 0.0, 0.8])
+            robot_from_us = lambda t_s: base @ geometry.make_transform(None, v * t_s)  # noqa: E731
+    elif probe_drift_mm_s:
+        raise ValueError("probe_drift_mm_s applies to the default registration; pass a callable robot_from_us instead")
     T0 = robot_from_us(0.0) if callable(robot_from_us) else robot_from_us
     port_robot = geometry.apply_transform(T0, port_us)
     # gimbal roll in the robot frame that gives the instrument a roll of roll_rad in the us frame at rest
@@ -488,41 +498,6 @@ def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None,
 # --------------------------------------------------------------------------- real time
 
 
-class LatestSlot:
-    """A one-item mailbox: ``put`` replaces the value, ``get`` waits (bounded) for one newer than seen.
-
-    Latest-value semantics: a slow consumer never queues; it gets the newest
-    value and ``dropped`` counts the ones it never saw.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._value = None
-        self._seq = 0
-        self.dropped = 0
-        self._taken = 0
-
-    def put(self, value) -> None:
-        with self._cond:
-            if self._seq > self._taken:
-                self.dropped += 1
-            self._value = value
-            self._seq += 1
-            self._cond.notify_all()
-
-    def get(self, after: int, timeout_s: float) -> tuple[int, object] | None:
-        """The newest value if its sequence number is above ``after``, waiting up to ``timeout_s``."""
-        with self._cond:
-            if not self._cond.wait_for(lambda: self._seq > after, timeout=timeout_s):
-                return None
-            self._taken = self._seq
-            return self._seq, self._value
-
-    def peek(self):
-        with self._cond:
-            return self._value
-
-
 class RealtimeServo:
     """The same loop in real time: an acquisition thread, two tracker threads, a 1 kHz control thread.
 
@@ -585,6 +560,8 @@ class RealtimeServo:
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
+        for slot in self._volumes.values():
+            slot.close()
         deadline = time.monotonic() + timeout_s
         for th in self._threads:
             th.join(max(0.0, deadline - time.monotonic()))
@@ -643,12 +620,11 @@ class RealtimeServo:
             n += 1
 
     def _track_instrument(self) -> None:
-        seen = 0
         while not self._stop.is_set():
-            got = self._volumes["instrument"].get(seen, 0.2)
+            got = self._volumes["instrument"].get(0.2)
             if got is None:
                 continue
-            seen, (volume, truth, t_acq, t_recv) = got
+            volume, truth, t_acq, t_recv = got
             pose = self.instrument_tracker.update(volume)
             self._instrument = pose
             w = self._wrist_at(t_acq)
@@ -657,12 +633,11 @@ class RealtimeServo:
             self._publish_state(t_acq, truth)
 
     def _track_target(self) -> None:
-        seen = 0
         while not self._stop.is_set():
-            got = self._volumes["target"].get(seen, 0.2)
+            got = self._volumes["target"].get(0.2)
             if got is None:
                 continue
-            seen, (volume, truth, t_acq, t_recv) = got
+            volume, truth, t_acq, t_recv = got
             pose = self.target_tracker.update(volume, exclude=self._instrument)
             t_done = self.now()
             with self._lock:
@@ -750,7 +725,7 @@ class RealtimeServo:
             lat = np.asarray(self.latencies_ms)
             err = np.asarray(self.errors_mm[-500:])
         return {"frames": self.frames,
-                "dropped_volumes": {k: v.dropped for k, v in self._volumes.items()},
+                "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
                 "latency_ms_median": float(np.median(lat)) if lat.size else None,
                 "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
                 "tip_error_rms_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,

@@ -116,7 +116,6 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
 
     ``lead_s``: how far past "now" a predictor is asked; default :data:`PREDICTOR_LEAD_S`.
     """
-    from echoguide import geometry
     from echoguide.pipeline import servo_metrics, servo_tank_rig, simulate_servo
     from echoguide.robot import RegistrationFilter
     from echoguide.robot.servo import UltrasoundServo
@@ -130,14 +129,8 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
     if variability > 0 or premature_beat_rate > 0:
         rhythm = CardiacRhythm.generate(duration_s + 2.0, bpm=bpm, variability=variability,
                                         premature_beat_rate=premature_beat_rate, seed=seed)
-    drift = None
-    if probe_drift_mm_s:
-        # the probe, and the scene it images, slide relative to the robot (us frame x and z)
-        base = servo_tank_rig(bpm=bpm, seed=seed).robot_from_us_at(0.0)
-        v = float(probe_drift_mm_s) * np.array([0.6, 0.0, 0.8])
-        drift = lambda t_s: base @ geometry.make_transform(None, v * t_s)  # noqa: E731
     rig = servo_tank_rig(bpm=bpm, rhythm=rhythm, seed=seed, cam_stroke_mm=stroke_mm,
-                         tip_offset_us_mm=TIP_OFFSET_US_MM, robot_from_us=drift)
+                         tip_offset_us_mm=TIP_OFFSET_US_MM, probe_drift_mm_s=probe_drift_mm_s)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=_predictor(predictor),
                             lead_s=PREDICTOR_LEAD_S if lead_s is None else lead_s, registration=RegistrationFilter(window=registration_window))
     run = simulate_servo(rig, duration_s, servo=servo,

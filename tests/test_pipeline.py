@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -126,3 +127,48 @@ def test_realtime_servo_runs_and_stops_cleanly():
     assert m["frames"] > 10 and m["latency_ms_median"] is not None
     assert m["latency_ms_median"] >= 30.0  # at least the modelled imaging delay
     assert math.isfinite(m["tip_error_rms_mm"])
+
+
+def test_realtime_tracking_reports_poses_of_streamed_volumes():
+    """RealtimeTracking on an OpenIGTLink stream of one heart volume: the poses it publishes are the truth's."""
+    from echoguide.pipeline import RealtimeTracking
+    from echoguide.sim import BeatingHeartScene
+    from echoguide.stream.codec import volume_to_image
+    from echoguide.stream.sources import IgtlVolumeSource
+    from echoguide.stream.transport import IgtlServer
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.target import TargetTracker
+
+    scene = BeatingHeartScene(bpm=60, seed=2, duration_s=5.0)
+    sim = scene.simulate(0.5, 0)
+    states = []
+    stop = threading.Event()
+    with IgtlServer("127.0.0.1", 0) as sender:
+        source = IgtlVolumeSource("127.0.0.1", sender.port)
+        rt = RealtimeTracking(source, instrument_tracker=InstrumentTracker(
+            InstrumentModel.from_instrument(scene.instrument)), target_tracker=TargetTracker(),
+            on_state=states.append)
+        rt.start()
+
+        def send():
+            while not stop.is_set():
+                sender.broadcast(volume_to_image(sim.volume))
+                stop.wait(0.04)
+        th = threading.Thread(target=send, daemon=True)
+        th.start()
+        try:
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline and sum("instrument" in s for s in states) < 10:
+                time.sleep(0.05)
+        finally:
+            stop.set()
+            rt.stop()
+            th.join(2.0)
+    assert rt.failed is None
+    tips = [s["instrument"]["tip_mm"] for s in states if "instrument" in s and s["instrument"]["tip_mm"]]
+    assert len(tips) >= 8
+    err = np.linalg.norm(np.asarray(tips) - sim.truth.instrument_tip_mm, axis=1)
+    assert np.median(err) < 1.0  # the instrument tracker's accuracy on the heart (issue 3: < 1 mm)
+    m = rt.metrics()
+    assert m["frames"] >= 10 and m["latency_ms_median"] > 0 and m["found_fraction"]["instrument"] > 0.8
+    assert all(s["source"] == "openigtlink" and s["acquired_unix_s"] > 0 for s in states)

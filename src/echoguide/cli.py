@@ -21,6 +21,16 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
 def _seq_path(text: str) -> Path:
     p = Path(text)
     if not p.name.endswith(".seq.nrrd"):
@@ -136,8 +146,16 @@ def _cmd_demo(args) -> int:
     if not args.offline:
         from echoguide.demo import run_demo
 
-        m = run_demo(host=args.host, port=args.port, bpm=args.bpm, seed=args.seed, predictor=args.predictor,
-                     duration_s=args.duration, headless=args.headless, print_metrics=not (args.quiet or args.json))
+        try:
+            m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,
+                         seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
+                         duration_s=args.duration, headless=args.headless, report_dir=args.report,
+                         print_metrics=not (args.quiet or args.json))
+        except (ValueError, OSError) as exc:
+            print(f"echoguide demo: {exc}", file=sys.stderr)
+            return 2
+        if args.report and not args.json:
+            print(f"echoguide demo: report at {Path(m['report']).resolve()}")
         if args.json:
             print(json.dumps(m, allow_nan=False, default=_json_default))
         return 0
@@ -354,16 +372,27 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("demo", help="the closed loop in real time on the simulator, with the browser viewer",
-                       description="Runs the simulated servo tank in real time (25 volumes/s, both trackers, "
-                                   "registration, EKG-aided prediction, 1 kHz control of a simulated robot), serves "
-                                   "the stereo viewer and prints live metrics; Ctrl-C stops. --offline instead "
-                                   "simulates a short beating-heart recording, tracks it and writes the files.")
+                       description="Runs the simulated beating-heart servo in real time (25 volumes/s, both "
+                                   "trackers, registration, EKG-aided prediction, 1 kHz control of a simulated "
+                                   "robot), serves the stereo viewer and prints live metrics; Ctrl-C stops. "
+                                   "--source igtl://HOST:PORT tracks volumes from an OpenIGTLink sender instead "
+                                   "(open loop). --offline simulates a short beating-heart recording, tracks it "
+                                   "and writes the files.")
     d.add_argument("--host", default="127.0.0.1", help="viewer address (default 127.0.0.1)")
     d.add_argument("--port", type=int, default=8000, help="viewer port (default 8000; 0 picks a free one)")
-    d.add_argument("--bpm", type=float, default=60.0)
+    d.add_argument("--scene", choices=("heart", "tank"), default="heart",
+                   help="heart: the beating heart (default); tank: the thesis' chapter 4 servo tank")
+    d.add_argument("--source", help="igtl://HOST:PORT (or igtl://:PORT?listen): track volumes from an "
+                                    "OpenIGTLink sender instead of the simulator")
+    d.add_argument("--bpm", type=_positive_float, default=60.0)
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--predictor", default="ekg-fourier", help="none, fourier-ekf or ekg-fourier (default)")
-    d.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    d.add_argument("--predictor", default="ekg-fourier", choices=("none", "fourier-ekf", "ekg-fourier"),
+                   help="motion predictor (default ekg-fourier)")
+    d.add_argument("--imaging-delay-ms", type=float, default=30.0,
+                   help="modelled scanner-to-PC delay of each volume (default 30 ms, the thesis')")
+    d.add_argument("--duration", type=_positive_float,
+                   help="stop after this many seconds (default: run until Ctrl-C)")
+    d.add_argument("--report", metavar="DIR", help="write an HTML report of the run (plots, tables) into DIR")
     d.add_argument("--headless", action="store_true", help="no viewer")
     d.add_argument("--json", action="store_true", help="print the final metrics as one JSON object")
     d.add_argument("--offline", action="store_true", help="the recording demo (files, no viewer)")

@@ -1,13 +1,22 @@
 """``echoguide demo``: the closed loop in real time on the built-in simulator, shown in the browser viewer.
 
-The simulated chapter 4 tank (:func:`echoguide.pipeline.servo_tank_rig`): a
-robot-held anchor driver through a port keeps its tip at a constant offset
-from the X target on a cam moving like the mitral valve; volumes at 25 Hz
-with the 30 ms imaging delay, both trackers in their own threads, the
-registration filter, the EKG-aided motion predictor with feed-forward and the
-1 kHz controller driving the simulated robot (:class:`echoguide.pipeline.RealtimeServo`).
-The viewer (:mod:`echoguide.web`) shows the live volume in stereo with the
-tracked instrument, target and port.
+The default scene is the simulated beating heart
+(:func:`echoguide.pipeline.servo_heart_rig`): the probe on the apex, the
+mitral annulus moving with the human valve motion, the X fiducial on the
+annuloplasty ring, and a robot-held anchor driver entering through the
+left-atrial wall that keeps its tip 5 mm from the fiducial. ``scene="tank"``
+runs the thesis' chapter 4 tank instead (:func:`echoguide.pipeline.servo_tank_rig`).
+Volumes come at 25 Hz with the 30 ms imaging delay; both trackers run in
+their own threads, then the registration filter, the EKG-aided motion
+predictor with feed-forward and the 1 kHz controller driving the simulated
+robot (:class:`echoguide.pipeline.RealtimeServo`). The viewer
+(:mod:`echoguide.web`) shows the live volume in stereo with the tracked
+instrument, target and port.
+
+``source="igtl://HOST:PORT"`` takes volumes from an OpenIGTLink sender
+instead: the trackers and the viewer run on them
+(:class:`echoguide.pipeline.RealtimeTracking`); no simulated robot is in
+those images, so the loop is open.
 """
 
 from __future__ import annotations
@@ -21,46 +30,86 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["build_demo", "run_demo"]
+__all__ = ["SCENES", "build_demo", "run_demo"]
+
+SCENES = ("heart", "tank")
+
+SETTLE_S = 3.0
+"""Registration and the robot's first approach: not counted in the run's tip error figures."""
 
 
-def build_demo(*, bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier", on_volume=None, on_state=None):
-    """The real-time servo of the demo (not started)."""
+def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier",
+               imaging_delay_s: float = 0.030, on_volume=None, on_state=None):
+    """The real-time servo of the demo (not started); kernels are compiled before it returns."""
     from echoguide.experiments.servo import PREDICTOR_LEAD_S, THESIS_CAM_STROKE_MM, TIP_OFFSET_US_MM
-    from echoguide.pipeline import RealtimeServo, servo_tank_rig
+    from echoguide.pipeline import PipelineTiming, RealtimeServo, servo_heart_rig, servo_tank_rig
     from echoguide.robot.predict import make_predictor
     from echoguide.robot.servo import UltrasoundServo
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
 
-    rig = servo_tank_rig(bpm=bpm, seed=seed, cam_stroke_mm=THESIS_CAM_STROKE_MM, tip_offset_us_mm=TIP_OFFSET_US_MM)
+    if scene == "heart":
+        rig = servo_heart_rig(bpm=bpm, seed=seed)
+    elif scene == "tank":
+        rig = servo_tank_rig(bpm=bpm, seed=seed, cam_stroke_mm=THESIS_CAM_STROKE_MM, tip_offset_us_mm=TIP_OFFSET_US_MM)
+    else:
+        raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
     pred = None if predictor == "none" else make_predictor(predictor)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
                             lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
     itrack = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument))
     ttrack = TargetTracker()
-    # compile / load the numba kernels before the clock starts
-    v = rig.scene.simulate(0.0, 0).volume
-    itrack.update(v)
-    ttrack.update(v)
+    _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
+    return RealtimeServo(rig, servo=servo, instrument_tracker=itrack, target_tracker=ttrack,
+                         timing=PipelineTiming(imaging_delay_s=imaging_delay_s), on_volume=on_volume,
+                         on_state=on_state)
+
+
+def _warm_up(itrack, ttrack, volume) -> None:
+    """Compile / load the numba kernels before the clock starts."""
+    itrack.update(volume)
+    ttrack.update(volume)
     itrack.reset()
     ttrack.reset()
-    return RealtimeServo(rig, servo=servo, instrument_tracker=itrack, target_tracker=ttrack,
-                         on_volume=on_volume, on_state=on_state)
+
+
+def _build_tracking(source_spec: str, on_volume=None, on_state=None):
+    from echoguide.pipeline import RealtimeTracking
+    from echoguide.sim import Instrument
+    from echoguide.stream.sources import open_source
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.target import TargetTracker
+
+    if not source_spec.startswith("igtl://"):
+        raise ValueError(f"--source must be igtl://HOST:PORT or igtl://:PORT?listen, got {source_spec!r}")
+    source = open_source(source_spec)
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver()))
+    ttrack = TargetTracker()
+    return RealtimeTracking(source, instrument_tracker=itrack, target_tracker=ttrack, on_volume=on_volume,
+                            on_state=on_state)
 
 
 def _line(m: dict, t_s: float) -> str:
     def f(v, fmt):
         return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+    tip = "" if m.get("tip_error_rms_mm") is None else f" | tip error {f(m['tip_error_rms_mm'], '.2f')} mm RMS"
     return (f"t {t_s:6.1f} s | volumes {m['frames']:5d} ({f(m.get('volume_rate_hz'), '.1f')}/s) | "
-            f"acquisition->pose {f(m['latency_ms_median'], '.0f')} ms median, {f(m['latency_ms_p99'], '.0f')} p99 | "
-            f"tip error {f(m['tip_error_rms_mm'], '.2f')} mm RMS | dropped {sum(m['dropped_volumes'].values())}")
+            f"acquisition->pose {f(m['latency_ms_median'], '.0f')} ms median, {f(m['latency_ms_p99'], '.0f')} p99"
+            f"{tip} | skipped {sum(m['dropped_volumes'].values())}")
 
 
-def run_demo(*, host: str = "127.0.0.1", port: int = 8000, bpm: float = 60.0, seed: int = 0,
-             predictor: str = "ekg-fourier", duration_s: float | None = None, headless: bool = False,
-             print_metrics: bool = True, stop_event: threading.Event | None = None) -> dict:
-    """Run until ``duration_s`` passes, ``stop_event`` is set or Ctrl-C; returns the final metrics."""
+def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "127.0.0.1", port: int = 8000,
+             bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier", imaging_delay_s: float = 0.030,
+             duration_s: float | None = None, headless: bool = False, report_dir=None,
+             print_metrics: bool = True, stop_event: threading.Event | None = None,
+             on_started=None) -> dict:
+    """Run until ``duration_s`` passes, ``stop_event`` is set or Ctrl-C; returns the final metrics.
+
+    ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
+    ``on_started(url)``: called once the viewer serves (url None when headless).
+    """
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration must be positive, got {duration_s}")
     hub = server = None
     if not headless:
         from echoguide.web.hub import LiveHub
@@ -68,15 +117,20 @@ def run_demo(*, host: str = "127.0.0.1", port: int = 8000, bpm: float = 60.0, se
 
         hub = LiveHub()
 
-    def on_volume(volume, truth):
+    def on_volume(volume, truth, acquired_unix_s):
         if hub is not None:
-            hub.publish_volume(volume, frame_index=None if truth is None else int(truth.frame_index))
+            hub.publish_volume(volume, frame_index=None if truth is None else int(truth.frame_index),
+                               acquired_unix_s=acquired_unix_s)
 
     def on_state(state):
         if hub is not None:
             hub.publish_state(state)
 
-    servo = build_demo(bpm=bpm, seed=seed, predictor=predictor, on_volume=on_volume, on_state=on_state)
+    if source is not None:
+        loop = _build_tracking(source, on_volume=on_volume, on_state=on_state)
+    else:
+        loop = build_demo(scene=scene, bpm=bpm, seed=seed, predictor=predictor, imaging_delay_s=imaging_delay_s,
+                          on_volume=on_volume, on_state=on_state)
     stop_event = stop_event or threading.Event()
     t0 = time.monotonic()
     try:
@@ -84,30 +138,50 @@ def run_demo(*, host: str = "127.0.0.1", port: int = 8000, bpm: float = 60.0, se
             server = WebServer(hub, host=host, port=port)
             server.start()
             print(f"echoguide demo: viewer at {server.url}  (Ctrl-C to stop)", flush=True)
-        servo.start()
-        last_frames, last_t = 0, time.monotonic()
+        if on_started is not None:
+            on_started(None if server is None else server.url)
+        loop.start()
+        t0 = time.monotonic()
+        last_frames, last_t = 0, t0
         while not stop_event.is_set():
-            if stop_event.wait(1.0):
+            left = 1.0 if duration_s is None else min(1.0, duration_s - (time.monotonic() - t0))
+            if left > 0 and stop_event.wait(left):
                 break
             now = time.monotonic()
-            m = servo.metrics()
+            m = _metrics(loop)
             m["volume_rate_hz"] = (m["frames"] - last_frames) / max(1e-9, now - last_t)
             last_frames, last_t = m["frames"], now
             if hub is not None:
-                hub.publish_metrics({k: v for k, v in m.items() if not isinstance(v, dict)})
+                hub.publish_metrics(m)
             if print_metrics:
                 print(_line(m, now - t0), flush=True)
-            if servo.failed is not None:
-                raise RuntimeError(f"pipeline thread failed: {servo.failed!r}")
-            if duration_s is not None and now - t0 >= duration_s:
+            if loop.failed is not None:
+                raise RuntimeError(f"pipeline thread failed: {loop.failed!r}")
+            if duration_s is not None and now - t0 >= duration_s - 1e-3:
                 break
     except KeyboardInterrupt:
         print("\nechoguide demo: stopping", flush=True)
     finally:
-        servo.stop()
+        loop.stop()
         if server is not None:
             server.stop()
-    m = servo.metrics()
+    m = _metrics(loop)
     m["duration_s"] = time.monotonic() - t0
     m["frames_dropped"] = int(sum(m.pop("dropped_volumes").values()))
-    return {k: (float(v) if isinstance(v, (np.floating,)) else v) for k, v in m.items()}
+    m = {k: (float(v) if isinstance(v, np.floating) else v) for k, v in m.items()}
+    if report_dir is not None:
+        from echoguide.report import write_run_report
+
+        settings = {"scene": scene if source is None else None, "source": source or "built-in simulator",
+                    "bpm": bpm if source is None else None, "seed": seed,
+                    "predictor": predictor if source is None else None,
+                    "imaging_delay_ms": 1e3 * imaging_delay_s if source is None else None,
+                    "duration_s": duration_s, "viewer": not headless}
+        paths = write_run_report(report_dir, m, loop.traces(), settings=settings, settle_s=SETTLE_S,
+                                 title="echoguide demo run")
+        m["report"] = paths["html"]
+    return m
+
+
+def _metrics(loop) -> dict:
+    return loop.metrics(settle_s=SETTLE_S)

@@ -27,6 +27,7 @@ volume's acquisition), ``received_s`` (handed to the trackers), ``tracked_s``
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import threading
@@ -44,8 +45,8 @@ from echoguide.slots import LatestSlot
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["PipelineTiming", "ServoRig", "servo_tank_rig", "ServoRun", "ServoMetrics", "simulate_servo",
-           "servo_metrics", "lag_by_xcorr_s", "RealtimeServo"]
+__all__ = ["PipelineTiming", "ServoRig", "servo_tank_rig", "servo_heart_rig", "ServoRun", "ServoMetrics", "simulate_servo",
+           "servo_metrics", "lag_by_xcorr_s", "RealtimeServo", "RealtimeTracking"]
 
 
 # --------------------------------------------------------------------------- configuration
@@ -159,11 +160,76 @@ def servo_tank_rig(*, bpm: float = 60.0, rhythm=None, seed: int = 0, cam_stroke_
     from echoguide.sim import THESIS_PROBE, ServoTankScene
 
     probe = THESIS_PROBE if probe is None else probe
-    offset = np.asarray(tip_offset_us_mm, dtype=float)
     centre = np.array([0.0, 0.0, 0.6 * probe.extent_mm[2]])
     el = math.radians(shaft_elevation_deg)
     d_us = np.array([-math.cos(el), 0.0, -math.sin(el)])  # tip -> handle, toward -x and the probe
-    tip0_us = centre + offset
+    rig = _port_rig(centre, tip_offset_us_mm, d_us, roll_rad=roll_rad, shaft_length_mm=shaft_length_mm,
+                    port_distance_mm=port_distance_mm, robot_from_us=robot_from_us, probe_drift_mm_s=probe_drift_mm_s)
+    scene = ServoTankScene(rig.instrument_placement, bpm=bpm, rhythm=rhythm, cam_stroke_mm=cam_stroke_mm,
+                           target_center_mm=centre, seed=seed, probe=probe)
+    rig.scene = scene
+    rig.target_center_us = lambda t: scene.target_at(t).center_mm
+    rig.motion_axis_us = scene.cam_axis.copy()
+    if rhythm is not None:
+        rig.r_peaks_s = np.asarray(rhythm.r_peaks_s, dtype=float)
+    else:
+        period = 60.0 / float(bpm)
+        rig.r_peaks_s = np.arange(0.0, 3600.0, period)  # cam phase 0 at t = 0
+    rig.hold(rig.placement_for_wrist(rig.wrist0_mm, 0.0))
+    return rig
+
+
+def servo_heart_rig(*, bpm: float = 60.0, variability: float = 0.0, premature_beat_rate: float = 0.0,
+                    seed: int = 0, duration_s: float = 3600.0, tip_offset_us_mm=(0.0, 0.0, 5.0),
+                    approach_deg: float = 70.0, roll_rad: float = math.pi, shaft_length_mm: float = 150.0,
+                    port_distance_mm: float = 40.0, probe=None) -> ServoRig:
+    """The servo inside the simulated beating heart (:class:`~echoguide.sim.BeatingHeartScene`).
+
+    The probe is on the apex; the X fiducial rides on the annuloplasty ring
+    at the mitral annulus, which moves with the human mitral motion (PC1
+    along the beam, 14.4 mm peak to peak) at the rhythm's rate. The anchor
+    driver enters through a port in the left-atrial wall (thesis section
+    3.3.3): the shaft leaves the tip toward +x and away from the probe,
+    ``approach_deg`` from the beam axis, so its acoustic shadow falls
+    beyond the valve, not on the fiducial. The tip is held
+    ``tip_offset_us_mm`` from the target (default 5 mm on its atrial side).
+    The rhythm (``bpm``, ``variability``, ``premature_beat_rate``, ``seed``)
+    drives both the valve and the simulated EKG's R-peaks; it is generated
+    for ``duration_s``.
+    """
+    from echoguide.sim import THESIS_PROBE, BeatingHeartScene
+
+    probe = THESIS_PROBE if probe is None else probe
+    holder: dict = {}
+    scene = BeatingHeartScene(bpm=bpm, variability=variability, premature_beat_rate=premature_beat_rate,
+                              duration_s=duration_s, instrument_pose=lambda t: holder["rig"].instrument_placement(t),
+                              seed=seed, probe=probe)
+    beat = np.linspace(0.0, 60.0 / bpm, 50, endpoint=False) + float(scene.rhythm.r_peaks_s[0])
+    centre = np.mean([scene.target_at(float(t)).center_mm for t in beat], axis=0)
+    a = math.radians(approach_deg)
+    d_us = np.array([math.sin(a), 0.0, math.cos(a)])  # tip -> handle: through the atrium
+    rig = _port_rig(centre, tip_offset_us_mm, d_us, roll_rad=roll_rad, shaft_length_mm=shaft_length_mm,
+                    port_distance_mm=port_distance_mm)
+    holder["rig"] = rig
+    rig.scene = scene
+    rig.target_center_us = lambda t: scene.target_at(t).center_mm
+    rig.motion_axis_us = np.asarray(scene.scene_from_pc[:, 0], dtype=float).copy()
+    rig.r_peaks_s = np.asarray(scene.rhythm.r_peaks_s, dtype=float)
+    rig.hold(rig.placement_for_wrist(rig.wrist0_mm, 0.0))
+    return rig
+
+
+def _port_rig(centre_us, tip_offset_us_mm, d_us, *, roll_rad: float, shaft_length_mm: float,
+              port_distance_mm: float, robot_from_us=None, probe_drift_mm_s: float = 0.0) -> ServoRig:
+    """The robot side of a rig: port, wrist and registration for a tip resting at ``centre + offset``.
+
+    ``d_us``: unit shaft direction from the tip toward the handle (us frame).
+    The default robot base frame is rotated 30 degrees from the us frame
+    about (1, 1, 0) and offset, so that registration errors in rotation
+    matter, with its origin near the resting wrist.
+    """
+    offset = np.asarray(tip_offset_us_mm, dtype=float)
+    tip0_us = np.asarray(centre_us, dtype=float) + offset
     port_us = tip0_us + port_distance_mm * d_us
     wrist_us = tip0_us + shaft_length_mm * d_us
     if robot_from_us is None:
@@ -180,21 +246,9 @@ def servo_tank_rig(*, bpm: float = 60.0, rhythm=None, seed: int = 0, cam_stroke_
     us_instr = geometry.frame_from_axis(tip0_us, d_us, roll_rad)
     roll_robot = float(geometry.roll_from_frame(T0 @ us_instr))
     kin = PortKinematics(port_robot, shaft_length_mm, roll_robot)
-    rig = ServoRig(scene=None, robot_from_us=robot_from_us, kinematics=kin, tip_offset_us_mm=offset,
-                   wrist0_mm=geometry.apply_transform(T0, wrist_us), target_center_us=lambda t: None,
-                   motion_axis_us=np.array([1.0, 0.0, 0.0]))
-    scene = ServoTankScene(rig.instrument_placement, bpm=bpm, rhythm=rhythm, cam_stroke_mm=cam_stroke_mm,
-                           target_center_mm=centre, seed=seed, probe=probe)
-    rig.scene = scene
-    rig.target_center_us = lambda t: scene.target_at(t).center_mm
-    rig.motion_axis_us = scene.cam_axis.copy()
-    if rhythm is not None:
-        rig.r_peaks_s = np.asarray(rhythm.r_peaks_s, dtype=float)
-    else:
-        period = 60.0 / float(bpm)
-        rig.r_peaks_s = np.arange(0.0, 3600.0, period)  # cam phase 0 at t = 0
-    rig.hold(rig.placement_for_wrist(rig.wrist0_mm, 0.0))
-    return rig
+    return ServoRig(scene=None, robot_from_us=robot_from_us, kinematics=kin, tip_offset_us_mm=offset,
+                    wrist0_mm=geometry.apply_transform(T0, wrist_us), target_center_us=lambda t: None,
+                    motion_axis_us=np.zeros(3))
 
 
 # --------------------------------------------------------------------------- simulated-time run
@@ -519,7 +573,7 @@ class RealtimeServo:
     def __init__(self, rig: ServoRig, *, servo: UltrasoundServo, instrument_tracker, target_tracker,
                  robot: Robot | None = None, timing: PipelineTiming = PipelineTiming(),
                  on_volume: Callable | None = None, on_state: Callable | None = None,
-                 history_s: float = 2.0) -> None:
+                 history_s: float = 2.0, trace_s: float = 3600.0) -> None:
         self.rig = rig
         self.servo = servo
         self.instrument_tracker = instrument_tracker
@@ -540,10 +594,13 @@ class RealtimeServo:
         self._hist_w = np.zeros((n_hist, 3))
         self._hist_i = 0
         self._metrics_lock = threading.Lock()
-        self.latencies_ms: list[float] = []  # acquisition -> target result published
-        self.errors_mm: list[float] = []  # |tip - desired| at each control step (decimated)
+        # per pose result: (tracker, acquired_s, received_s, published_s, found); bounded
+        self._results: collections.deque = collections.deque(maxlen=int(trace_s * timing.rate_hz * 2))
+        # every 10th control step: (t_s, |tip - desired| mm, tip and desired along the motion axis mm)
+        self._trace: collections.deque = collections.deque(maxlen=int(trace_s * timing.control_hz / 10))
         self.frames = 0
         self.control_overruns = 0
+        self.t0_unix_s = math.nan
 
     # -- clock
     def now(self) -> float:
@@ -551,6 +608,7 @@ class RealtimeServo:
 
     def start(self) -> "RealtimeServo":
         self._t0 = time.monotonic()
+        self.t0_unix_s = time.time()
         for name, fn in (("acquire", self._acquire), ("track-instrument", self._track_instrument),
                          ("track-target", self._track_target), ("control", self._control)):
             th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
@@ -616,7 +674,7 @@ class RealtimeServo:
                 slot.put(item)
             self.frames += 1
             if self.on_volume is not None:
-                self.on_volume(sim.volume, sim.truth)
+                self.on_volume(sim.volume, sim.truth, self.t0_unix_s + t_acq)
             n += 1
 
     def _track_instrument(self) -> None:
@@ -630,6 +688,8 @@ class RealtimeServo:
             w = self._wrist_at(t_acq)
             with self._lock:
                 self.servo.add_instrument(pose, w)
+            with self._metrics_lock:
+                self._results.append(("instrument", t_acq, t_recv, self.now(), pose.found))
             self._publish_state(t_acq, truth)
 
     def _track_target(self) -> None:
@@ -642,10 +702,8 @@ class RealtimeServo:
             t_done = self.now()
             with self._lock:
                 self.servo.add_target(pose, received_s=t_recv, tracked_s=t_done)
-            if pose.found:
-                with self._metrics_lock:
-                    self.latencies_ms.append(1e3 * (t_done - t_acq))
-                    del self.latencies_ms[:-2000]
+            with self._metrics_lock:
+                self._results.append(("target", t_acq, t_recv, t_done, pose.found))
             self._publish_state(t_acq, truth, target=pose)
 
     def _publish_state(self, t_acq, truth, target=None) -> None:
@@ -657,7 +715,8 @@ class RealtimeServo:
             est = self.servo.registration_estimate
             registered = self.servo.registered
         inst = self._instrument
-        state = {"t_s": float(t_acq), "frame_index": None if truth is None else int(truth.frame_index),
+        state = {"t_s": float(t_acq), "acquired_unix_s": self.t0_unix_s + float(t_acq),
+                 "frame_index": None if truth is None else int(truth.frame_index),
                  "source": "pipeline", "registered": registered}
         if inst is not None:
             state["instrument"] = {"tip_mm": None if not inst.found else inst.tip_mm.tolist(),
@@ -671,7 +730,7 @@ class RealtimeServo:
             us_from_robot = geometry.invert_transform(est.robot_from_us)
             tip_us = geometry.apply_transform(us_from_robot, self.rig.kinematics.tip_for_wrist(wrist))
             with self._metrics_lock:
-                err = self.errors_mm[-1] if self.errors_mm else None
+                err = self._trace[-1][1] if self._trace else None
             state["robot"] = {"port_mm": geometry.apply_transform(us_from_robot, self.rig.kinematics.port_mm).tolist(),
                               "tip_mm": tip_us.tolist(), "error_mm": err,
                               "status": "registered" if registered else "registering"}
@@ -712,21 +771,223 @@ class RealtimeServo:
             k += 1
             if k % 10 == 0:
                 tip = self.rig.kinematics.tip_for_wrist(state.wrist_mm)
-                err = float(np.linalg.norm(tip - self.rig.desired_tip_robot(t)))
-                with self._metrics_lock:
-                    self.errors_mm.append(err)
-                    del self.errors_mm[:-5000]
+                want = self.rig.desired_tip_robot(t)
+                axis = self.rig.robot_from_us_at(t)[:3, :3] @ self.rig.motion_axis_us
+                with self._metrics_lock:  # deques cannot be copied while another thread appends
+                    self._trace.append((t, float(np.linalg.norm(tip - want)), float(tip @ axis), float(want @ axis)))
         with self._lock:  # stopping: no force left on the robot
             self.robot.command_force(np.zeros(3))
 
-    def metrics(self) -> dict:
-        """Snapshot: volume count, latency percentiles (ms), tip error RMS over the last seconds (mm)."""
+    def metrics(self, *, window_s: float = 5.0, settle_s: float = 0.0) -> dict:
+        """Snapshot of the run so far.
+
+        ``latency_ms_median`` / ``latency_ms_p99``: from a volume's acquisition
+        to a pose computed from it being available to the control loop, over
+        every pose result of both trackers (the acquisition-to-receive part is
+        the modelled imaging delay, ``timing.imaging_delay_s``);
+        ``receive_to_pose_ms``: the same from the volume's arrival in
+        echoguide (the software's own share); ``latency_by_tracker_ms``: per
+        tracker. ``tip_error_rms_mm``: over the last ``window_s``;
+        ``tip_error_rms_mm_all`` / ``tip_error_max_mm_all``: over the run
+        from ``settle_s`` on (registration and the first approach excluded).
+        """
         with self._metrics_lock:
-            lat = np.asarray(self.latencies_ms)
-            err = np.asarray(self.errors_mm[-500:])
+            results = list(self._results)
+            trace = np.asarray(list(self._trace), dtype=float).reshape(-1, 4)
+
+        def pct(values):
+            v = np.asarray(values, dtype=float)
+            return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))} if v.size else \
+                {"median": None, "p99": None}
+
+        acq = [1e3 * (r[3] - r[1]) for r in results if r[4]]
+        recv = [1e3 * (r[3] - r[2]) for r in results if r[4]]
+        by = {name: pct([1e3 * (r[3] - r[1]) for r in results if r[0] == name and r[4]])
+              for name in ("instrument", "target")}
+        found = {name: (float(np.mean([r[4] for r in results if r[0] == name]))
+                        if any(r[0] == name for r in results) else None) for name in ("instrument", "target")}
+        recent = trace[trace[:, 0] >= trace[-1, 0] - window_s, 1] if trace.size else trace[:, 1]
+        settled = trace[trace[:, 0] >= settle_s, 1]
+        a = pct(acq)
         return {"frames": self.frames,
                 "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
-                "latency_ms_median": float(np.median(lat)) if lat.size else None,
-                "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
-                "tip_error_rms_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
+                "latency_ms_median": a["median"], "latency_ms_p99": a["p99"],
+                "receive_to_pose_ms": pct(recv), "latency_by_tracker_ms": by,
+                "imaging_delay_ms": 1e3 * self.timing.imaging_delay_s,
+                "found_fraction": found,
+                "tip_error_rms_mm": float(np.sqrt(np.mean(recent ** 2))) if recent.size else None,
+                "tip_error_rms_mm_all": float(np.sqrt(np.mean(settled ** 2))) if settled.size else None,
+                "tip_error_max_mm_all": float(settled.max()) if settled.size else None,
+                "registered": bool(self.servo.registered),
                 "control_overruns": self.control_overruns}
+
+    def traces(self) -> dict:
+        """The run's logs as arrays, for plots and reports.
+
+        ``t_s``, ``error_mm``, ``tip_axis_mm``, ``target_axis_mm``: every 10th
+        control step (tip and desired tip along the target's axis of motion,
+        robot frame); ``results``: one row per pose result, columns
+        (acquired_s, received_s, published_s, found) and ``result_tracker``
+        (its tracker's name).
+        """
+        with self._metrics_lock:
+            trace = np.asarray(list(self._trace), dtype=float).reshape(-1, 4)
+            results = list(self._results)
+        return {"t_s": trace[:, 0], "error_mm": trace[:, 1], "tip_axis_mm": trace[:, 2],
+                "target_axis_mm": trace[:, 3],
+                "results": np.asarray([r[1:] for r in results], dtype=float).reshape(-1, 4),
+                "result_tracker": np.asarray([r[0] for r in results], dtype=object)}
+
+
+class RealtimeTracking:
+    """Both trackers, in real time, on volumes from an outside source (no robot in the loop).
+
+    For ``echoguide demo --source igtl://HOST:PORT``: volumes come from an
+    OpenIGTLink sender (a scanner, PLUS, a recording replayed by pyigtl);
+    the robot of :class:`RealtimeServo` is not in those images, so the loop
+    is open: the instrument and target trackers run in their own threads on
+    the newest volume (older ones are skipped and counted) and their poses
+    go to ``on_state`` in the viewer's schema.
+
+    Parameters
+    ----------
+    source : IgtlVolumeSource-like
+        Has ``received_volumes()`` yielding items with ``volume`` and
+        ``received_s`` (``time.perf_counter()`` at arrival), and ``close()``.
+    instrument_tracker, target_tracker : the trackers (``update(volume)``;
+        the target's with ``exclude=`` the newest instrument pose).
+    on_volume, on_state : callbacks as for :class:`RealtimeServo`.
+
+    Latencies are measured from a volume's arrival: the sender's clock is
+    not ours, so the scanner's own delay is not included.
+    """
+
+    def __init__(self, source, *, instrument_tracker, target_tracker, on_volume: Callable | None = None,
+                 on_state: Callable | None = None, max_results: int = 200_000) -> None:
+        self.source = source
+        self.instrument_tracker = instrument_tracker
+        self.target_tracker = target_tracker
+        self.on_volume = on_volume
+        self.on_state = on_state
+        self._stop = threading.Event()
+        self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}
+        self._instrument = None
+        self._threads: list[threading.Thread] = []
+        self._errors: list[BaseException] = []
+        self._lock = threading.Lock()
+        self._results: collections.deque = collections.deque(maxlen=max_results)
+        self.frames = 0
+        self._perf0 = time.perf_counter()
+        self._unix0 = time.time()
+
+    def start(self) -> "RealtimeTracking":
+        self._perf0, self._unix0 = time.perf_counter(), time.time()
+        for name, fn in (("receive", self._receive), ("track-instrument", self._track_instrument),
+                         ("track-target", self._track_target)):
+            th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
+            th.start()
+            self._threads.append(th)
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        self.source.close()
+        for slot in self._volumes.values():
+            slot.close()
+        deadline = time.monotonic() + timeout_s
+        for th in self._threads:
+            th.join(max(0.0, deadline - time.monotonic()))
+        self._threads = []
+
+    @property
+    def failed(self) -> BaseException | None:
+        return self._errors[0] if self._errors else None
+
+    def _guard(self, fn):
+        def run():
+            try:
+                fn()
+            except BaseException as exc:
+                logger.exception("tracking thread failed")
+                self._errors.append(exc)
+                self._stop.set()
+        return run
+
+    def _receive(self) -> None:
+        for item in self.source.received_volumes():
+            if self._stop.is_set():
+                break
+            t = float(item.received_s) - self._perf0
+            for slot in self._volumes.values():
+                slot.put((item.volume, t))
+            self.frames += 1
+            if self.on_volume is not None:
+                self.on_volume(item.volume, None, self._unix0 + t)
+
+    def _state(self, volume, t_s: float) -> dict:
+        return {"t_s": float(t_s), "acquired_unix_s": self._unix0 + float(t_s),
+                "frame_index": int(volume.frame_index), "source": "openigtlink"}
+
+    def _track_instrument(self) -> None:
+        while not self._stop.is_set():
+            got = self._volumes["instrument"].get(0.2)
+            if got is None:
+                continue
+            volume, t = got
+            pose = self.instrument_tracker.update(volume)
+            self._instrument = pose
+            with self._lock:
+                self._results.append(("instrument", t, t, time.perf_counter() - self._perf0, pose.found))
+            if self.on_state is not None:
+                state = self._state(volume, t)
+                state["instrument"] = {"tip_mm": pose.tip_mm.tolist() if pose.found else None,
+                                       "direction": pose.direction.tolist() if pose.found else None,
+                                       "status": pose.status}
+                self.on_state(state)
+
+    def _track_target(self) -> None:
+        while not self._stop.is_set():
+            got = self._volumes["target"].get(0.2)
+            if got is None:
+                continue
+            volume, t = got
+            pose = self.target_tracker.update(volume, exclude=self._instrument)
+            with self._lock:
+                self._results.append(("target", t, t, time.perf_counter() - self._perf0, pose.found))
+            if self.on_state is not None:
+                state = self._state(volume, t)
+                state["target"] = {"position_mm": pose.position_mm.tolist() if pose.found else None,
+                                   "normal": pose.normal.tolist() if pose.found else None, "status": pose.status}
+                self.on_state(state)
+
+    def metrics(self, *, settle_s: float = 0.0) -> dict:
+        """Volume count, skipped volumes, receive-to-pose latency percentiles (ms), found fractions.
+
+        ``settle_s`` is accepted for symmetry with :meth:`RealtimeServo.metrics` (no robot: unused).
+        """
+        with self._lock:
+            results = list(self._results)
+        lat = np.asarray([1e3 * (r[3] - r[2]) for r in results if r[4]], dtype=float)
+
+        def pct(v):
+            return (float(np.median(v)), float(np.percentile(v, 99))) if v.size else (None, None)
+
+        by = {}
+        for name in ("instrument", "target"):
+            v = np.asarray([1e3 * (r[3] - r[2]) for r in results if r[0] == name and r[4]], dtype=float)
+            m, p = pct(v)
+            by[name] = {"median": m, "p99": p}
+        found = {name: (float(np.mean([r[4] for r in results if r[0] == name]))
+                        if any(r[0] == name for r in results) else None) for name in ("instrument", "target")}
+        med, p99 = pct(lat)
+        return {"frames": self.frames, "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
+                "latency_ms_median": med, "latency_ms_p99": p99, "receive_to_pose_ms": {"median": med, "p99": p99},
+                "latency_by_tracker_ms": by, "imaging_delay_ms": None, "found_fraction": found,
+                "tip_error_rms_mm": None}
+
+    def traces(self) -> dict:
+        with self._lock:
+            results = list(self._results)
+        return {"t_s": np.empty(0), "error_mm": np.empty(0), "tip_axis_mm": np.empty(0), "target_axis_mm": np.empty(0),
+                "results": np.asarray([r[1:] for r in results], dtype=float).reshape(-1, 4),
+                "result_tracker": np.asarray([r[0] for r in results], dtype=object)}

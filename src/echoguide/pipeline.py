@@ -586,6 +586,7 @@ class RealtimeServo:
         self._stop = threading.Event()
         self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}  # one mailbox per worker
         self._instrument = None
+        self._target = None
         self._threads: list[threading.Thread] = []
         self._t0 = 0.0
         self._errors: list[BaseException] = []
@@ -699,22 +700,27 @@ class RealtimeServo:
                 continue
             volume, truth, t_acq, t_recv = got
             pose = self.target_tracker.update(volume, exclude=self._instrument)
+            self._target = pose
             t_done = self.now()
             with self._lock:
                 self.servo.add_target(pose, received_s=t_recv, tracked_s=t_done)
             with self._metrics_lock:
                 self._results.append(("target", t_acq, t_recv, t_done, pose.found))
-            self._publish_state(t_acq, truth, target=pose)
+            self._publish_state(t_acq, truth)
 
-    def _publish_state(self, t_acq, truth, target=None) -> None:
-        """Report the newest poses in the us frame (the schema of :mod:`echoguide.web.hub`)."""
+    def _publish_state(self, t_acq, truth) -> None:
+        """Report the newest poses of both trackers in the us frame (the schema of :mod:`echoguide.web.hub`).
+
+        Each state carries both, so a viewer that keeps one state per frame
+        never loses one overlay when the other tracker publishes.
+        """
         if self.on_state is None:
             return
         with self._lock:
             wrist = self.robot.true_wrist_mm if hasattr(self.robot, "true_wrist_mm") else self.robot.read().wrist_mm
             est = self.servo.registration_estimate
             registered = self.servo.registered
-        inst = self._instrument
+        inst, target = self._instrument, self._target
         state = {"t_s": float(t_acq), "acquired_unix_s": self.t0_unix_s + float(t_acq),
                  "frame_index": None if truth is None else int(truth.frame_index),
                  "source": "pipeline", "registered": registered}
@@ -872,6 +878,7 @@ class RealtimeTracking:
         self._stop = threading.Event()
         self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}
         self._instrument = None
+        self._target = None
         self._threads: list[threading.Thread] = []
         self._errors: list[BaseException] = []
         self._lock = threading.Lock()
@@ -924,9 +931,21 @@ class RealtimeTracking:
             if self.on_volume is not None:
                 self.on_volume(item.volume, None, self._unix0 + t)
 
-    def _state(self, volume, t_s: float) -> dict:
-        return {"t_s": float(t_s), "acquired_unix_s": self._unix0 + float(t_s),
-                "frame_index": int(volume.frame_index), "source": "openigtlink"}
+    def _publish(self, volume, t_s: float) -> None:
+        """Both trackers' newest poses (see :meth:`RealtimeServo._publish_state`)."""
+        if self.on_state is None:
+            return
+        state = {"t_s": float(t_s), "acquired_unix_s": self._unix0 + float(t_s),
+                 "frame_index": int(volume.frame_index), "source": "openigtlink"}
+        inst, target = self._instrument, self._target
+        if inst is not None:
+            state["instrument"] = {"tip_mm": inst.tip_mm.tolist() if inst.found else None,
+                                   "direction": inst.direction.tolist() if inst.found else None,
+                                   "status": inst.status}
+        if target is not None:
+            state["target"] = {"position_mm": target.position_mm.tolist() if target.found else None,
+                               "normal": target.normal.tolist() if target.found else None, "status": target.status}
+        self.on_state(state)
 
     def _track_instrument(self) -> None:
         while not self._stop.is_set():
@@ -938,12 +957,7 @@ class RealtimeTracking:
             self._instrument = pose
             with self._lock:
                 self._results.append(("instrument", t, t, time.perf_counter() - self._perf0, pose.found))
-            if self.on_state is not None:
-                state = self._state(volume, t)
-                state["instrument"] = {"tip_mm": pose.tip_mm.tolist() if pose.found else None,
-                                       "direction": pose.direction.tolist() if pose.found else None,
-                                       "status": pose.status}
-                self.on_state(state)
+            self._publish(volume, t)
 
     def _track_target(self) -> None:
         while not self._stop.is_set():
@@ -952,13 +966,10 @@ class RealtimeTracking:
                 continue
             volume, t = got
             pose = self.target_tracker.update(volume, exclude=self._instrument)
+            self._target = pose
             with self._lock:
                 self._results.append(("target", t, t, time.perf_counter() - self._perf0, pose.found))
-            if self.on_state is not None:
-                state = self._state(volume, t)
-                state["target"] = {"position_mm": pose.position_mm.tolist() if pose.found else None,
-                                   "normal": pose.normal.tolist() if pose.found else None, "status": pose.status}
-                self.on_state(state)
+            self._publish(volume, t)
 
     def metrics(self, *, settle_s: float = 0.0) -> dict:
         """Volume count, skipped volumes, receive-to-pose latency percentiles (ms), found fractions.

@@ -1,0 +1,54 @@
+"""``echoguide demo`` in the browser: the live beating-heart servo, with its overlays (the README screenshot)."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from web_support import capture, save_shot
+
+
+@pytest.fixture
+def live_demo():
+    from echoguide.demo import run_demo
+
+    started, stop = threading.Event(), threading.Event()
+    box: dict = {}
+
+    def run():
+        try:
+            box["metrics"] = run_demo(scene="heart", port=0, stop_event=stop, print_metrics=False,
+                                      on_started=lambda url: (box.update(url=url), started.set()))
+        except BaseException as exc:  # reported by the test, not lost in a thread
+            box["error"] = exc
+            started.set()
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    assert started.wait(120), "the demo did not start"
+    try:
+        yield box
+    finally:
+        stop.set()
+        th.join(20)
+    assert not th.is_alive(), "the demo did not stop"
+    assert "error" not in box, box.get("error")
+
+
+def test_demo_page_shows_the_beating_heart_with_overlays(live_demo, page, shots_dir):
+    assert live_demo.get("url", "").startswith("http://127.0.0.1:")
+    page.set_viewport_size({"width": 1280, "height": 820})
+    page.goto(live_demo["url"])
+    page.wait_for_function("window.echoguide && window.echoguide.frames >= 5", timeout=60_000)
+    # the registration filter converged: the robot's port and tip are drawn too
+    page.wait_for_function("window.echoguide.status && window.echoguide.status.metrics"
+                           " && window.echoguide.status.metrics.registered === true", timeout=60_000)
+    page.wait_for_function("window.echoguide.projectTip() !== null", timeout=30_000)
+    img = capture(page)
+    grey = img[:, :, :3].astype(float).mean(axis=2)
+    assert grey.std() > 10 and (grey > 30).mean() > 0.03  # a real ray-cast image, not a blank canvas
+    tracking = page.locator("#tracking").inner_text()
+    assert "instrument" in tracking and "target" in tracking
+    save_shot(page, shots_dir, "demo-heart", docs=True, full_page=True)
+    assert not page.errors

@@ -17,6 +17,12 @@ playback (``source="FILE.seq.nrrd"``)
     each IMAGE (``Image``) and its poses to every connected client, e.g.
     3D Slicer.
 
+Every connection receives TRANSFORMs and STATUS (and, in playback, IMAGEs)
+from the start. ``STP_TRANSFORM`` / ``STP_STATUS`` / ``STP_IMAGE`` (also
+``STP_TDATA`` for the transforms) stop that kind of message to that
+connection and ``STT_`` of the same type starts it again; each is answered
+with ``RTS_<type>`` (status 0; 1 for a type this server does not send).
+
 A sender that is faster than tracking loses stale volumes (counted), never
 the link; a misbehaving client is dropped without disturbing the others.
 """
@@ -71,12 +77,16 @@ def _default_trackers():
     return InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver())), TargetTracker()
 
 
+_STREAMED = {"TRANSFORM": "TRANSFORM", "TDATA": "TRANSFORM", "STATUS": "STATUS", "IMAGE": "IMAGE"}
+"""Data types an ``STT_``/``STP_`` may name -> the message type it starts or stops."""
+
+
 class _Peer:
     """One volume stream: its trackers, its newest-value slot, its worker thread, its reply path."""
 
     def __init__(self, server, reply, name):
         self.server = server
-        self.reply = reply
+        self.reply = reply  # callable(message); honours the connection's STP_
         self.name = name
         self.slot = LatestSlot()
         self.trackers = server.tracker_factory()
@@ -138,6 +148,7 @@ class TrackingServer:
         self.stats = ServeStats()
         self._lock = threading.Lock()
         self._peers: dict = {}
+        self._muted: dict = {}  # connection -> set of message types it asked to stop (STP_)
         self._stop = threading.Event()
         self._playback = None
         self.source = source
@@ -190,9 +201,16 @@ class TrackingServer:
         with self._lock:
             peer = self._peers.get(key)
             if peer is None and not self._stop.is_set():
-                reply = self.endpoint.post if self.mode == "connect" else conn.post
-                peer = self._peers[key] = _Peer(self, reply, conn.peer)
+                post = self.endpoint.post if self.mode == "connect" else conn.post
+                peer = self._peers[key] = _Peer(self, lambda m: self._send(conn, m, post), conn.peer)
             return peer
+
+    def _send(self, conn, message, post=None) -> None:
+        """Post ``message`` on ``conn`` unless it asked (STP_) not to receive its type."""
+        with self._lock:
+            muted = message.TYPE in self._muted.get(conn, ())
+        if not muted:
+            (post or conn.post)(message)
 
     def _on_message(self, conn, msg):
         if isinstance(msg, QueryMessage):
@@ -224,6 +242,16 @@ class TrackingServer:
     def _answer_query(self, conn, msg):
         with self._lock:
             self.stats.queries += 1
+        if msg.prefix in ("STT", "STP"):
+            kind = _STREAMED.get(msg.data_type)
+            ok = kind is not None and (kind != "IMAGE" or self.mode == "playback")
+            if ok:
+                with self._lock:
+                    muted = self._muted.setdefault(conn, set())
+                    (muted.add if msg.prefix == "STP" else muted.discard)(kind)
+            conn.post(QueryMessage(device_name=msg.device_name, prefix="RTS", data_type=msg.data_type,
+                                   body=b"\x00" if ok else b"\x01"))
+            return
         if msg.prefix != "GET":
             return
         key = "client" if self.mode == "connect" else conn
@@ -238,6 +266,7 @@ class TrackingServer:
     def _on_disconnect(self, conn):
         with self._lock:
             peer = self._peers.pop(conn, None)
+            self._muted.pop(conn, None)
         if peer is not None:
             threading.Thread(target=peer.close, daemon=True).start()
 
@@ -269,9 +298,11 @@ class TrackingServer:
             t_rx = time.perf_counter()
             with self._lock:
                 self.stats.volumes_received += 1
-            self.endpoint.broadcast(volume_to_image(vol, device_name="Image", coordinates=self.coordinates))
-            for m in self.track(vol, trackers):
-                self.endpoint.broadcast(m)
+            image = volume_to_image(vol, device_name="Image", coordinates=self.coordinates)
+            msgs = self.track(vol, trackers)
+            for conn in self.endpoint.connections:
+                for m in [image, *msgs]:
+                    self._send(conn, m)
             self._replied(t_rx)
             if max_volumes is not None and self.stats.volumes_tracked >= max_volumes:
                 break

@@ -438,7 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--predictor", nargs="+", help="none (the thesis), all, or predictor names (default none)")
     g.add_argument("--stroke-mm", type=float, help="cam travel peak to peak (default 5 mm, from the thesis' figures)")
     g.add_argument("--variability", type=float, default=0.0, help="beat-to-beat RR variability (fraction)")
-    g.add_argument("--premature", type=float, default=0.0, help="fraction of premature beats")
+    g.add_argument("--premature", type=float, default=0.0,
+                   help="fraction of premature beats (with --variability: per-beat errors and the recovery after "
+                        "each premature beat are reported, see echoguide.experiments.rhythm)")
     g.add_argument("--probe-drift", type=float, default=0.0, help="probe drift relative to the robot (mm/s)")
     g.add_argument("--duration", type=float, help="seconds per run (default 3 s settling + max(10 s, 4 cycles))")
     e.set_defaults(func=_cmd_experiment)

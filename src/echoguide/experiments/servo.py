@@ -17,7 +17,10 @@ Measured per rate, over the steady state after registration and settling:
 * ``lag_ms``: delay of the tip's motion behind the target's along the cam
   axis, at the peak of their cross-correlation;
 * ``target_rms_mm`` / ``target_max_mm``: tracked target against the true
-  target at its volume's acquisition time (Fig. 4.6).
+  target at its volume's acquisition time (Fig. 4.6);
+* with an irregular rhythm (``variability`` or ``premature_beat_rate`` > 0),
+  ``rhythm``: per-beat maximum and RMS errors and the recovery after each
+  premature beat (:mod:`echoguide.experiments.rhythm` defines it).
 
 The cam's stroke. The thesis does not give it. A cam following the full
 PC1 of its human data (variance 21.75 mm^2) would travel 14.4 mm peak to
@@ -32,7 +35,8 @@ figures; the 20 and 40 bpm results and all lags are then predictions.
 
 Outputs (``out_dir``, each written atomically): ``servo.json``,
 ``servo.md`` (side-by-side with the thesis), ``fig4_6_target.png``,
-``fig4_7_servo.png`` and, with several predictors, ``prediction.png``.
+``fig4_7_servo.png``, with several predictors ``prediction.png`` and, with an
+irregular rhythm, ``beats.png`` (per-beat maximum error, premature beats marked).
 """
 
 from __future__ import annotations
@@ -97,6 +101,11 @@ class ServoExperimentResult:
             for bpm, m in by.items():
                 lines.append(f"{pred:>12s} {bpm:>4s} bpm: tip error RMS {m['rms_mm']:.2f} mm, max {m['max_mm']:.2f} mm, "
                              f"lag {m['lag_ms']:.0f} ms; target tracking RMS {m['target_rms_mm']:.2f} mm")
+                if "rhythm" in m:
+                    r = m["rhythm"]
+                    lines.append(f"{'':>12s} {'':>4s}      {r['beats']} beats, {r['premature_beats']} premature, "
+                                 f"envelope {_fmt(r['envelope_mm'])} mm, recovery within "
+                                 f"{r['recovery_beats_max']} beats")
         return "\n".join(lines)
 
 
@@ -138,6 +147,10 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
                          target_tracker=TargetTracker(), progress=progress)
     metrics = servo_metrics(run, start_s=SETTLE_S, max_lag_s=min(0.5, 0.45 * 60.0 / bpm)).as_dict()
     metrics["tracking_compute_ms"] = run.tracking_compute_ms
+    if rhythm is not None:
+        from echoguide.experiments.rhythm import recovery_summary
+
+        metrics["rhythm"] = recovery_summary(run, rhythm.r_peaks_s, rhythm.premature, start_s=SETTLE_S)
     axis_r = run.motion_axis_robot
     axis_us = rig.motion_axis_us
     sl = slice(None, None, 5)
@@ -208,6 +221,9 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
              "fig4_7": out / "fig4_7_servo.png"}
     if len(predictors) > 1:
         paths["prediction"] = out / "prediction.png"
+    if any("rhythm" in c.metrics for c in cases):
+        paths["beats"] = out / "beats.png"
+        write_bytes_atomic(paths["beats"], _plot_beats(cases, predictors))
     write_bytes_atomic(paths["fig4_6"], _plot_target(cases))
     write_bytes_atomic(paths["fig4_7"], _plot_servo(cases, predictors[0]))
     if "prediction" in paths:
@@ -247,6 +263,21 @@ def _markdown(figures: dict, settings: dict, thesis: dict, thesis_target: dict) 
                          f"{_fmt(t.get('max_mm'), 1)} | {_fmt(m['lag_ms'], 0)} | {_fmt(t.get('lag_ms'), 0)} | "
                          f"{_fmt(m['target_rms_mm'])} | {_fmt(m['target_max_mm'])} | "
                          f"{_fmt(m['registration_error_mm'])} |")
+    rows = [(pred, bpm, m["rhythm"]) for pred, by in figures.items() for bpm, m in by.items() if "rhythm" in m]
+    if rows:
+        lines += ["", "Per beat (R-peak to R-peak) and after premature beats: recovery = beats from the premature "
+                  "contraction until the per-beat max error is back within the envelope (P95 of the regular "
+                  "beats' max; see echoguide.experiments.rhythm).", "",
+                  "| predictor | bpm | beats | premature beats | envelope (mm) | recovery (beats) "
+                  "| per premature beat: t (s), coupling / premature / next beats' max (mm) |",
+                  "|---|---|---|---|---|---|---|"]
+        for pred, bpm, r in rows:
+            ev = "; ".join(f"{e['r_peak_s']:.2f} s: {_fmt(e['coupling_max_mm'])} / "
+                           + " / ".join(_fmt(x) for x in e["beat_max_mm"]) + f" -> {e['recovery_beats']}"
+                           for e in r["events"]) or "—"
+            rec = r["recovery_beats_max"]
+            lines.append(f"| {pred} | {bpm} | {r['beats']} | {r['premature_beats']} | {_fmt(r['envelope_mm'])} | "
+                         f"{'—' if rec is None else rec} | {ev} |")
     lines += ["", f"Thesis target tracking (Fig. 4.6, 60 bpm): RMS {thesis_target['rms_mm']} mm, max "
               f"{thesis_target['max_mm']} mm, {thesis_target['imaging_transfer_ms']} + "
               f"{thesis_target['compute_ms']} ms delay.", ""]
@@ -287,6 +318,30 @@ def _plot_servo(cases, predictor: str) -> bytes:
         if i == 0:
             ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("time (s)")
+    return png_bytes(fig)
+
+
+def _plot_beats(cases, predictors) -> bytes:
+    """Per-beat maximum tip error against beat start, one panel per rate, premature beats marked."""
+    bpms = sorted({c.bpm for c in cases if "rhythm" in c.metrics})
+    fig = new_figure(7.5, 2.4 * len(bpms))
+    for i, bpm in enumerate(bpms):
+        ax = fig.add_subplot(len(bpms), 1, i + 1)
+        for j, pred in enumerate(predictors):
+            c = next((c for c in cases if c.predictor == pred and c.bpm == bpm and "rhythm" in c.metrics), None)
+            if c is None:
+                continue
+            r = c.metrics["rhythm"]
+            pb = r["per_beat"]
+            ax.plot(pb["r_peak_s"], pb["max_mm"], "o-", ms=3, lw=1.0, color=f"C{j}",
+                    label=f"{pred} (max {r['max_mm']:.2f} mm, recovery {r['recovery_beats_max']})")
+        for e in r["events"]:
+            ax.axvline(e["r_peak_s"], color="0.5", ls=":", lw=1.0)
+        ax.axhline(3.0, color="C3", ls="--", lw=0.8)
+        ax.set_title(f"{bpm:g} bpm: per-beat max tip error (dotted: premature R-peaks; dashed: 3 mm)", fontsize=9)
+        ax.set_ylabel("mm")
+        ax.legend(loc="upper right", fontsize=7)
+    ax.set_xlabel("beat start (s)")
     return png_bytes(fig)
 
 

@@ -752,12 +752,27 @@ class EKGAidedFourier(_FourierBase):
     is reset to 0 (a premature beat simply starts the next cycle early) and
     ``RR_k`` to its prior, the median of the last five RR intervals (robust
     to a premature beat and its compensatory pause) with a standard
-    deviation from their spread (at least 3 %); within the beat the
+    deviation from their spread (at least 3 %) -- for a beat started by a
+    premature R-peak, its compensatory pause (below); within the beat the
     measurements refine ``RR_k`` -- a short beat shows in a fast systolic
     upstroke long before its R-peak ends it. A beat longer than ``RR_k``
     waits at end-diastole instead of predicting a contraction that has not
     been triggered; the next contraction is anticipated only while the
     expected R-peak is not yet overdue at ``now_s``.
+
+    Premature beats. An R-peak that comes earlier than ``premature_fraction``
+    of the running median RR after the previous one is taken as premature
+    (an extrasystole), and the beat it starts as one that ends with a
+    compensatory pause: its RR prior is ``2 RR_med - coupling`` (the full
+    compensatory pause of a ventricular extrasystole, the premature beat
+    and its pause spanning two sinus intervals) instead of ``RR_med``, with
+    a standard deviation of at least 10 % of it, so that an incomplete pause
+    (an atrial extrasystole resets the sinus node) is still found by the
+    measurements. Without it the premature beat is modelled as a sinus beat
+    of the median RR: its systole, which the warp scales with ``sqrt(RR)``,
+    and the relaxation that ends it are predicted ~45 ms (90 bpm) to ~60 ms
+    (60 bpm) earlier than in a beat of the pause's length, and its diastole
+    too short; ``compensatory_pause=False`` restores that model.
 
     Causal: only R-peaks already observed (and measurements) are used.
     R-peaks arrive in real time, measurements ~60 ms late; an R-peak newer
@@ -778,6 +793,16 @@ class EKGAidedFourier(_FourierBase):
     overdue_tolerance_s : float
         An R-peak is overdue this long (s) after its expected time (default
         0.03).
+    premature_fraction : float
+        An R-peak less than this fraction of the running median RR after
+        the previous one is premature (default 0.75: an extrasystole with
+        the usual coupling of 0.5-0.7 RR is caught, while a sinus rhythm
+        with 10 % beat-to-beat variability crosses it about once in 80
+        beats -- 0.8 would be once in 30 -- where the measurements then have
+        to correct a 25 % too long prior).
+    compensatory_pause : bool
+        Give a premature beat the RR prior of a full compensatory pause
+        (default True; see above).
     assumed_horizon_s : float
         ``now_s`` when :meth:`predict` is not given it is
         ``t_s - assumed_horizon_s`` (default 0.1 s). Pass ``now_s`` for the
@@ -798,7 +823,7 @@ class EKGAidedFourier(_FourierBase):
     name = "ekg-fourier"
 
     def __init__(self, *, systole_s_at_60bpm=0.35, r_peak_jitter_s=0.005, rr_noise_s=0.02,
-                 overdue_tolerance_s=0.03, **kwargs):
+                 overdue_tolerance_s=0.03, premature_fraction=0.75, compensatory_pause=True, **kwargs):
         if systole_s_at_60bpm is not None:
             systole_s_at_60bpm = _positive(systole_s_at_60bpm, "systole_s_at_60bpm")
             if systole_s_at_60bpm >= 0.8:
@@ -807,6 +832,12 @@ class EKGAidedFourier(_FourierBase):
         self.r_peak_jitter_s = _positive(r_peak_jitter_s, "r_peak_jitter_s")
         self.rr_noise_s = _positive(rr_noise_s, "rr_noise_s", allow_zero=True)
         self.overdue_tolerance_s = _positive(overdue_tolerance_s, "overdue_tolerance_s", allow_zero=True)
+        self.premature_fraction = _positive(premature_fraction, "premature_fraction")
+        if self.premature_fraction >= 1.0:
+            raise ValueError(f"premature_fraction must be in (0, 1), got {premature_fraction}")
+        if not isinstance(compensatory_pause, bool):
+            raise TypeError(f"compensatory_pause must be a bool, got {type(compensatory_pause).__name__}")
+        self.compensatory_pause = compensatory_pause
         super().__init__(**kwargs)
 
     def reset(self) -> None:
@@ -814,8 +845,12 @@ class EKGAidedFourier(_FourierBase):
         self._ekf.q[1] = self.rr_noise_s**2
         self._peaks = deque(maxlen=12)  # observed R-peak times
         self._n_peaks = 0  # R-peaks observed in all; the k-th (0-based) has phase k
-        self._rr = math.nan  # prior RR of a new beat (s)
+        self._rr = math.nan  # running median RR (s): the prior RR of a sinus beat
         self._rr_sd = math.nan
+        self._priors = deque(maxlen=12)  # (RR prior, its sd) of the beat each observed R-peak starts
+        self.n_premature = 0  # R-peaks taken as premature
+        self._beat_rr = math.nan  # RR prior of the beat the EKF is in, and its sd
+        self._beat_rr_sd = math.nan
         self._beat = -1  # index of the beat the EKF is in
         self._r_beat = math.nan  # its R-peak time
 
@@ -825,6 +860,7 @@ class EKGAidedFourier(_FourierBase):
         t_s = _time(t_s, "t_s")
         if self._peaks and t_s < self._peaks[-1] + _REFRACTORY_S:
             return False
+        prev_rr = self._rr
         self._peaks.append(t_s)
         self._n_peaks += 1
         if len(self._peaks) >= 2:
@@ -835,7 +871,21 @@ class EKGAidedFourier(_FourierBase):
             spread = 1.4826 * float(np.median(np.abs(recent - np.median(recent)))) / med if len(recent) else 0.0
             self._rr = med
             self._rr_sd = med * min(max(spread, 0.03), 0.3)
+        prior = (self._rr, self._rr_sd)
+        coupling = t_s - self._peaks[-2] if len(self._peaks) >= 2 else math.nan
+        if math.isfinite(prev_rr) and coupling < self.premature_fraction * prev_rr:
+            self.n_premature += 1
+            if self.compensatory_pause:  # the premature beat and its pause span two sinus intervals
+                pause = 2.0 * prev_rr - coupling
+                prior = (pause, max(self._rr_sd, 0.1 * pause))
+        self._priors.append(prior)
         return True
+
+    def _prior(self, k):
+        """RR prior and its sd of the beat R-peak ``k`` (global index) starts."""
+        first = self._n_peaks - len(self._peaks)
+        j = k - first
+        return self._priors[j] if 0 <= j < len(self._priors) else (self._rr, self._rr_sd)
 
     def _pending(self, t_from, t_to):
         """Observed R-peaks (global index, time) after beat ``self._beat`` with t_from < r <= t_to."""
@@ -855,13 +905,14 @@ class EKGAidedFourier(_FourierBase):
 
     def _apply_peak(self, k, r):
         ekf = self._ekf
+        self._beat_rr, self._beat_rr_sd = self._prior(k)
         ekf.x[0] = 0.0
-        ekf.x[1] = self._rr
+        ekf.x[1] = self._beat_rr
         for i in (0, 1):
             ekf.P[i, :] = 0.0
             ekf.P[:, i] = 0.0
         ekf.P[0, 0] = (self.r_peak_jitter_s / self._rr) ** 2
-        ekf.P[1, 1] = self._rr_sd**2
+        ekf.P[1, 1] = self._beat_rr_sd**2
         self._beat = k
         self._r_beat = r
 
@@ -891,7 +942,7 @@ class EKGAidedFourier(_FourierBase):
         theta[0] += float(ekf.x[0])
         model = _design(self._beat + theta, self.n_harmonics) @ ekf.coef.T  # (g, n, 3)
         r2 = np.sum((model - y) ** 2, axis=2) / self.measurement_noise_mm**2
-        z2 = ((cand[:, 0] - self._rr) / self._rr_sd) ** 2
+        z2 = ((cand[:, 0] - self._beat_rr) / self._beat_rr_sd) ** 2
         cost = np.sum(np.minimum(r2, 25.0), axis=1) + np.minimum(z2, 16.0)
         best = int(np.argmin(cost))
         if best and cost[0] - cost[best] > 16.0:
@@ -941,7 +992,7 @@ class EKGAidedFourier(_FourierBase):
         if len(t) < 1.5 * p:
             return False
         j = np.searchsorted(peaks, t, side="right") - 1
-        rr = np.append(np.diff(peaks), self._rr)
+        rr = np.append(np.diff(peaks), self._priors[-1][0])
         sys60 = self.systole_s_at_60bpm
         w = np.array([_warp(ti - peaks[ji], rr[ji], sys60)[0] for ti, ji in zip(t, j)])
         if len(np.unique(np.floor(w * 16).astype(int))) < 16:
@@ -953,6 +1004,7 @@ class EKGAidedFourier(_FourierBase):
         if motion_rms < 3.0 * sig or rms > max(2.0 * sig, 0.25 * motion_rms):
             return False
         jl = int(j[-1])
+        self._beat_rr, self._beat_rr_sd = self._prior(first + jl)
         self._ekf.init(float(t[-1]), 0.0, float(rr[jl]), coef,
                        (self.r_peak_jitter_s / self._rr) ** 2, self._rr_sd**2, cov)
         self._beat = first + jl
@@ -966,7 +1018,7 @@ class EKGAidedFourier(_FourierBase):
         k_new = self._n_peaks - 1
         if k_new > self._tab_beat and t_s >= self._peaks[-1]:
             # an R-peak newer than the EKF's beat: phase-lock to it now
-            k, r, delta, rr = k_new, self._peaks[-1], 0.0, self._rr
+            k, r, delta, rr = k_new, self._peaks[-1], 0.0, self._priors[-1][0]
         else:
             k, r, delta, rr = self._tab_beat, self._tab_r, self._tab_theta, self._tab_omega
         tau = t_s - r

@@ -1,0 +1,75 @@
+"""EKG-aided prediction around premature beats: detection and the compensatory-pause prior (issue 6).
+
+Same protocol as test_predict.py: MitralMotion driven by a CardiacRhythm (~14 mm along PC1), 25 Hz
+measurements with 0.15 mm noise delivered 60 ms late, R-peaks when they occur, predictions 90 ms ahead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from echoguide.robot.predict import EKGAidedFourier
+from echoguide.sim.cardiac import CardiacRhythm
+from echoguide.sim.motion import MitralMotion
+
+
+def _premature_beat_errors(bpm, seed, duration_s=30.0, **kwargs):
+    """Max prediction error (mm) in each premature beat (premature R-peak to the end of its pause)."""
+    rhythm = CardiacRhythm.generate(duration_s + 2.0, bpm=bpm, premature_beat_rate=0.05, seed=seed)
+    motion = MitralMotion(rhythm)
+    rng = np.random.default_rng(seed + 100)
+    t_meas = np.arange(0.0, duration_s, 0.04) + rng.uniform(0.0, 0.04)
+    y_meas = motion.displacement_mm(t_meas) + 0.15 * rng.standard_normal((len(t_meas), 3))
+    peaks = rhythm.r_peaks_between(0.0, duration_s)
+    now = np.arange(0.0, duration_s - 0.2, 0.005)
+    events = sorted([(t + 0.06, 0, i) for i, t in enumerate(t_meas)] + [(r, 1, i) for i, r in enumerate(peaks)]
+                    + [(t, 2, i) for i, t in enumerate(now)])
+    p = EKGAidedFourier(**kwargs)
+    pos = np.empty((len(now), 3))
+    for _, kind, i in events:
+        if kind == 0:
+            p.update(t_meas[i], y_meas[i])
+        elif kind == 1:
+            p.observe_r_peak(peaks[i])
+        else:
+            pos[i] = p.predict(now[i] + 0.09, now_s=now[i]).position_mm
+    err = np.linalg.norm(pos - motion.displacement_mm(now + 0.09), axis=1)
+    r = rhythm.r_peaks_s
+    ks = [k for k in np.flatnonzero(rhythm.premature) if r[k - 1] > 5.0 and r[k + 1] < duration_s - 0.2]
+    return [float(err[(now + 0.09 >= r[k]) & (now + 0.09 < r[k + 1])].max()) for k in ks], p
+
+
+def test_premature_r_peaks_are_detected_and_start_a_compensatory_pause():
+    p = EKGAidedFourier()
+    for t in (0.0, 1.0, 2.0, 3.0, 4.0, 5.0):
+        p.observe_r_peak(t)
+    assert p.n_premature == 0
+    p.observe_r_peak(5.65)  # 65 % of the sinus interval: premature
+    assert p.n_premature == 1
+    rr, sd = p._prior(p._n_peaks - 1)
+    assert rr == pytest.approx(1.35) and sd == pytest.approx(0.135)  # full compensatory pause: 0.65 + 1.35 = 2 RR
+    p.observe_r_peak(7.0)  # the pause ends: a sinus beat follows
+    assert p.n_premature == 1 and p._prior(p._n_peaks - 1)[0] == pytest.approx(1.0)
+    # a sinus beat 15 % short is not premature; without the option the prior is the sinus median
+    q = EKGAidedFourier(compensatory_pause=False)
+    for t in (0.0, 1.0, 2.0, 3.0, 4.0, 4.85, 5.5):
+        q.observe_r_peak(t)
+    assert q.n_premature == 1 and q._prior(q._n_peaks - 1)[0] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="premature_fraction"):
+        EKGAidedFourier(premature_fraction=1.0)
+    with pytest.raises(TypeError, match="compensatory_pause"):
+        EKGAidedFourier(compensatory_pause=1)
+
+
+def test_compensatory_pause_prior_halves_the_error_of_the_premature_beat():
+    # The simulator's premature beat lasts 2 RR - coupling (a full compensatory pause) and its
+    # systole scales with sqrt of that: predicted as a sinus beat, its relaxation comes ~70 ms
+    # early. Measured (60 bpm, seed 3, 30 s; two premature beats): max 6.4 / 6.2 mm without the
+    # prior, 2.1 / 2.2 mm with it.
+    with_prior, p = _premature_beat_errors(60.0, seed=3)
+    without, _ = _premature_beat_errors(60.0, seed=3, compensatory_pause=False)
+    assert len(with_prior) == 2 and p.n_premature == 2
+    for a, b in zip(with_prior, without):
+        assert a < 0.5 * b, (with_prior, without)
+        assert a < 3.0, with_prior

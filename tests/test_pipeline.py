@@ -158,7 +158,7 @@ def test_realtime_tracking_reports_poses_of_streamed_volumes():
         th.start()
         try:
             deadline = time.monotonic() + 20.0
-            while time.monotonic() < deadline and sum("instrument" in s for s in states) < 10:
+            while time.monotonic() < deadline and (rt.frames < 12 or sum("instrument" in s for s in states) < 10):
                 time.sleep(0.05)
         finally:
             stop.set()

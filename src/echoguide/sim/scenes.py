@@ -321,6 +321,26 @@ class BeatingHeartScene(Scene):
     rise from the wall; the left atrium lies beyond. The X target rides on the
     annulus; the instrument enters through the atrium toward it.
 
+    The X fiducial (thesis 4.1.2: "two crossed strings that is easily added to
+    an annuloplasty ring") is carried by the ring, which sits on the atrial
+    side of the annulus: the crossing is held ``target_atrial_mm`` (6 mm) on
+    the atrial side (+z, away from the probe) of the annulus' centre line and
+    ``target_radial_mm`` (11 mm) from the annulus centre toward -x, i.e. at the
+    inner edge of the fibrous ring (radius 13 mm, tube radius 2.5 mm): the X
+    straddles the ring, its inner half over the edge of the orifice. Its
+    plane is the annulus plane (normal along the beam) and its strings run 45
+    degrees either side of the radial direction, so neither lies along the
+    ring's bright torus. 6 mm off the ring's centre line the strings clear
+    the torus and the closed leaflets (which bulge ~2-3 mm toward the atrium)
+    by more than the axial resolution plus the tracker's side lines; at 4 mm
+    the tissue 2 mm from a string outshone it in a quarter of the cardiac
+    phases. The open leaflets swing toward the apex, away from it. The
+    strings are as echogenic as the servo tank's (0.25), 12 mm long, 0.6 mm
+    thick, and the X moves rigidly with :meth:`annulus_center_at`. (The
+    crossing lies 57-71 mm deep over a beat, so an instrument tip held 5 mm
+    beyond it on the atrial side is near the far end of the 80 mm field, and
+    little of a shaft leaving it away from the probe is in view.)
+
     Parameters
     ----------
     bpm, variability, premature_beat_rate : passed to
@@ -369,12 +389,27 @@ class BeatingHeartScene(Scene):
     def annulus_center_at(self, t_s: float) -> np.ndarray:
         return self.annulus_rest + self.motion.displacement_mm(t_s, frame="scene")
 
+    # X fiducial on the annuloplasty ring (see the class docstring): centre this far from the annulus
+    # centre toward -x (inside the ring's 13 mm radius), this far on the atrial side (+z) of the ring's
+    # centre line, strings this many degrees either side of the radial direction, in the annulus plane.
+    target_radial_mm = 11.0
+    target_atrial_mm = 6.0
+    target_string_angle_deg = 45.0
+    target_string_length_mm = 12.0
+    target_echogenicity = 0.25  # as the servo tank's X (XTarget's default)
+
     def target_at(self, t_s: float) -> XTarget | None:
+        """The X fiducial at ``t_s`` (None without target); it moves rigidly with :meth:`annulus_center_at`."""
         if not self.with_target:
             return None
-        c = self.annulus_center_at(t_s) + np.array([-self.annulus_radius_mm, 0.0, -1.0])
-        return XTarget(c, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), string_length_mm=12.0,
-                       echogenicity=0.3)
+        c = self.annulus_center_at(t_s) + np.array([-self.target_radial_mm, 0.0, self.target_atrial_mm])
+        a = math.radians(self.target_string_angle_deg)
+        radial = np.array([-1.0, 0.0, 0.0])  # from the annulus centre toward the X's side of the ring
+        across = np.array([0.0, 1.0, 0.0])
+        d1 = math.cos(a) * radial + math.sin(a) * across
+        d2 = -math.sin(a) * radial + math.cos(a) * across
+        return XTarget(c, d1, d2, string_length_mm=self.target_string_length_mm,
+                       echogenicity=self.target_echogenicity)
 
     def frame_at(self, t_s: float) -> SceneFrame:
         phase = float(self.rhythm.phase(t_s))

@@ -461,9 +461,11 @@ class InstrumentTracker:
                 i += sign
             return last_bright
 
+        inside_idx = np.flatnonzero(inside)
+        if inside_idx.size == 0 or not inside[c0]:
+            return None  # the candidate's centre left the field (refined past its edge): no shaft here
         lo, hi = walk(-1), walk(+1)
         # Distances (mm, along the line) from each end of the visible shaft to the volume boundary.
-        inside_idx = np.flatnonzero(inside)
         to_edge_lo = (lo - inside_idx[0]) * step
         to_edge_hi = (inside_idx[-1] - hi) * step
         if keep_orientation or (prev is not None and prev.direction is not None):

@@ -7,6 +7,7 @@ a :class:`~echoguide.track.radon.RadonSampler`.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -70,7 +71,12 @@ def perturbation_bases(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         e1[degenerate] = x[None] - (d[degenerate] @ x)[:, None] * d[degenerate]
         n1[degenerate] = np.linalg.norm(e1[degenerate], axis=1)
     e1 /= n1[:, None]
-    return e1, np.cross(d, e1)
+    # d x e1, written out: np.cross costs ~40 us a call, and this runs thousands of times per volume
+    e2 = np.empty_like(e1)
+    e2[:, 0] = d[:, 1] * e1[:, 2] - d[:, 2] * e1[:, 1]
+    e2[:, 1] = d[:, 2] * e1[:, 0] - d[:, 0] * e1[:, 2]
+    e2[:, 2] = d[:, 0] * e1[:, 1] - d[:, 1] * e1[:, 0]
+    return e1, e2
 
 
 def _parabolic_offset(fm: float, f0: float, fp: float) -> float:
@@ -97,10 +103,9 @@ def refine_line(sampler: RadonSampler, line: Line, length_mm: float, levels, *, 
     for off_mm, tilt_deg, n_side, use_coarse in levels:
         s = sampler.coarse() if use_coarse else sampler
         e1, e2 = perturbation_basis(d)
-        r = np.arange(-n_side, n_side + 1)
-        grid = np.array(list(itertools.product(r, r, r, r)), dtype=np.int64)  # (o1, o2, t1, t2)
+        grid, grid_f = _refine_grid(n_side)  # (o1, o2, t1, t2)
         t = math.tan(math.radians(tilt_deg))
-        centers, dirs = _perturbed(c, d, e1, e2, off_mm, t, grid.astype(float))
+        centers, dirs = _perturbed(c, d, e1, e2, off_mm, t, grid_f)
         vals = s.segment_means(centers, dirs, length_mm, step_mm if not use_coarse else 2 * step_mm)
         b = int(np.argmax(vals))
         last = (c, d, e1, e2, off_mm, t, grid, vals, b, n_side, use_coarse)
@@ -122,6 +127,17 @@ def refine_line(sampler: RadonSampler, line: Line, length_mm: float, levels, *, 
             if v >= best_val - 1e-9 * abs(best_val):
                 c, d, best_val = cs[0], ds[0], v
     return Line(c, d, best_val)
+
+
+@functools.lru_cache(maxsize=8)
+def _refine_grid(n_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (2 n_side + 1)^4 offsets of a :func:`refine_line` level, int64 and float (read-only, cached)."""
+    r = np.arange(-n_side, n_side + 1)
+    grid = np.array(list(itertools.product(r, r, r, r)), dtype=np.int64)
+    grid_f = grid.astype(float)
+    grid.setflags(write=False)
+    grid_f.setflags(write=False)
+    return grid, grid_f
 
 
 def _perturbed(c, d, e1, e2, off_mm, tan_tilt, grid):
@@ -154,7 +170,8 @@ def non_maximum_suppression(lines: list[Line], *, max_keep: int, angle_deg: floa
 
 def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: float = 10.0,
                       max_positions: int = 7200, refine_positions: int = 400, grid_step: int = 2,
-                      max_keep: int = 6, ridge_offset_mm: float = 2.5) -> list[Line]:
+                      max_keep: int = 6, ridge_offset_mm: float = 2.5, center_mm: np.ndarray | None = None,
+                      radius_mm: float | None = None, ridge_offset_across_mm: float | None = None) -> list[Line]:
     """Coarse stage of detection on the pooled volume, in two passes, ranked by ridge contrast.
 
     Positions are every ``grid_step`` pooled voxels (4 original voxels, finer
@@ -167,11 +184,31 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
     contrast, not brightness, keeps bright tissue (myocardium, the tank's mat)
     from crowding the instrument out. Returns the strongest distinct lines
     (non-maximum suppression), valued by their mean intensity.
+
+    ``center_mm`` (3,) and ``radius_mm`` (mm), both given or both None: only
+    positions within ``radius_mm`` of ``center_mm`` (us frame) are searched (a
+    region of interest; the median is then the region's). Pool only around it
+    first (:meth:`RadonSampler.restrict_coarse`) to save the rest.
+    ``ridge_offset_across_mm`` (mm, default ``ridge_offset_mm``): offset of the ridge
+    contrast's side lines across the line (see :func:`ridge_contrast`).
     """
     coarse = sampler.coarse()
     sub = coarse.voxels[::grid_step, ::grid_step, ::grid_step]
     flat = sub.ravel()
-    bright = np.flatnonzero(flat > max(float(np.median(flat)), 0.0))
+    if (center_mm is None) != (radius_mm is None):
+        raise ValueError("center_mm and radius_mm go together")
+    if center_mm is not None:
+        k, j, i = np.unravel_index(np.arange(flat.size), sub.shape)
+        ijk = np.stack([i, j, k], axis=1).astype(float) * grid_step
+        us_from_ijk = np.linalg.inv(coarse.ijk_from_us)
+        pos = ijk @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
+        inside = np.flatnonzero(np.sum((pos - np.asarray(center_mm, dtype=float)[None]) ** 2, axis=1)
+                                <= float(radius_mm) ** 2)
+        if inside.size == 0:
+            return []
+        bright = inside[flat[inside] > max(float(np.median(flat[inside])), 0.0)]
+    else:
+        bright = np.flatnonzero(flat > max(float(np.median(flat)), 0.0))
     if bright.size == 0:
         return []
     if bright.size > max_positions:
@@ -187,7 +224,8 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
         cand_dirs = dirs[top].reshape(-1, 3)
         cand_vals = np.take_along_axis(vals, top, axis=1).ravel()
         ridge = ridge_contrast(coarse, np.repeat(cents, n_best, axis=0), cand_dirs, cand_vals, length_mm,
-                               offset_mm=ridge_offset_mm, step_mm=step_mm).reshape(len(cents), n_best)
+                               offset_mm=ridge_offset_mm, step_mm=step_mm,
+                               offset_across_mm=ridge_offset_across_mm).reshape(len(cents), n_best)
         b = np.argmax(ridge, axis=1)
         return ridge[np.arange(len(cents)), b], cand_dirs.reshape(len(cents), n_best, 3)[np.arange(len(cents)), b]
 
@@ -204,17 +242,23 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
 
 
 def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.ndarray, values: np.ndarray,
-                   length_mm: float, *, offset_mm: float = 2.5, step_mm: float = 1.5) -> np.ndarray:
+                   length_mm: float, *, offset_mm: float = 2.5, step_mm: float = 1.5,
+                   offset_across_mm: float | None = None) -> np.ndarray:
     """Line value minus the brightest of the four parallel lines ``offset_mm`` away, (N,).
 
     An instrument is a ridge: parallel lines beside it are dark. A plate of
     tissue (a wall, the tank's mat) is bright beside itself in its own plane,
     so its ridge contrast is near zero whatever its brightness.
+    ``offset_across_mm`` (mm, default ``offset_mm``) moves the two side lines
+    across the line (the second :func:`perturbation_basis` vector; the first
+    points toward the probe) to that distance instead: a thin line is sharp
+    along the beam but as wide as the lateral / elevation beam across it.
     """
     n = len(centers)
     e1, e2 = perturbation_bases(directions)
+    across = offset_mm if offset_across_mm is None else offset_across_mm
     offs = np.concatenate([centers + offset_mm * e1, centers - offset_mm * e1,
-                           centers + offset_mm * e2, centers - offset_mm * e2])
+                           centers + across * e2, centers - across * e2])
     side = sampler.segment_means(offs, np.tile(directions, (4, 1)), length_mm, step_mm).reshape(4, n)
     return values - side.max(axis=0)
 

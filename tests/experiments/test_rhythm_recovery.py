@@ -103,15 +103,15 @@ def irregular_run():
 
 def test_closed_loop_ekg_fourier_recovers_within_two_beats_of_a_premature_beat(irregular_run):
     # Measured: the premature beat (with its compensatory pause) stays within the regular beats'
-    # envelope (recovery 0 beats; 0.78 mm max against an envelope of 1.26 mm)
+    # envelope (recovery 0 beats; 1.19 mm max against an envelope of 1.37 mm)
     r = irregular_run
     assert r["premature_beats"] == 1 and r["regular_beats"] >= 5
     assert r["recovery_beats_max"] is not None and r["recovery_beats_max"] <= 2, r["events"]
     assert r["rms_mm"] < 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 6's 3 mm bound is not met: 3.14 mm in the coupling beat before the "
-                                       "premature R-peak, which the simulator's rhythm warp shortens (its systole "
-                                       "included) before the R-peak that makes it short has happened")
 def test_closed_loop_ekg_fourier_error_never_exceeds_3_mm(irregular_run):
+    # Measured: 2.40 mm, in the coupling beat before the premature R-peak (its diastole, cut short
+    # by the early R-peak, runs faster than any causal predictor expects); systole follows the
+    # preceding RR interval in the simulator and the predictor alike
     assert irregular_run["max_mm"] <= 3.0

@@ -107,12 +107,13 @@ def test_horizon_is_free_per_call(h_s):
 # irregular rhythm
 
 def test_irregular_rhythm_error_is_bounded_and_far_below_the_baseline():
-    # 10 % RR variability and 5 % premature beats. The simulator stretches each
-    # beat (also its systole, by sqrt(RR)) by that beat's own RR, which is not
-    # known until the beat ends: the E wave of a beat that a premature R-peak
-    # cuts short, or of a compensatory pause, comes 40-80 ms off the
-    # prediction. Measured (30 s at 60 bpm), seeds 1 and 2: rms 0.75 / 1.25 mm,
-    # max 4.7 / 8.1 mm (none: rms 7.6, max 13.7).
+    # 10 % RR variability and 5 % premature beats. A beat's systole follows the
+    # preceding RR (known at its R-peak), but the diastole of a coupling beat
+    # that a premature R-peak cuts short is squeezed before that R-peak comes,
+    # which no causal predictor can see. Measured (30 s at 60 bpm, open loop,
+    # 150 ms horizon), seeds 1 and 2: rms 0.65 / 0.92 mm, max 3.96 / 8.40 mm
+    # (none: rms 7.57 / 7.61, max 13.86 / 13.85) -- helper measurement after the
+    # systole change, 2026-12-15.
     for seed in (1, 2):
         err, _, settled, _ = _errors("ekg-fourier", 60, variability=0.1, premature=0.05, seed=seed, duration_s=30.0)
         e = err[settled]

@@ -63,13 +63,37 @@ def test_premature_r_peaks_are_detected_and_start_a_compensatory_pause():
 
 
 def test_compensatory_pause_prior_halves_the_error_of_the_premature_beat():
-    # The simulator's premature beat lasts 2 RR - coupling (a full compensatory pause) and its
-    # systole scales with sqrt of that: predicted as a sinus beat, its relaxation comes ~70 ms
-    # early. Measured (60 bpm, seed 3, 30 s; two premature beats): max 6.4 / 6.2 mm without the
-    # prior, 2.1 / 2.2 mm with it.
+    # The simulator's premature beat lasts 2 RR - coupling (a full compensatory pause); its systole
+    # is set by the coupling interval (known at its R-peak), its diastole fills the pause: predicted
+    # as a sinus beat, its E wave comes ~80 ms early. Measured (60 bpm, seed 3, 30 s; two premature
+    # beats): max 3.3 / 3.4 mm without the prior, 0.66 / 0.88 mm with it.
     with_prior, p = _premature_beat_errors(60.0, seed=3)
     without, _ = _premature_beat_errors(60.0, seed=3, compensatory_pause=False)
     assert len(with_prior) == 2 and p.n_premature == 2
     for a, b in zip(with_prior, without):
         assert a < 0.5 * b, (with_prior, without)
         assert a < 3.0, with_prior
+
+
+def test_warp_follows_the_preceding_interval_like_the_simulator():
+    # Systole is set by the RR before the beat (known at its R-peak), in the simulator and the
+    # predictor alike: given the beat's true length, the predictor's warp is the simulator's phase,
+    # also in the beats around premature R-peaks.
+    from echoguide.robot.predict import _HOLD_EPS, _warp
+
+    rhythm = CardiacRhythm.generate(20.0, bpm=75.0, variability=0.1, premature_beat_rate=0.2, seed=4)
+    peaks = rhythm.r_peaks_between(0.0, 20.0)
+    premature = rhythm.premature[np.searchsorted(rhythm.r_peaks_s, peaks)]
+    p = EKGAidedFourier()
+    for r in peaks:
+        p.observe_r_peak(r)
+    first = p._n_peaks - len(p._peaks)  # the R-peaks it still holds
+    assert premature[first + 1 : p._n_peaks - 1].sum() >= 2
+    for k in range(first + 1, p._n_peaks - 1):
+        r0, rr = peaks[k], peaks[k + 1] - peaks[k]
+        assert p._shape(k)[0] == pytest.approx(r0 - peaks[k - 1])  # the RR before the beat
+        tau = np.linspace(0.0, rr, 400, endpoint=False)
+        truth = rhythm.phase(r0 + tau)
+        model = np.array([_warp(x, rr, 0.35, *p._shape(k))[0] for x in tau])
+        keep = truth < 1.0 - _HOLD_EPS
+        np.testing.assert_allclose(model[keep], truth[keep], atol=1e-9)

@@ -139,7 +139,9 @@ def test_systole_boundary_at_documented_time():
     r = _irregular_rhythm()
     k = np.arange(r.n_beats)
     rr = r.rr_intervals_s
-    t_end_systole = r.r_peaks_s[:-1] + 0.35 * np.sqrt(rr)
+    # systole follows the preceding RR interval (beat 0: its own), at most 0.8 of the beat
+    preceding = np.concatenate((rr[:1], rr[:-1]))
+    t_end_systole = r.r_peaks_s[:-1] + np.minimum(0.35 * np.sqrt(preceding), 0.8 * rr)
     np.testing.assert_allclose(r.systole_end_s(k), t_end_systole, atol=1e-12)
     np.testing.assert_allclose(r.phase(t_end_systole), SYSTOLE_PHASE, atol=1e-9)
     # just before / after the boundary: systole / diastole
@@ -195,12 +197,16 @@ def test_ekg_peaks_exactly_at_r_peaks_with_about_one_millivolt():
         assert abs(dt[np.argmax(ekg)]) <= 1e-4 + 1e-12
     at_r = r.ekg_mv(r.r_peaks_s[1:-1])
     np.testing.assert_allclose(at_r, 1.0, atol=0.02)
-    # R is the largest deflection of every beat
+    # R is the largest deflection of every beat: nothing between two R-peaks exceeds them.
+    # (A premature R-peak can sit on the tail of the coupling beat's T wave -- its QT follows
+    # the preceding RR -- and so be 2e-4 mV higher than the R-peak that starts the beat: the
+    # rising edge of the next R wave, sampled just before it, belongs to this beat.)
     t = np.arange(r.r_peaks_s[1], r.r_peaks_s[-1], 1e-3)
     ekg = r.ekg_mv(t)
     k = r.beat_index(t)
+    r_mv = np.append(r.ekg_mv(r.r_peaks_s[:-1]), -np.inf)  # the last R-peak is outside the rhythm
     for i in range(1, r.n_beats):
-        assert ekg[k == i].max() <= r.ekg_mv(r.r_peaks_s[i]) + 1e-12
+        assert ekg[k == i].max() <= max(r_mv[i], r_mv[i + 1]) + 1e-12
     assert ekg.min() > -0.3
 
 
@@ -358,9 +364,13 @@ def test_trajectory_is_continuous_across_changing_rr():
     v_max, a_max = np.abs(v).max(), np.abs(a).max()
     # no jumps: a 1 ms step moves at most sup|v| dt, and the sampled max|v|
     # is within a_max dt / 2 of sup|v|
-    step = np.abs(np.diff(x, axis=0)).max()
-    assert step <= (v_max + 0.5 * a_max * dt) * dt
-    assert step < 0.5  # mm; a jump between beats would be several mm
+    step = np.abs(np.diff(x, axis=0))
+    assert step.max() <= (v_max + 0.5 * a_max * dt) * dt
+    # ... and locally (Taylor): at most |v(t)| dt + sup|a| dt^2 / 2, ~0.1 mm in a typical step;
+    # a jump between beats would be several mm. (The fastest step here is 0.84 mm: the diastole
+    # of a 0.46 s coupling beat that follows a 1.35 s compensatory pause, its systole set by the
+    # pause, runs in 0.09 s.)
+    assert np.all(step <= np.abs(v[:-1]) * dt + 0.5 * a_max * dt**2)
     # the velocity is continuous too (the time warp is C1): |dv| <= sup|a| dt
     assert np.abs(np.diff(v, axis=0)).max() <= 1.1 * a_max * dt
     rp = m.rhythm.r_peaks_s[1:-1]

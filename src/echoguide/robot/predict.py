@@ -22,9 +22,11 @@ Predictors (:data:`PREDICTORS`, built by :func:`make_predictor`):
     the heart rate; innovation gating; re-lock after rhythm disturbances.
 ``"ekg-fourier"`` -- :class:`EKGAidedFourier`
     The same model with the phase locked to R-peaks: phase ``k`` at the k-th
-    R-peak, the phase rate reset to a robust running RR estimate at every
-    R-peak and refined within the beat by the measurements, and no
-    contraction predicted while an R-peak is overdue.
+    R-peak, a systole set by the RR interval before the beat (as in the
+    simulator), the beat length reset to a robust running RR estimate (a
+    compensatory pause after a premature R-peak) at every R-peak and refined
+    within the beat by the measurements, and no contraction predicted while
+    an R-peak is overdue.
 
 Model
 -----
@@ -692,48 +694,123 @@ class FourierEKF(_FourierBase):
         return True
 
 
-def _warp(tau, rr, systole_s_at_60bpm):
+def _systole_s(rr, systole_s_at_60bpm, rr_sys=None):
+    """Systole (s) of a beat of ``rr`` s after an RR interval of ``rr_sys`` s (default ``rr``).
+
+    ``systole_s_at_60bpm * sqrt(rr_sys / 1 s)``, at most ``0.8 rr`` -- the rule
+    of :mod:`echoguide.sim.cardiac` (restitution: the preceding interval sets
+    the systole).
+    """
+    return min(systole_s_at_60bpm * math.sqrt(rr if rr_sys is None else rr_sys), 0.8 * rr)
+
+
+def _pchip_slope(m_left, h_left, m_right, h_right):
+    """PCHIP derivative at a knot between two rising segments (SciPy's weighted harmonic mean)."""
+    w1 = 2.0 * h_right + h_left
+    w2 = h_right + 2.0 * h_left
+    return (w1 + w2) / (w1 / m_left + w2 / m_right)
+
+
+def _hermite(x, h, y0, y1, d0, d1):
+    """Cubic Hermite on ``[0, h]`` from ``(0, y0)`` slope ``d0`` to ``(h, y1)`` slope ``d1``: value, slope."""
+    u = x / h
+    u2 = u * u
+    u3 = u2 * u
+    v = (2 * u3 - 3 * u2 + 1) * y0 + (u3 - 2 * u2 + u) * h * d0 + (3 * u2 - 2 * u3) * y1 + (u3 - u2) * h * d1
+    dv = ((6 * u2 - 6 * u) * (y0 - y1)) / h + (3 * u2 - 4 * u + 1) * d0 + (3 * u2 - 2 * u) * d1
+    return v, dv
+
+
+def _warp_phase(tau, rr, sigma, ts, prev_diastole_s):
+    """Phase and d phase / d tau of the C1 warp of :func:`_warp` at ``0 <= tau < rr`` (scalars)."""
+    td = rr - ts
+    m_sys = sigma / ts
+    m_dia = (1.0 - sigma) / td
+    h_prev = td if prev_diastole_s is None else prev_diastole_s
+    ts_next = min(sigma * math.sqrt(rr), 0.8 * rr)  # the next beat's systole, set by this beat's length
+    d_r = _pchip_slope((1.0 - sigma) / h_prev, h_prev, m_sys, ts)
+    d_s = _pchip_slope(m_sys, ts, m_dia, td)
+    if tau < ts:
+        return _hermite(tau, ts, 0.0, sigma, d_r, d_s)
+    d_e = _pchip_slope(m_dia, td, sigma / ts_next, ts_next)
+    return _hermite(tau - ts, td, sigma, 1.0, d_s, d_e)
+
+
+def _warp(tau, rr, systole_s_at_60bpm, rr_sys=None, prev_diastole_s=None, with_rr=True):
     """Phase within a beat at ``tau`` s after its R-peak, for a beat of ``rr`` s.
 
-    Two linear segments: systole, lasting ``systole_s_at_60bpm * sqrt(rr / 1 s)``
-    (Bazett-like: systole barely changes with the heart rate), spans phase
-    ``[0, sigma)`` with ``sigma = systole_s_at_60bpm / 1 s`` (so phase equals
-    time at 60 bpm); diastole fills the rest of the beat. ``None``: phase
-    linear in time, ``tau / rr``. Capped at ``1 - _HOLD_EPS`` (end-diastole)
-    for an overdue beat. Returns ``(phase, d phase/d tau, d phase/d rr)``.
+    The warp of :mod:`echoguide.sim.cardiac`: the monotone cubic Hermite
+    (PCHIP) interpolant through phase 0 at the R-peak, ``sigma`` at the end
+    of systole and 1 at the next R-peak (``sigma = systole_s_at_60bpm / 1 s``,
+    so phase equals time at 60 bpm), continuously differentiable (the phase
+    rate changes smoothly, across R-peaks too). Systole lasts
+    ``systole_s_at_60bpm * sqrt(rr_sys / 1 s)`` (Bazett-like: systole barely
+    changes with the heart rate), at most ``0.8 rr`` (:func:`_systole_s`):
+    ``rr_sys`` is the RR interval *before* the beat, which sets its systole
+    (restitution; default ``rr``); diastole fills the rest of the beat. The
+    slopes at the knots are PCHIP's, from the neighbouring segments: the
+    previous beat's diastole (``prev_diastole_s`` long, from phase
+    ``sigma - 1`` to 0; default: as long as this beat's) and the next beat's
+    systole (set by ``rr``). ``systole_s_at_60bpm=None``: phase linear in
+    time, ``tau / rr``. Capped at ``1 - _HOLD_EPS`` (end-diastole) for an
+    overdue beat. Returns ``(phase, d phase/d tau, d phase/d rr)``; the last
+    by a central difference (0 unless ``with_rr``: :meth:`Predictor.predict`
+    needs none). With ``rr_sys`` given, the end of systole does
+    not depend on ``rr`` (unless clamped), and the phase in systole only
+    slightly (through the slope at its end).
     """
     tau = max(0.0, tau)
     if systole_s_at_60bpm is None:
         w, w_tau, w_rr = tau / rr, 1.0 / rr, -tau / (rr * rr)
+    elif tau >= rr:
+        return 1.0 - _HOLD_EPS, 0.0, 0.0
     else:
         sigma = systole_s_at_60bpm
-        ts = systole_s_at_60bpm * math.sqrt(rr)
-        dts = 0.5 * ts / rr
-        if ts > 0.8 * rr:
-            ts, dts = 0.8 * rr, 0.8
-        if tau < ts:
-            w = sigma * tau / ts
-            w_tau, w_rr = sigma / ts, -w * dts / ts
+        w, w_tau = _warp_phase(tau, rr, sigma, _systole_s(rr, sigma, rr_sys), prev_diastole_s)
+        h = 1e-4 * rr
+        if with_rr and tau < rr - h:
+            wp = _warp_phase(tau, rr + h, sigma, _systole_s(rr + h, sigma, rr_sys), prev_diastole_s)[0]
+            wm = _warp_phase(tau, rr - h, sigma, _systole_s(rr - h, sigma, rr_sys), prev_diastole_s)[0]
+            w_rr = (wp - wm) / (2.0 * h)
         else:
-            d = rr - ts
-            n = tau - ts
-            w = sigma + (1.0 - sigma) * n / d
-            w_tau = (1.0 - sigma) / d
-            w_rr = (1.0 - sigma) * (-dts * d - n * (1.0 - dts)) / (d * d)
+            w_rr = 0.0
     if w >= 1.0 - _HOLD_EPS:
         return 1.0 - _HOLD_EPS, 0.0, 0.0
     return w, w_tau, w_rr
 
 
-def _warp_array(tau, rr, systole_s_at_60bpm):
-    """Vectorised phase of :func:`_warp` only; ``tau`` (n,), ``rr`` (g, 1) -> (g, n)."""
+def _hermite_array(x, h, y0, y1, d0, d1):
+    u = x / h
+    u2 = u * u
+    u3 = u2 * u
+    return ((2 * u3 - 3 * u2 + 1) * y0 + (u3 - 2 * u2 + u) * h * d0
+            + (3 * u2 - 2 * u3) * y1 + (u3 - u2) * h * d1)
+
+
+def _pchip_slope_array(m_left, h_left, m_right, h_right):
+    w1 = 2.0 * h_right + h_left
+    w2 = h_right + 2.0 * h_left
+    return (w1 + w2) / (w1 / m_left + w2 / m_right)
+
+
+def _warp_array(tau, rr, systole_s_at_60bpm, rr_sys=None, prev_diastole_s=None):
+    """Vectorised phase of :func:`_warp` only; ``tau`` (n,), ``rr`` (g, 1), the others scalars -> (g, n)."""
     tau = np.maximum(tau, 0.0)
     if systole_s_at_60bpm is None:
-        w = tau / rr
-    else:
-        sigma = systole_s_at_60bpm
-        ts = np.minimum(systole_s_at_60bpm * np.sqrt(rr), 0.8 * rr)
-        w = np.where(tau < ts, sigma * tau / ts, sigma + (1.0 - sigma) * (tau - ts) / (rr - ts))
+        return np.minimum(tau / rr, 1.0 - _HOLD_EPS)
+    sigma = systole_s_at_60bpm
+    ts = np.minimum(sigma * np.sqrt(rr if rr_sys is None else rr_sys), 0.8 * rr)
+    td = rr - ts
+    m_sys = sigma / ts
+    m_dia = (1.0 - sigma) / td
+    h_prev = td if prev_diastole_s is None else prev_diastole_s
+    ts_next = np.minimum(sigma * np.sqrt(rr), 0.8 * rr)
+    d_r = _pchip_slope_array((1.0 - sigma) / h_prev, h_prev, m_sys, ts)
+    d_s = _pchip_slope_array(m_sys, ts, m_dia, td)
+    d_e = _pchip_slope_array(m_dia, td, sigma / ts_next, ts_next)
+    w = np.where(tau < ts, _hermite_array(np.minimum(tau, ts), ts, 0.0, sigma, d_r, d_s),
+                 _hermite_array(np.clip(tau - ts, 0.0, td), td, sigma, 1.0, d_s, d_e))
+    w = np.where(tau >= rr, 1.0, w)
     return np.minimum(w, 1.0 - _HOLD_EPS)
 
 
@@ -745,20 +822,33 @@ class EKGAidedFourier(_FourierBase):
 
     The motion is modelled as a function of the time since the last R-peak
     and of the length of the beat: phase ``k + W(t - r_k; RR_k) + delta`` in
-    beat ``k`` (R-peak at ``r_k``), with ``W`` the two-segment warp of
-    :func:`_warp` (systole of nearly constant duration, diastole filling the
-    rest) and the Fourier series of :class:`FourierEKF` in that phase. The
-    EKF state is ``[delta, RR_k, coefficients]``: at each R-peak ``delta``
-    is reset to 0 (a premature beat simply starts the next cycle early) and
-    ``RR_k`` to its prior, the median of the last five RR intervals (robust
-    to a premature beat and its compensatory pause) with a standard
-    deviation from their spread (at least 3 %) -- for a beat started by a
-    premature R-peak, its compensatory pause (below); within the beat the
-    measurements refine ``RR_k`` -- a short beat shows in a fast systolic
-    upstroke long before its R-peak ends it. A beat longer than ``RR_k``
-    waits at end-diastole instead of predicting a contraction that has not
-    been triggered; the next contraction is anticipated only while the
-    expected R-peak is not yet overdue at ``now_s``.
+    beat ``k`` (R-peak at ``r_k``), with ``W`` the warp of :func:`_warp` and
+    the Fourier series of :class:`FourierEKF` in that phase. ``W`` is the
+    simulator's (:mod:`echoguide.sim.cardiac`): a C1 monotone cubic through
+    phase 0 at the R-peak, 0.35 at the end of systole and 1 at the next
+    R-peak, with a systole of nearly constant duration set by the RR
+    interval *before* the beat, ``RR_{k-1}`` (restitution: the duration of
+    systole follows the preceding interval, observed at the R-peak, not the
+    beat's own length, which only the next R-peak decides), and a diastole
+    filling the rest of the beat. So the systole of every beat is known
+    when it starts (a premature beat: the short systole of its coupling
+    interval; the beat after a compensatory pause: the long one of the
+    pause), and only the diastole depends on ``RR_k``. The EKF state is
+    ``[delta, RR_k, coefficients]``: at each R-peak ``delta`` is reset to 0
+    (a premature beat simply starts the next cycle early) and ``RR_k`` to
+    its prior, the median of the last five RR intervals (robust to a
+    premature beat and its compensatory pause) with a standard deviation
+    from their spread (at least 2 %, and the R-peak jitter) -- for a beat
+    started by a premature R-peak, its compensatory pause (below); within
+    the beat the measurements of the diastole refine ``RR_k`` -- a beat
+    shorter or longer than its prior shows in an early or late E wave. A
+    beat longer than ``RR_k`` waits at end-diastole instead of predicting a
+    contraction that has not been triggered; the next contraction is
+    anticipated only while the expected R-peak is not yet overdue at
+    ``now_s``. What no causal model can know is the early R-peak that will
+    cut the current beat short: the simulator compresses that coupling
+    beat's whole diastole into the time left, which shows only once its
+    E wave comes early.
 
     Premature beats. An R-peak that comes earlier than ``premature_fraction``
     of the running median RR after the previous one is taken as premature
@@ -769,10 +859,10 @@ class EKGAidedFourier(_FourierBase):
     a standard deviation of at least 10 % of it, so that an incomplete pause
     (an atrial extrasystole resets the sinus node) is still found by the
     measurements. Without it the premature beat is modelled as a sinus beat
-    of the median RR: its systole, which the warp scales with ``sqrt(RR)``,
-    and the relaxation that ends it are predicted ~45 ms (90 bpm) to ~60 ms
-    (60 bpm) earlier than in a beat of the pause's length, and its diastole
-    too short; ``compensatory_pause=False`` restores that model.
+    of the median RR: its systole (set by the coupling interval) is right,
+    but its E wave is predicted ~55 ms (90 bpm) to ~80 ms (60 bpm) early and
+    its diastole too short by the time the R-peak came early;
+    ``compensatory_pause=False`` restores that model.
 
     Causal: only R-peaks already observed (and measurements) are used.
     R-peaks arrive in real time, measurements ~60 ms late; an R-peak newer
@@ -782,14 +872,16 @@ class EKGAidedFourier(_FourierBase):
     Parameters
     ----------
     systole_s_at_60bpm : float or None
-        Duration of systole (s) in a 1 s beat, scaled by ``sqrt(RR)``
-        (default 0.35 s, the textbook electromechanical systole); None for a
-        phase linear in the time since the R-peak.
+        Duration of systole (s) after a 1 s RR interval, scaled by
+        ``sqrt`` of the RR interval before the beat and at most 0.8 of the
+        beat (default 0.35 s, the textbook electromechanical systole); None
+        for a phase linear in the time since the R-peak.
     r_peak_jitter_s : float
         Standard deviation (s) of the R-peak detection time (default 0.005).
     rr_noise_s : float
         Random walk (s/sqrt(s)) of the current beat's RR within the beat
-        (default 0.02).
+        (default 0.01; a beat's length is one number, decided by its next
+        R-peak: the walk only keeps the estimate adaptable).
     overdue_tolerance_s : float
         An R-peak is overdue this long (s) after its expected time (default
         0.03).
@@ -815,14 +907,20 @@ class EKGAidedFourier(_FourierBase):
     -----
     Start-up: after two R-peaks and measurements covering every sixteenth of
     the cycle (and at least 1.5 samples per coefficient), a Bayesian
-    least-squares fit at the R-peak phases (over the actual RR of completed
-    beats) starts the EKF. Without R-peaks it never locks (use
-    :class:`FourierEKF`).
+    least-squares fit at the R-peak phases starts the EKF. It uses the
+    samples of completed beats (at their actual RR) and the current beat's
+    systole, not its diastole (its length is only a prior). The first
+    observed beat's systole follows an interval not seen (taken to be its
+    own RR); a template fitted with it is provisional and is replaced by a
+    fit without it as soon as the samples allow (after the third R-peak): a
+    template fitted to misplaced samples is slow to unlearn, the EKF
+    absorbing its phase error in ``delta`` beat after beat. Without R-peaks
+    it never locks (use :class:`FourierEKF`).
     """
 
     name = "ekg-fourier"
 
-    def __init__(self, *, systole_s_at_60bpm=0.35, r_peak_jitter_s=0.005, rr_noise_s=0.02,
+    def __init__(self, *, systole_s_at_60bpm=0.35, r_peak_jitter_s=0.005, rr_noise_s=0.01,
                  overdue_tolerance_s=0.03, premature_fraction=0.75, compensatory_pause=True, **kwargs):
         if systole_s_at_60bpm is not None:
             systole_s_at_60bpm = _positive(systole_s_at_60bpm, "systole_s_at_60bpm")
@@ -848,11 +946,15 @@ class EKGAidedFourier(_FourierBase):
         self._rr = math.nan  # running median RR (s): the prior RR of a sinus beat
         self._rr_sd = math.nan
         self._priors = deque(maxlen=12)  # (RR prior, its sd) of the beat each observed R-peak starts
+        self._shapes = deque(maxlen=12)  # (RR before, previous diastole) of each R-peak's beat: its warp
         self.n_premature = 0  # R-peaks taken as premature
         self._beat_rr = math.nan  # RR prior of the beat the EKF is in, and its sd
         self._beat_rr_sd = math.nan
+        self._beat_shape = (None, None)  # its warp: RR before it (sets the systole), previous diastole (s)
         self._beat = -1  # index of the beat the EKF is in
         self._r_beat = math.nan  # its R-peak time
+        self._provisional = False  # template fitted with the first observed beat's guessed systole
+        self._t_refit = math.inf
 
     # ---- R-peaks
 
@@ -870,7 +972,8 @@ class EKGAidedFourier(_FourierBase):
             recent = recent[np.abs(recent - med) <= 0.25 * med]  # sinus intervals only
             spread = 1.4826 * float(np.median(np.abs(recent - np.median(recent)))) / med if len(recent) else 0.0
             self._rr = med
-            self._rr_sd = med * min(max(spread, 0.03), 0.3)
+            # at least 2 % (and the R-peak jitter of an interval): the measurements refine it in diastole only
+            self._rr_sd = max(med * min(max(spread, 0.02), 0.3), math.sqrt(2.0) * self.r_peak_jitter_s)
         prior = (self._rr, self._rr_sd)
         coupling = t_s - self._peaks[-2] if len(self._peaks) >= 2 else math.nan
         if math.isfinite(prev_rr) and coupling < self.premature_fraction * prev_rr:
@@ -879,13 +982,29 @@ class EKGAidedFourier(_FourierBase):
                 pause = 2.0 * prev_rr - coupling
                 prior = (pause, max(self._rr_sd, 0.1 * pause))
         self._priors.append(prior)
+        self._shapes.append(self._shape_after(coupling))
         return True
+
+    def _shape_after(self, rr_before):
+        """Warp shape ``(rr_sys, prev_diastole_s)`` of the beat of an R-peak ``rr_before`` s after the last."""
+        if not math.isfinite(rr_before):
+            return (None, None)
+        if self.systole_s_at_60bpm is None:
+            return (rr_before, None)
+        prev_rr_sys = self._shapes[-1][0] if self._shapes else None
+        return (rr_before, rr_before - _systole_s(rr_before, self.systole_s_at_60bpm, prev_rr_sys))
 
     def _prior(self, k):
         """RR prior and its sd of the beat R-peak ``k`` (global index) starts."""
         first = self._n_peaks - len(self._peaks)
         j = k - first
         return self._priors[j] if 0 <= j < len(self._priors) else (self._rr, self._rr_sd)
+
+    def _shape(self, k):
+        """Warp shape of the beat R-peak ``k`` (global index) starts: (RR before it, previous diastole)."""
+        first = self._n_peaks - len(self._peaks)
+        j = k - first
+        return self._shapes[j] if 0 <= j < len(self._shapes) else (None, None)
 
     def _pending(self, t_from, t_to):
         """Observed R-peaks (global index, time) after beat ``self._beat`` with t_from < r <= t_to."""
@@ -906,6 +1025,7 @@ class EKGAidedFourier(_FourierBase):
     def _apply_peak(self, k, r):
         ekf = self._ekf
         self._beat_rr, self._beat_rr_sd = self._prior(k)
+        self._beat_shape = self._shape(k)
         ekf.x[0] = 0.0
         ekf.x[1] = self._beat_rr
         for i in (0, 1):
@@ -938,7 +1058,7 @@ class EKGAidedFourier(_FourierBase):
         y = np.array([p[1] for p in pts])
         rr_now = float(ekf.x[1])
         cand = np.concatenate(([rr_now], self._rr * _RR_GRID))[:, None]
-        theta = _warp_array(tau, cand, self.systole_s_at_60bpm)
+        theta = _warp_array(tau, cand, self.systole_s_at_60bpm, *self._beat_shape)
         theta[0] += float(ekf.x[0])
         model = _design(self._beat + theta, self.n_harmonics) @ ekf.coef.T  # (g, n, 3)
         r2 = np.sum((model - y) ** 2, axis=2) / self.measurement_noise_mm**2
@@ -957,13 +1077,14 @@ class EKGAidedFourier(_FourierBase):
 
     def _theta_jac(self):
         ekf = self._ekf
-        w, _, w_rr = _warp(ekf.t - self._r_beat, float(ekf.x[1]), self.systole_s_at_60bpm)
+        w, _, w_rr = _warp(ekf.t - self._r_beat, float(ekf.x[1]), self.systole_s_at_60bpm, *self._beat_shape)
         theta = w + float(ekf.x[0])
         if theta >= 1.0 - _HOLD_EPS:
             return self._beat + 1.0 - _HOLD_EPS, 0.0, 0.0
         return self._beat + theta, 1.0, w_rr
 
     def _before_correct(self):
+        self._refit()
         self._check_beat_length()
 
     def _irregular(self):
@@ -979,37 +1100,92 @@ class EKGAidedFourier(_FourierBase):
         super()._make_table()
         self._tab_beat = self._beat
         self._tab_r = self._r_beat
+        self._tab_shape = self._beat_shape
 
-    def _acquire(self) -> bool:
-        if len(self._peaks) < 2 or not math.isfinite(self._rr):
-            return False
+    def _template_fit(self, strict):
+        """Bayesian LS fit of the template to the buffered samples at their R-peak phases, or None.
+
+        Only samples whose phase is known are used: completed beats (their
+        actual RR), and the current one (its length only a prior) only in
+        its systole, whose duration the RR before it sets. ``strict``: not
+        the beats whose preceding RR was not observed either (the first
+        observed beat: its systole, taken to follow its own RR, may be off
+        by the beat-to-beat variability). A template fitted to misplaced
+        samples is slow to unlearn: the EKF absorbs its phase error in
+        ``delta``, beat after beat. Returns ``(coef, cov, t, j, rr)``: ``j``
+        the index into ``self._peaks`` of each sample's beat, ``rr`` the
+        beats' lengths (the last one a prior).
+        """
         peaks = np.array(self._peaks)
         t = np.array([p[0] for p in self._buf])
         y = np.array([p[1] for p in self._buf])
         keep = t >= peaks[0]
         t, y = t[keep], y[keep]
-        p = 1 + 2 * self.n_harmonics
-        if len(t) < 1.5 * p:
-            return False
         j = np.searchsorted(peaks, t, side="right") - 1
         rr = np.append(np.diff(peaks), self._priors[-1][0])
+        shapes = list(self._shapes)  # the RR before each beat sets its systole
         sys60 = self.systole_s_at_60bpm
-        w = np.array([_warp(ti - peaks[ji], rr[ji], sys60)[0] for ti, ji in zip(t, j)])
+        last = len(peaks) - 1
+        if sys60 is None:
+            keep = j < last
+        else:
+            keep = (j < last) | (t - peaks[last] < _systole_s(rr[last], sys60, shapes[last][0]))
+            if strict:
+                keep &= np.array([sh[0] is not None for sh in shapes])[j]
+        t, y, j = t[keep], y[keep], j[keep]
+        p = 1 + 2 * self.n_harmonics
+        if len(t) < 1.5 * p:
+            return None
+        w = np.array([_warp(ti - peaks[ji], rr[ji], sys60, *shapes[ji], with_rr=False)[0]
+                      for ti, ji in zip(t, j)])
         if len(np.unique(np.floor(w * 16).astype(int))) < 16:
-            return False
+            return None
         first = self._n_peaks - len(self._peaks)
         sig = self.measurement_noise_mm
         coef, rms, cov = _ls_fit(first + j + w, y, self.n_harmonics, sig)
         motion_rms = float(np.sqrt(np.mean(np.sum((y - y.mean(0)) ** 2, axis=1) / 3.0)))
         if motion_rms < 3.0 * sig or rms > max(2.0 * sig, 0.25 * motion_rms):
+            return None
+        return coef, cov, t, j, rr
+
+    def _acquire(self) -> bool:
+        if len(self._peaks) < 2 or not math.isfinite(self._rr):
             return False
+        fit = self._template_fit(strict=True)
+        self._provisional = fit is None
+        if fit is None:
+            fit = self._template_fit(strict=False)
+            if fit is None:
+                return False
+        coef, cov, t, j, rr = fit
+        first = self._n_peaks - len(self._peaks)
         jl = int(j[-1])
         self._beat_rr, self._beat_rr_sd = self._prior(first + jl)
+        self._beat_shape = self._shapes[jl]
         self._ekf.init(float(t[-1]), 0.0, float(rr[jl]), coef,
                        (self.r_peak_jitter_s / self._rr) ** 2, self._rr_sd**2, cov)
         self._beat = first + jl
-        self._r_beat = float(peaks[jl])
+        self._r_beat = float(self._peaks[jl])
+        self._t_refit = float(t[-1]) + _ACQUIRE_EVERY_S
         return True
+
+    def _refit(self):
+        """Replace a provisional template (the first beat's systole guessed) once a strict fit is possible."""
+        ekf = self._ekf
+        if not self._provisional or ekf.t < self._t_refit:
+            return
+        self._t_refit = ekf.t + _ACQUIRE_EVERY_S
+        fit = self._template_fit(strict=True)
+        if fit is None:
+            return
+        coef, cov = fit[0], fit[1]
+        ekf.x[2:] = coef.reshape(-1)
+        ekf.P[2:, :] = 0.0
+        ekf.P[:, 2:] = 0.0
+        for d in range(3):
+            sl = slice(2 + d * ekf.p, 2 + (d + 1) * ekf.p)
+            ekf.P[sl, sl] = cov
+        self._provisional = False
 
     # ---- prediction
 
@@ -1019,11 +1195,13 @@ class EKGAidedFourier(_FourierBase):
         if k_new > self._tab_beat and t_s >= self._peaks[-1]:
             # an R-peak newer than the EKF's beat: phase-lock to it now
             k, r, delta, rr = k_new, self._peaks[-1], 0.0, self._priors[-1][0]
+            shape = self._shapes[-1]
         else:
             k, r, delta, rr = self._tab_beat, self._tab_r, self._tab_theta, self._tab_omega
+            shape = self._tab_shape
         tau = t_s - r
         if tau < rr:
-            w, w_tau, _ = _warp(tau, rr, sys60)
+            w, w_tau, _ = _warp(tau, rr, sys60, *shape, with_rr=False)
             theta = w + delta
             if theta >= 1.0 - _HOLD_EPS:
                 return k + 1.0 - _HOLD_EPS, 0.0
@@ -1032,8 +1210,10 @@ class EKGAidedFourier(_FourierBase):
         r_expected = r + rr
         now = t_s - self.assumed_horizon_s if now_s is None else now_s
         if now <= r_expected + self.overdue_tolerance_s:
-            w, w_tau, _ = _warp(t_s - r_expected, self._rr, sys60)
-            return k + 1.0 + w, w_tau  # anticipate the contraction
+            # anticipate the contraction; its systole follows this beat's (expected) length
+            prev_dia = None if sys60 is None else rr - _systole_s(rr, sys60, shape[0])
+            w, w_tau, _ = _warp(t_s - r_expected, self._rr, sys60, rr, prev_dia, with_rr=False)
+            return k + 1.0 + w, w_tau
         return k + 1.0 - _HOLD_EPS, 0.0  # overdue: wait at end-diastole
 
 

@@ -14,24 +14,58 @@ Time warp
 ---------
 Heart-rate changes mostly shorten or lengthen diastole; systole lasts about
 the same time. The rhythm therefore does not map time in a beat to phase
-linearly. In a beat of length ``RR`` (s) systole lasts
+linearly. A systole that follows an RR interval of length ``RR`` (s) lasts
 
     T_sys(RR) = 0.35 s * sqrt(RR / 1 s)            (Bazett-like scaling)
 
-(0.35 s at 60 bpm, 0.25 s at 120 bpm, 0.61 s at 20 bpm) and occupies phase
-``[0, SYSTOLE_PHASE) = [0, 0.35)``; diastole fills the rest of the beat and
-phase ``[0.35, 1)``. The unwrapped phase is the monotone piecewise-cubic
-Hermite interpolant (PCHIP) through the knots
+(:func:`systole_duration_s`: 0.35 s at 60 bpm, 0.25 s at 120 bpm, 0.61 s at
+20 bpm) and occupies phase ``[0, SYSTOLE_PHASE) = [0, 0.35)``; diastole
+fills the rest of the beat and phase ``[0.35, 1)``.
 
-    (r_k, k)  and  (r_k + T_sys(RR_k), k + 0.35)   for every beat k,
+Which RR sets a beat's systole. The duration of systole (the QT interval,
+electromechanical systole, ejection) follows the *preceding* RR interval
+(electrical restitution: the action potential of a beat is shaped by the
+recovery time the previous interval gave it), not the beat's own length,
+which is not decided until the next R-peak. So beat ``k`` (R-peak ``r_k``
+to ``r_{k+1}``, length ``RR_k = r_{k+1} - r_k``) has the systole
+
+    S_k = min(T_sys(RR_{k-1}), SYSTOLE_MAX_FRACTION * RR_k)       (k >= 1)
+
+and beat 0, which has no predecessor here, ``min(T_sys(RR_0), 0.8 RR_0)``.
+This is what a ventricular extrasystole does: it interrupts the diastole of
+the beat before it (the *coupling* beat, whose systole was a normal one,
+set by the sinus interval before it), and the premature beat itself has the
+short systole of its short coupling interval; the beat after a
+compensatory pause, the longer systole of the pause. It also keeps the
+warp causal at every R-peak: the systole of a beat is known when the beat
+starts (:class:`echoguide.robot.predict.EKGAidedFourier` models the same
+rule), and only the diastole stretches or shrinks with the beat's length.
+The clamp to ``SYSTOLE_MAX_FRACTION = 0.8`` of the beat keeps a diastole
+when a very short beat follows a long one (a premature beat at a high
+rate: at 200 bpm the coupling interval of a premature beat is 0.195 s,
+barely longer than the 0.19 s systole of the sinus beat it cuts short).
+
+The unwrapped phase is the monotone piecewise-cubic Hermite interpolant
+(PCHIP) through the knots
+
+    (r_k, k)  and  (r_k + S_k, k + 0.35)   for every beat k,
 
 so the phase is exactly 0 at every R-peak and exactly 0.35 at every end of
-systole, strictly increasing, and continuously differentiable in time, also
+systole, strictly increasing (the knots are, in time and in phase:
+``0 < S_k <= 0.8 RR_k``), and continuously differentiable in time, also
 across R-peaks where the RR interval changes (a motion model driven by it has
-a continuous velocity). At a steady 60 bpm all knot segments have slope 1 and
-the warp is the identity: ``phase = (t - r_0) mod 1``. Note that the warp of a
-beat depends on that beat's own RR interval, i.e. on the next R-peak: the
-model is a simulator's clock, not a causal beat detector.
+a continuous velocity). At a steady rate a beat's own RR and the one
+before it are the same, and at a steady 60 bpm all knot segments have
+slope 1 and the warp is the identity: ``phase = (t - r_0) mod 1``. The
+warp is a simulator's clock, not a causal beat detector: it still needs
+the next R-peak for the length of the diastole. A premature R-peak
+compresses the whole diastole of the coupling beat (E wave, diastasis and
+A wave) into the time left after its normal systole, so that diastole
+runs early and fast from its start: at 60 bpm a 0.65 s coupling beat
+leaves 0.30 s for it instead of 0.65 s; a 0.46 s coupling interval right
+after a 1.35 s compensatory pause (clamped systole) only 0.09 s. (A real
+extrasystole truncates diastole rather than compressing it; a phase
+template cannot.)
 
 Rhythm generation
 -----------------
@@ -72,6 +106,7 @@ __all__ = [
     "RR_MAX_S",
     "SYSTOLE_PHASE",
     "SYSTOLE_S_AT_60BPM",
+    "SYSTOLE_MAX_FRACTION",
     "PREMATURE_COUPLING",
     "CardiacRhythm",
     "systole_duration_s",
@@ -92,7 +127,10 @@ SYSTOLE_PHASE = 0.35
 """Phase at the end of systole: systole is phase [0, 0.35)."""
 
 SYSTOLE_S_AT_60BPM = 0.35
-"""Duration of systole (s) in a 1 s beat; scales like sqrt(RR)."""
+"""Duration of systole (s) after a 1 s RR interval; scales like sqrt(RR)."""
+
+SYSTOLE_MAX_FRACTION = 0.8
+"""Upper bound of a beat's systole, as a fraction of the beat's own length."""
 
 PREMATURE_COUPLING = 0.65
 """Coupling interval of a premature beat, as a fraction of the sinus RR."""
@@ -103,8 +141,9 @@ _PREMATURE_RATE_MAX = 0.5
 # Synthetic PQRST: one Gaussian per wave, in the style of McSharry's ECGSYN
 # but written directly in time. Columns: centre relative to the R-peak (s),
 # width sigma (s), amplitude (mV), and whether centre and width scale with
-# sqrt(RR / 1 s) (QT-like, Bazett). Q and S are mirror images so their slopes
-# cancel at the R-peak and the R-peak time is exactly the waveform's maximum.
+# the beat's systole / 0.35 s, i.e. sqrt(preceding RR / 1 s) (QT-like,
+# Bazett). Q and S are mirror images so their slopes cancel at the R-peak
+# and the R-peak time is exactly the waveform's maximum.
 _EKG_WAVES = (
     # name  centre_s  sigma_s  amp_mv  scales
     ("P", -0.160, 0.025, 0.15, False),
@@ -192,12 +231,25 @@ def _child_generators(seed, n):
 
 
 def systole_duration_s(rr_s):
-    """Duration of systole (s) in a beat of length ``rr_s`` (s).
+    """Duration of systole (s) after an RR interval of ``rr_s`` (s).
 
-    ``0.35 s * sqrt(rr_s / 1 s)``: 0.35 s at 60 bpm. Vectorised; shape of
-    ``rr_s``.
+    ``0.35 s * sqrt(rr_s / 1 s)``: 0.35 s at 60 bpm. In a
+    :class:`CardiacRhythm` ``rr_s`` is the interval *preceding* the beat
+    (restitution), and the result is clamped to 0.8 of the beat's own length
+    (see the module docstring and :attr:`CardiacRhythm.systole_durations_s`).
+    Vectorised; shape of ``rr_s``.
     """
     return SYSTOLE_S_AT_60BPM * np.sqrt(np.asarray(rr_s, dtype=np.float64))
+
+
+def _beat_systoles_s(r_peaks_s):
+    """Systole (s) of every beat: ``T_sys`` of the preceding RR (beat 0: its own), <= 0.8 RR.
+
+    Shape ``(len(r_peaks_s) - 1,)``.
+    """
+    rr_s = np.diff(r_peaks_s)
+    preceding_rr_s = np.concatenate((rr_s[:1], rr_s[:-1]))
+    return np.minimum(systole_duration_s(preceding_rr_s), SYSTOLE_MAX_FRACTION * rr_s)
 
 
 def _sinus_rr_s(rng, n, rr_nominal_s, variability):
@@ -247,13 +299,12 @@ def _covering_prefix(r_peaks_s, premature, end_s):
 
 
 def _unwrapped_phase_interpolant(r_peaks_s):
-    """PCHIP through (r_k, k) and (r_k + T_sys(RR_k), k + SYSTOLE_PHASE)."""
-    rr_s = np.diff(r_peaks_s)
-    n = len(rr_s)
+    """PCHIP through (r_k, k) and (r_k + S_k, k + SYSTOLE_PHASE), S_k from :func:`_beat_systoles_s`."""
+    n = len(r_peaks_s) - 1
     knots_t = np.empty(2 * n + 1)
     knots_phase = np.empty(2 * n + 1)
     knots_t[0::2] = r_peaks_s
-    knots_t[1::2] = r_peaks_s[:-1] + systole_duration_s(rr_s)
+    knots_t[1::2] = r_peaks_s[:-1] + _beat_systoles_s(r_peaks_s)
     knots_phase[0::2] = np.arange(n + 1)
     knots_phase[1::2] = np.arange(n) + SYSTOLE_PHASE
     return PchipInterpolator(knots_t, knots_phase, extrapolate=False)
@@ -278,11 +329,24 @@ class CardiacRhythm:
     R-peak; querying a time outside raises ``ValueError``. See the module
     docstring for the time warp from time to phase.
 
+    Systole follows the preceding RR interval. The systole of beat ``k``
+    (:attr:`systole_durations_s`) is ``T_sys(RR_{k-1})`` (beat 0: its own
+    RR), at most 0.8 of the beat: as in the heart, where the duration of
+    systole (QT, ejection) is set by the recovery time the previous interval
+    gave (restitution), while the beat's own length, unknown until the next
+    R-peak, only sets its diastole. A premature R-peak therefore interrupts
+    the diastole of the beat before it and leaves that beat's systole
+    normal; the premature beat has the short systole of its coupling
+    interval, the beat after a compensatory pause the longer systole of the
+    pause. Everything about a beat's systole is known at its R-peak.
+
     Parameters
     ----------
     r_peaks_s : array_like, shape (n,)
         Strictly increasing R-peak times (s), ``n >= 2``. Every RR interval
-        must be longer than its systole, i.e. longer than 0.1225 s.
+        must be longer than 0.1225 s (``SYSTOLE_S_AT_60BPM ** 2``, the
+        interval as long as the systole ``systole_duration_s`` gives it;
+        ~490 bpm, far beyond any heart).
     premature : array_like of bool, shape (n,), optional
         True where an R-peak is a premature beat. Default all False.
     bpm : float, optional
@@ -307,7 +371,7 @@ class CardiacRhythm:
         if np.any(rr <= systole_duration_s(np.maximum(rr, 0.0))):
             raise ValueError(
                 "r_peaks_s must be strictly increasing with every RR interval longer "
-                f"than its systole (> {SYSTOLE_S_AT_60BPM**2:.4f} s)"
+                f"than the systole it would set (> {SYSTOLE_S_AT_60BPM**2:.4f} s)"
             )
         if self.premature is None:
             premature = np.zeros(r.shape, dtype=bool)
@@ -415,6 +479,15 @@ class CardiacRhythm:
         """RR intervals (s), shape (n_beats,): ``diff(r_peaks_s)``."""
         return np.diff(self.r_peaks_s)
 
+    @property
+    def systole_durations_s(self):
+        """Duration of each beat's systole (s), shape (n_beats,).
+
+        Beat ``k``: ``min(systole_duration_s(RR_{k-1}), 0.8 * RR_k)``, the
+        preceding RR interval setting it (beat 0: its own RR).
+        """
+        return _beat_systoles_s(self.r_peaks_s)
+
     # ---- time -> beat
 
     def _times(self, t_s, name="t_s"):
@@ -504,14 +577,18 @@ class CardiacRhythm:
         return self._phase_pchip.derivative(2)(self._times(t_s))[()]
 
     def systole_end_s(self, beat):
-        """End-of-systole time(s) (s) of beat index/indices ``beat``, where phase is 0.35."""
+        """End-of-systole time(s) (s) of beat index/indices ``beat``, where phase is 0.35.
+
+        ``r_peaks_s[k] + systole_durations_s[k]``: the systole of beat ``k`` is
+        set by the RR interval before it (beat 0: its own), at most 0.8 of
+        the beat.
+        """
         k = np.asarray(beat)
         if not np.issubdtype(k.dtype, np.integer):
             raise TypeError("beat must be an integer or array of integers")
         if np.any(k < 0) or np.any(k >= self.n_beats):
             raise ValueError(f"beat must be in [0, {self.n_beats - 1}]")
-        rr = np.diff(self.r_peaks_s)[k]
-        return (self.r_peaks_s[k] + systole_duration_s(rr))[()]
+        return (self.r_peaks_s[k] + _beat_systoles_s(self.r_peaks_s)[k])[()]
 
     # ---- EKG
 
@@ -520,8 +597,10 @@ class CardiacRhythm:
 
         A sum of five Gaussians (P, Q, R, S, T) per beat; the R wave has
         amplitude 1 mV and its maximum lies exactly at each R-peak time. The
-        T wave's delay and width scale with ``sqrt(RR)`` of its beat (the QT
-        interval shortens at high heart rates). No noise or baseline wander.
+        T wave's delay and width scale with the beat's systole
+        (:attr:`systole_durations_s` / 0.35 s, i.e. ``sqrt`` of the preceding
+        RR interval unless clamped): the QT interval follows the preceding RR
+        and shortens at high heart rates. No noise or baseline wander.
 
         Parameters
         ----------
@@ -535,7 +614,9 @@ class CardiacRhythm:
         t = self._times(t_s)
         k = self._beat_index(t)
         rr = np.diff(self.r_peaks_s)
-        rr_of_peak = np.append(rr, rr[-1])
+        # QT stretch of each R-peak's beat; the last R-peak's beat: the RR before it
+        stretch_of_peak = np.append(_beat_systoles_s(self.r_peaks_s) / SYSTOLE_S_AT_60BPM,
+                                    np.sqrt(rr[-1]))
         n_peaks = len(self.r_peaks_s)
         out = np.zeros_like(t)
         for offset in (-1, 0, 1, 2):
@@ -543,8 +624,7 @@ class CardiacRhythm:
             valid = (j >= 0) & (j < n_peaks)
             j = np.clip(j, 0, n_peaks - 1)
             dt = t - self.r_peaks_s[j]
-            stretch = np.sqrt(rr_of_peak[j])
-            out += np.where(valid, _pqrst_mv(dt, stretch), 0.0)
+            out += np.where(valid, _pqrst_mv(dt, stretch_of_peak[j]), 0.0)
         return out[()]
 
 

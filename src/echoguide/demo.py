@@ -34,7 +34,7 @@ __all__ = ["SCENES", "build_demo", "run_demo"]
 
 SCENES = ("heart", "tank")
 
-SETTLE_S = 3.0
+SETTLE_S = 5.0
 """Registration and the robot's first approach: not counted in the run's tip error figures."""
 
 

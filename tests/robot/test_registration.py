@@ -121,3 +121,30 @@ def test_thirty_percent_misidentified_markers_are_rejected():
     assert est.cluster_size >= 0.9 * (n - outliers)
     assert np.linalg.norm(est.translation_mm - TRUE[:3, 3]) < 0.5
     assert math.degrees(geometry.rotation_angle_rad(est.robot_from_us[:3, :3], TRUE[:3, :3])) < 0.5
+
+
+def test_running_sums_match_the_means_recomputed_over_the_window():
+    """Clusters keep running sums (O(1) per sample); they must equal Eqs. 4.10-4.11 over the held samples."""
+    from echoguide import geometry
+    from echoguide.robot.registration import RegistrationFilter
+
+    rng = np.random.default_rng(4)
+    R0 = geometry.axis_angle_to_rotation(np.array([0.0, 0.6, 0.8]), 0.7)
+    window = 25
+    filt = RegistrationFilter(window=window)
+    ts, qs = [], []
+    for k in range(400):  # a slowly drifting registration, many window turnovers
+        t = np.array([10.0, -5.0, 20.0]) + 0.01 * k * np.array([0.6, 0.0, 0.8]) + rng.normal(0, 0.5, 3)
+        R = geometry.axis_angle_to_rotation(rng.normal(size=3) / 1.7, np.radians(rng.normal(0, 0.5))) @ R0
+        est = filt.add(geometry.make_transform(R, t))
+        ts.append(t)
+        qs.append(geometry.rotation_to_quaternion(R))
+    assert est.cluster_size == window
+    t_ref = np.mean(ts[-window:], axis=0)
+    q_ref = geometry.average_quaternions(np.array(qs[-window:]))
+    assert np.allclose(est.translation_mm, t_ref, atol=1e-9)
+    assert geometry.quaternion_angle_rad(est.quaternion, q_ref) < 1e-9
+    spread = np.sqrt(np.mean(np.sum((np.array(ts[-window:]) - t_ref) ** 2, axis=1)))
+    assert est.spread_mm == pytest.approx(spread, rel=1e-9)
+    ang = np.array([geometry.quaternion_angle_rad(q, q_ref) for q in qs[-window:]])
+    assert est.spread_deg == pytest.approx(np.degrees(np.sqrt(np.mean(ang ** 2))), rel=0.01)  # small angles

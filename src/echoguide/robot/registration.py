@@ -49,23 +49,63 @@ class RegistrationEstimate:
     spread_mm: float
     """RMS distance of the winning cluster's translations from their mean."""
     spread_deg: float
-    """RMS angle of the winning cluster's rotations from their mean."""
+    """Angular spread of the winning cluster (degrees): 2 asin of the RMS of sin(angle / 2) to the mean
+    rotation, the RMS angle for small spreads."""
 
 
 class _Cluster:
+    """One cluster's running sums, so that adding a sample costs O(1) however long the run.
+
+    A live demo adds 25 samples a second for hours; recomputing the means
+    (and the spread) over every stored sample made each addition, done under
+    the servo's lock, grow without bound. Quaternions are sign-aligned with
+    the cluster's mean as they arrive (Eq. 4.11's barycenter); with a
+    ``window`` the samples it holds are kept so the oldest can be subtracted.
+    """
+
     def __init__(self, t: np.ndarray, q: np.ndarray, window: int | None) -> None:
-        self.ts: deque = deque(maxlen=window)
-        self.qs: deque = deque(maxlen=window)
+        self.window = window
+        self._held: deque = deque()  # (t, aligned q), only with a window
+        self._n = 0
+        self._t_sum = np.zeros(3)
+        self._tt_sum = 0.0
+        self._q_sum = np.zeros(4)
+        self._qq_sum = np.zeros((4, 4))
+        self.q_mean = np.asarray(q, dtype=float) / np.linalg.norm(q)
         self.add(t, q)
 
+    def _accumulate(self, t: np.ndarray, q: np.ndarray, sign: float) -> None:
+        self._n += int(sign)
+        self._t_sum += sign * t
+        self._tt_sum += sign * float(t @ t)
+        self._q_sum += sign * q
+        self._qq_sum += sign * np.outer(q, q)
+
     def add(self, t: np.ndarray, q: np.ndarray) -> None:
-        self.ts.append(t)
-        self.qs.append(q)
-        self.t_mean = np.mean(np.asarray(self.ts), axis=0)  # Eq. 4.10
-        self.q_mean = geometry.average_quaternions(np.asarray(self.qs))  # Eq. 4.11 (sign-aligned)
+        q = np.asarray(q, dtype=float) / np.linalg.norm(q)
+        if float(q @ self.q_mean) < 0.0:
+            q = -q
+        self._accumulate(t, q, 1.0)
+        if self.window is not None:
+            self._held.append((t, q))
+            if len(self._held) > self.window:
+                self._accumulate(*self._held.popleft(), -1.0)
+        self.t_mean = self._t_sum / self._n  # Eq. 4.10
+        self.q_mean = self._q_sum / np.linalg.norm(self._q_sum)  # Eq. 4.11 (sign-aligned)
+
+    @property
+    def spread_mm(self) -> float:
+        """RMS distance of the translations from their mean (mm)."""
+        return math.sqrt(max(0.0, self._tt_sum / self._n - float(self.t_mean @ self.t_mean)))
+
+    @property
+    def spread_deg(self) -> float:
+        """Rotation spread (degrees): 2 asin of the RMS of sin(angle / 2) to the mean rotation."""
+        cos2 = float(self.q_mean @ self._qq_sum @ self.q_mean) / self._n  # mean cos^2(angle / 2)
+        return math.degrees(2.0 * math.asin(math.sqrt(min(1.0, max(0.0, 1.0 - cos2)))))
 
     def __len__(self) -> int:
-        return len(self.ts)
+        return self._n
 
 
 class RegistrationFilter:
@@ -143,9 +183,6 @@ class RegistrationFilter:
         best = max(self._clusters, key=len)  # ties: the oldest cluster
         R = geometry.quaternion_to_rotation(best.q_mean)
         T = geometry.make_transform(R, best.t_mean)
-        ts = np.asarray(best.ts)
-        spread_mm = float(np.sqrt(np.mean(np.sum((ts - best.t_mean) ** 2, axis=1))))
-        angles = np.array([geometry.quaternion_angle_rad(q, best.q_mean) for q in best.qs])
         return RegistrationEstimate(robot_from_us=T, translation_mm=best.t_mean.copy(), quaternion=best.q_mean.copy(),
                                     cluster_size=len(best), cluster_sizes=self.cluster_sizes,
-                                    spread_mm=spread_mm, spread_deg=float(np.degrees(np.sqrt(np.mean(angles ** 2)))))
+                                    spread_mm=best.spread_mm, spread_deg=best.spread_deg)

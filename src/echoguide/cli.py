@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from echoguide.stream.commands import _positive_float  # one definition for every command's arguments
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["main"]
@@ -18,16 +20,6 @@ def _positive_int(text: str) -> int:
     v = int(text)
     if v <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return v
 
 

@@ -552,7 +552,65 @@ def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None,
 # --------------------------------------------------------------------------- real time
 
 
-class RealtimeServo:
+class _ThreadedLoop:
+    """Named worker threads that stop together: the first one to fail stops the rest (``failed``)."""
+
+    def _init_threads(self) -> None:
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._errors: list[BaseException] = []
+
+    def _start_threads(self, workers) -> None:
+        for name, fn in workers:
+            th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def _join_threads(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        for th in self._threads:
+            th.join(max(0.0, deadline - time.monotonic()))
+        self._threads = []
+
+    @property
+    def failed(self) -> BaseException | None:
+        """The exception that ended a worker thread, if one did."""
+        return self._errors[0] if self._errors else None
+
+    def _guard(self, fn):
+        def run():
+            try:
+                fn()
+            except BaseException as exc:  # a dead worker must stop the loop (and the robot), not vanish
+                logger.exception("pipeline thread failed")
+                self._errors.append(exc)
+                self._stop.set()
+        return run
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _percentiles(values_ms) -> dict:
+    v = np.asarray(values_ms, dtype=float)
+    if not v.size:
+        return {"median": None, "p99": None}
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
+
+
+def _found_fractions(results) -> dict:
+    """Per tracker, the fraction of its results that found the object (None before any)."""
+    out = {}
+    for name in ("instrument", "target"):
+        found = [r[4] for r in results if r[0] == name]
+        out[name] = float(np.mean(found)) if found else None
+    return out
+
+
+class RealtimeServo(_ThreadedLoop):
     """The same loop in real time: an acquisition thread, two tracker threads, a 1 kHz control thread.
 
     Threads rather than asyncio: the work is numba kernels that release the
@@ -583,13 +641,11 @@ class RealtimeServo:
         self.on_volume = on_volume
         self.on_state = on_state
         self._lock = threading.Lock()  # servo + robot
-        self._stop = threading.Event()
+        self._init_threads()
         self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}  # one mailbox per worker
         self._instrument = None
         self._target = None
-        self._threads: list[threading.Thread] = []
         self._t0 = 0.0
-        self._errors: list[BaseException] = []
         n_hist = int(history_s * timing.control_hz)
         self._hist_t = np.full(n_hist, -np.inf)
         self._hist_w = np.zeros((n_hist, 3))
@@ -610,41 +666,15 @@ class RealtimeServo:
     def start(self) -> "RealtimeServo":
         self._t0 = time.monotonic()
         self.t0_unix_s = time.time()
-        for name, fn in (("acquire", self._acquire), ("track-instrument", self._track_instrument),
-                         ("track-target", self._track_target), ("control", self._control)):
-            th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
-            th.start()
-            self._threads.append(th)
+        self._start_threads((("acquire", self._acquire), ("track-instrument", self._track_instrument),
+                             ("track-target", self._track_target), ("control", self._control)))
         return self
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
         for slot in self._volumes.values():
             slot.close()
-        deadline = time.monotonic() + timeout_s
-        for th in self._threads:
-            th.join(max(0.0, deadline - time.monotonic()))
-        self._threads = []
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    @property
-    def failed(self) -> BaseException | None:
-        return self._errors[0] if self._errors else None
-
-    def _guard(self, fn):
-        def run():
-            try:
-                fn()
-            except BaseException as exc:  # a dead worker must stop the robot, not vanish
-                logger.exception("pipeline thread failed")
-                self._errors.append(exc)
-                self._stop.set()
-        return run
+        self._join_threads(timeout_s)
 
     def _wrist_at(self, t_s: float) -> np.ndarray:
         with self._lock:
@@ -801,26 +831,19 @@ class RealtimeServo:
             results = list(self._results)
             trace = np.asarray(list(self._trace), dtype=float).reshape(-1, 4)
 
-        def pct(values):
-            v = np.asarray(values, dtype=float)
-            return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))} if v.size else \
-                {"median": None, "p99": None}
-
         acq = [1e3 * (r[3] - r[1]) for r in results if r[4]]
         recv = [1e3 * (r[3] - r[2]) for r in results if r[4]]
-        by = {name: pct([1e3 * (r[3] - r[1]) for r in results if r[0] == name and r[4]])
+        by = {name: _percentiles([1e3 * (r[3] - r[1]) for r in results if r[0] == name and r[4]])
               for name in ("instrument", "target")}
-        found = {name: (float(np.mean([r[4] for r in results if r[0] == name]))
-                        if any(r[0] == name for r in results) else None) for name in ("instrument", "target")}
         recent = trace[trace[:, 0] >= trace[-1, 0] - window_s, 1] if trace.size else trace[:, 1]
         settled = trace[trace[:, 0] >= settle_s, 1]
-        a = pct(acq)
+        a = _percentiles(acq)
         return {"frames": self.frames,
                 "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
                 "latency_ms_median": a["median"], "latency_ms_p99": a["p99"],
-                "receive_to_pose_ms": pct(recv), "latency_by_tracker_ms": by,
+                "receive_to_pose_ms": _percentiles(recv), "latency_by_tracker_ms": by,
                 "imaging_delay_ms": 1e3 * self.timing.imaging_delay_s,
-                "found_fraction": found,
+                "found_fraction": _found_fractions(results),
                 "tip_error_rms_mm": float(np.sqrt(np.mean(recent ** 2))) if recent.size else None,
                 "tip_error_rms_mm_all": float(np.sqrt(np.mean(settled ** 2))) if settled.size else None,
                 "tip_error_max_mm_all": float(settled.max()) if settled.size else None,
@@ -845,7 +868,7 @@ class RealtimeServo:
                 "result_tracker": np.asarray([r[0] for r in results], dtype=object)}
 
 
-class RealtimeTracking:
+class RealtimeTracking(_ThreadedLoop):
     """Both trackers, in real time, on volumes from an outside source (no robot in the loop).
 
     For ``echoguide demo --source igtl://HOST:PORT``: volumes come from an
@@ -875,12 +898,10 @@ class RealtimeTracking:
         self.target_tracker = target_tracker
         self.on_volume = on_volume
         self.on_state = on_state
-        self._stop = threading.Event()
+        self._init_threads()
         self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}
         self._instrument = None
         self._target = None
-        self._threads: list[threading.Thread] = []
-        self._errors: list[BaseException] = []
         self._lock = threading.Lock()
         self._results: collections.deque = collections.deque(maxlen=max_results)
         self.frames = 0
@@ -889,11 +910,8 @@ class RealtimeTracking:
 
     def start(self) -> "RealtimeTracking":
         self._perf0, self._unix0 = time.perf_counter(), time.time()
-        for name, fn in (("receive", self._receive), ("track-instrument", self._track_instrument),
-                         ("track-target", self._track_target)):
-            th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
-            th.start()
-            self._threads.append(th)
+        self._start_threads((("receive", self._receive), ("track-instrument", self._track_instrument),
+                             ("track-target", self._track_target)))
         return self
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -901,24 +919,7 @@ class RealtimeTracking:
         self.source.close()
         for slot in self._volumes.values():
             slot.close()
-        deadline = time.monotonic() + timeout_s
-        for th in self._threads:
-            th.join(max(0.0, deadline - time.monotonic()))
-        self._threads = []
-
-    @property
-    def failed(self) -> BaseException | None:
-        return self._errors[0] if self._errors else None
-
-    def _guard(self, fn):
-        def run():
-            try:
-                fn()
-            except BaseException as exc:
-                logger.exception("tracking thread failed")
-                self._errors.append(exc)
-                self._stop.set()
-        return run
+        self._join_threads(timeout_s)
 
     def _receive(self) -> None:
         for item in self.source.received_volumes():
@@ -978,22 +979,12 @@ class RealtimeTracking:
         """
         with self._lock:
             results = list(self._results)
-        lat = np.asarray([1e3 * (r[3] - r[2]) for r in results if r[4]], dtype=float)
-
-        def pct(v):
-            return (float(np.median(v)), float(np.percentile(v, 99))) if v.size else (None, None)
-
-        by = {}
-        for name in ("instrument", "target"):
-            v = np.asarray([1e3 * (r[3] - r[2]) for r in results if r[0] == name and r[4]], dtype=float)
-            m, p = pct(v)
-            by[name] = {"median": m, "p99": p}
-        found = {name: (float(np.mean([r[4] for r in results if r[0] == name]))
-                        if any(r[0] == name for r in results) else None) for name in ("instrument", "target")}
-        med, p99 = pct(lat)
+        lat = _percentiles([1e3 * (r[3] - r[2]) for r in results if r[4]])
+        by = {name: _percentiles([1e3 * (r[3] - r[2]) for r in results if r[0] == name and r[4]])
+              for name in ("instrument", "target")}
         return {"frames": self.frames, "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
-                "latency_ms_median": med, "latency_ms_p99": p99, "receive_to_pose_ms": {"median": med, "p99": p99},
-                "latency_by_tracker_ms": by, "imaging_delay_ms": None, "found_fraction": found,
+                "latency_ms_median": lat["median"], "latency_ms_p99": lat["p99"], "receive_to_pose_ms": lat,
+                "latency_by_tracker_ms": by, "imaging_delay_ms": None, "found_fraction": _found_fractions(results),
                 "tip_error_rms_mm": None}
 
     def traces(self) -> dict:

@@ -20,7 +20,6 @@ import base64
 import html
 import math
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 

@@ -7,7 +7,6 @@ import json
 import pytest
 
 from echoguide.cli import main
-from echoguide.experiments.bode import run_bode_experiment
 from echoguide.experiments.mitral_pca import run_mitral_pca_experiment
 from echoguide.experiments.servo import run_servo_experiment
 

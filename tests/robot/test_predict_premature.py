@@ -11,33 +11,16 @@ import pytest
 
 from echoguide.robot.predict import EKGAidedFourier
 from echoguide.sim.cardiac import CardiacRhythm
-from echoguide.sim.motion import MitralMotion
+from predict_support import simulate
 
 
 def _premature_beat_errors(bpm, seed, duration_s=30.0, **kwargs):
     """Max prediction error (mm) in each premature beat (premature R-peak to the end of its pause)."""
-    rhythm = CardiacRhythm.generate(duration_s + 2.0, bpm=bpm, premature_beat_rate=0.05, seed=seed)
-    motion = MitralMotion(rhythm)
-    rng = np.random.default_rng(seed + 100)
-    t_meas = np.arange(0.0, duration_s, 0.04) + rng.uniform(0.0, 0.04)
-    y_meas = motion.displacement_mm(t_meas) + 0.15 * rng.standard_normal((len(t_meas), 3))
-    peaks = rhythm.r_peaks_between(0.0, duration_s)
-    now = np.arange(0.0, duration_s - 0.2, 0.005)
-    events = sorted([(t + 0.06, 0, i) for i, t in enumerate(t_meas)] + [(r, 1, i) for i, r in enumerate(peaks)]
-                    + [(t, 2, i) for i, t in enumerate(now)])
-    p = EKGAidedFourier(**kwargs)
-    pos = np.empty((len(now), 3))
-    for _, kind, i in events:
-        if kind == 0:
-            p.update(t_meas[i], y_meas[i])
-        elif kind == 1:
-            p.observe_r_peak(peaks[i])
-        else:
-            pos[i] = p.predict(now[i] + 0.09, now_s=now[i]).position_mm
-    err = np.linalg.norm(pos - motion.displacement_mm(now + 0.09), axis=1)
+    err, target_t, _, rhythm, p = simulate("ekg-fourier", bpm=bpm, premature=0.05, seed=seed, duration_s=duration_s,
+                                           h_s=0.09, **kwargs)
     r = rhythm.r_peaks_s
     ks = [k for k in np.flatnonzero(rhythm.premature) if r[k - 1] > 5.0 and r[k + 1] < duration_s - 0.2]
-    return [float(err[(now + 0.09 >= r[k]) & (now + 0.09 < r[k + 1])].max()) for k in ks], p
+    return [float(err[(target_t >= r[k]) & (target_t < r[k + 1])].max()) for k in ks], p
 
 
 def test_premature_r_peaks_are_detected_and_start_a_compensatory_pause():

@@ -17,7 +17,8 @@ from echoguide.demo import run_demo
 
 
 def test_headless_tank_demo_reports(tmp_path):
-    m = run_demo(scene="tank", headless=True, duration_s=6.0, report_dir=tmp_path / "rep", print_metrics=False)
+    # the tip-error figures count from demo.SETTLE_S = 5 s on: 10 s leaves 5 s of them
+    m = run_demo(scene="tank", headless=True, duration_s=10.0, report_dir=tmp_path / "rep", print_metrics=False)
     assert m["frames"] >= 40  # 25 volumes/s nominal; a loaded machine skips some
     assert m["registered"] and m["found_fraction"]["instrument"] > 0.8 and m["found_fraction"]["target"] > 0.8
     assert m["latency_ms_median"] >= m["imaging_delay_ms"] == 30.0  # the modelled scanner delay is included

@@ -239,3 +239,26 @@ def test_max_clients_refuses_extra_connections():
         finally:
             a.close()
             b.close()
+
+
+def test_wait_connected_waits_through_a_dropped_connection():
+    """Right after a drop the client thread may not have noticed it yet (its "connected" flag is stale);
+    wait_connected must wait for the reconnection instead of answering False at once (a race seen in CI
+    under load). A flag that is slow to clear stands in for a client thread that is slow to be scheduled."""
+
+    class SlowToClear(threading.Event):
+        def clear(self):
+            time.sleep(0.3)
+            super().clear()
+
+    with IgtlServer("127.0.0.1", 0) as srv:
+        cl = IgtlClient("127.0.0.1", srv.port, backoff=Backoff(0.05, 0.2))
+        cl._connected = SlowToClear()
+        try:
+            assert cl.wait_connected(TIMEOUT)
+            for n in range(2, 4):
+                cl.connection.close("test drop")
+                assert cl.wait_connected(TIMEOUT)
+                assert cl.connects == n
+        finally:
+            cl.close()

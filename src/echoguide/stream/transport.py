@@ -466,8 +466,22 @@ class IgtlClient(_Endpoint):
         return [c] if c is not None else []
 
     def wait_connected(self, timeout: float) -> bool:
-        """Wait (bounded) until connected; True if connected."""
-        return self._connected.wait(timeout) and self.connection is not None
+        """Wait (bounded by ``timeout`` seconds) until connected; True if connected.
+
+        Right after a drop the "connected" flag can still be set for a moment while the connection is
+        already closed; that state is waited through (polled every 10 ms) rather than answered with False.
+        """
+        deadline = time.monotonic() + float(timeout)
+        while True:
+            if self.connection is not None and self._connected.is_set():
+                return True
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            if self._connected.is_set():  # stale: the client thread has not noticed the drop yet
+                time.sleep(min(0.01, remaining))
+            else:
+                self._connected.wait(remaining)
 
     def send(self, message: Message, *, timeout_s: float | None = None) -> None:
         """Send on the current connection (blocking, bounded); ConnectionError if not connected."""

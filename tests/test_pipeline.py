@@ -104,7 +104,8 @@ def test_timing_validation():
         simulate_servo(rig, 0.0, servo=UltrasoundServo(rig.kinematics), instrument_tracker=None, target_tracker=None)
 
 
-def test_realtime_servo_runs_and_stops_cleanly():
+@pytest.mark.parametrize("parallel", [False, True], ids=["one-tracking-thread", "thread-per-tracker"])
+def test_realtime_servo_runs_and_stops_cleanly(parallel):
     """Real time: volumes flow, results arrive, the loop commands the robot; stop() ends every thread."""
     rig = servo_tank_rig(bpm=60.0, seed=1, cam_stroke_mm=5.0, tip_offset_us_mm=OFFSET)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm)
@@ -118,15 +119,29 @@ def test_realtime_servo_runs_and_stops_cleanly():
 
     rt = RealtimeServo(rig, servo=servo,
                        instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
-                       target_tracker=TargetTracker(), on_state=on_state)
+                       target_tracker=TargetTracker(), on_state=on_state, parallel_trackers=parallel,
+                       simulator_threads=1)
     with rt:
         assert done.wait(60.0), "no registered target state within 60 s"
+        names = {th.name for th in threading.enumerate()}
     assert rt.failed is None
+    assert {"echoguide-acquire", "echoguide-control"} <= names
+    assert ({"echoguide-track-instrument", "echoguide-track-target"} <= names) == parallel
+    assert ("echoguide-track" in names) != parallel
     assert not any(th.is_alive() for th in threading.enumerate() if th.name.startswith("echoguide-"))
     m = rt.metrics()
     assert m["frames"] > 10 and m["latency_ms_median"] is not None
     assert m["latency_ms_median"] >= 30.0  # at least the modelled imaging delay
     assert math.isfinite(m["tip_error_rms_mm"])
+    assert set(m["found_fraction"]) == {"instrument", "target"} and m["found_fraction"]["target"] > 0.5
+
+
+def test_realtime_servo_rejects_bad_thread_counts():
+    rig = servo_tank_rig(bpm=60.0, seed=1)
+    servo = UltrasoundServo(rig.kinematics)
+    for bad in (0, -1, 1.5):
+        with pytest.raises(ValueError, match="simulator_threads"):
+            RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, simulator_threads=bad)
 
 
 def test_realtime_tracking_reports_poses_of_streamed_volumes():

@@ -95,7 +95,7 @@ def _line(m: dict, t_s: float) -> str:
     tip = "" if m.get("tip_error_rms_mm") is None else f" | tip error {f(m['tip_error_rms_mm'], '.2f')} mm RMS"
     return (f"t {t_s:6.1f} s | volumes {m['frames']:5d} ({f(m.get('volume_rate_hz'), '.1f')}/s) | "
             f"acquisition->pose {f(m['latency_ms_median'], '.0f')} ms median, {f(m['latency_ms_p99'], '.0f')} p99"
-            f"{tip} | skipped {sum(m['dropped_volumes'].values())}")
+            f"{tip} | skipped {max(m['dropped_volumes'].values(), default=0)}")
 
 
 def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "127.0.0.1", port: int = 8000,
@@ -167,7 +167,7 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
             server.stop()
     m = _metrics(loop)
     m["duration_s"] = time.monotonic() - t0
-    m["frames_dropped"] = int(sum(m.pop("dropped_volumes").values()))
+    m["frames_dropped"] = int(max(m.pop("dropped_volumes").values(), default=0))  # skipped by a tracker
     m = {k: (float(v) if isinstance(v, np.floating) else v) for k, v in m.items()}
     if report_dir is not None:
         from echoguide.report import write_run_report

@@ -30,6 +30,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -572,6 +573,33 @@ class _ThreadedLoop:
             th.join(max(0.0, deadline - time.monotonic()))
         self._threads = []
 
+    def _tracking_workers(self, parallel: bool, instrument_step, target_step) -> tuple:
+        """Thread bodies running both trackers on the newest volume; also sets ``self._volumes``.
+
+        ``parallel``: one thread per tracker, each with its own mailbox.
+        Otherwise one thread runs the instrument tracker, then the target
+        tracker on the same volume (its ``exclude`` is that volume's
+        instrument pose). On two cores the sequential order is faster for
+        both: parallel trackers fight each other (and the simulator) for the
+        cores and for the GIL their Python parts need, and each took ~2x as long.
+        ``instrument_step(item)`` returns the instrument pose;
+        ``target_step(item, instrument_pose)``.
+        """
+        def drain(slot, step):
+            def run():
+                while not self._stop.is_set():
+                    item = slot.get(0.2)
+                    if item is not None:
+                        step(item)
+            return run
+
+        if parallel:
+            self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}
+            return (("track-instrument", drain(self._volumes["instrument"], instrument_step)),
+                    ("track-target", drain(self._volumes["target"], lambda item: target_step(item, None))))
+        self._volumes = {"trackers": LatestSlot()}
+        return (("track", drain(self._volumes["trackers"], lambda item: target_step(item, instrument_step(item)))),)
+
     @property
     def failed(self) -> BaseException | None:
         """The exception that ended a worker thread, if one did."""
@@ -601,6 +629,13 @@ def _percentiles(values_ms) -> dict:
     return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
 
 
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def _found_fractions(results) -> dict:
     """Per tracker, the fraction of its results that found the object (None before any)."""
     out = {}
@@ -611,13 +646,21 @@ def _found_fractions(results) -> dict:
 
 
 class RealtimeServo(_ThreadedLoop):
-    """The same loop in real time: an acquisition thread, two tracker threads, a 1 kHz control thread.
+    """The same loop in real time: an acquisition thread, tracking thread(s), a 1 kHz control thread.
 
     Threads rather than asyncio: the work is numba kernels that release the
     GIL (``nogil=True``) and a control loop that must tick at 1 kHz; threads
     let the trackers run truly in parallel with the loop. Hand-offs are
     :class:`LatestSlot` mailboxes (no queue anywhere); the servo state is
     guarded by one lock, held only for the short servo calls.
+
+    ``parallel_trackers``: one thread per tracker, or (False) one thread
+    running the instrument tracker and then the target tracker on each
+    volume; default parallel only with 4 or more usable CPUs (see
+    :meth:`_ThreadedLoop._tracking_workers`). ``simulator_threads``: numba
+    threads of the acquisition thread's simulator (default all usable CPUs
+    but one, at least 1), so that the simulator, which stands in for the
+    scanner, leaves a core to the trackers and the control loop.
 
     The acquisition thread renders the rig's scene at ``rate_hz`` on the wall
     clock with the instrument where the robot is, waits out the modelled
@@ -631,7 +674,13 @@ class RealtimeServo(_ThreadedLoop):
     def __init__(self, rig: ServoRig, *, servo: UltrasoundServo, instrument_tracker, target_tracker,
                  robot: Robot | None = None, timing: PipelineTiming = PipelineTiming(),
                  on_volume: Callable | None = None, on_state: Callable | None = None,
-                 history_s: float = 2.0, trace_s: float = 3600.0) -> None:
+                 history_s: float = 2.0, trace_s: float = 3600.0, parallel_trackers: bool | None = None,
+                 simulator_threads: int | None = None) -> None:
+        cpus = _usable_cpus()
+        if simulator_threads is not None and (not isinstance(simulator_threads, int) or simulator_threads < 1):
+            raise ValueError(f"simulator_threads must be a positive int or None, got {simulator_threads!r}")
+        self.parallel_trackers = cpus >= 4 if parallel_trackers is None else bool(parallel_trackers)
+        self.simulator_threads = max(1, cpus - 1) if simulator_threads is None else simulator_threads
         self.rig = rig
         self.servo = servo
         self.instrument_tracker = instrument_tracker
@@ -642,7 +691,7 @@ class RealtimeServo(_ThreadedLoop):
         self.on_state = on_state
         self._lock = threading.Lock()  # servo + robot
         self._init_threads()
-        self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}  # one mailbox per worker
+        self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step, self._target_step)
         self._instrument = None
         self._target = None
         self._t0 = 0.0
@@ -666,8 +715,7 @@ class RealtimeServo(_ThreadedLoop):
     def start(self) -> "RealtimeServo":
         self._t0 = time.monotonic()
         self.t0_unix_s = time.time()
-        self._start_threads((("acquire", self._acquire), ("track-instrument", self._track_instrument),
-                             ("track-target", self._track_target), ("control", self._control)))
+        self._start_threads((("acquire", self._acquire), *self._trackers, ("control", self._control)))
         return self
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -682,6 +730,9 @@ class RealtimeServo(_ThreadedLoop):
             return self._hist_w[i].copy()
 
     def _acquire(self) -> None:
+        import numba  # the simulator's kernels are numba's; its thread count is per calling thread
+
+        numba.set_num_threads(min(self.simulator_threads, numba.config.NUMBA_NUM_THREADS))
         period = 1.0 / self.timing.rate_hz
         n = 0
         while not self._stop.is_set():
@@ -708,35 +759,29 @@ class RealtimeServo(_ThreadedLoop):
                 self.on_volume(sim.volume, sim.truth, self.t0_unix_s + t_acq)
             n += 1
 
-    def _track_instrument(self) -> None:
-        while not self._stop.is_set():
-            got = self._volumes["instrument"].get(0.2)
-            if got is None:
-                continue
-            volume, truth, t_acq, t_recv = got
-            pose = self.instrument_tracker.update(volume)
-            self._instrument = pose
-            w = self._wrist_at(t_acq)
-            with self._lock:
-                self.servo.add_instrument(pose, w)
-            with self._metrics_lock:
-                self._results.append(("instrument", t_acq, t_recv, self.now(), pose.found))
-            self._publish_state(t_acq, truth)
+    def _instrument_step(self, item):
+        volume, truth, t_acq, t_recv = item
+        pose = self.instrument_tracker.update(volume)
+        self._instrument = pose
+        w = self._wrist_at(t_acq)
+        with self._lock:
+            self.servo.add_instrument(pose, w)
+        with self._metrics_lock:
+            self._results.append(("instrument", t_acq, t_recv, self.now(), pose.found))
+        self._publish_state(t_acq, truth)
+        return pose
 
-    def _track_target(self) -> None:
-        while not self._stop.is_set():
-            got = self._volumes["target"].get(0.2)
-            if got is None:
-                continue
-            volume, truth, t_acq, t_recv = got
-            pose = self.target_tracker.update(volume, exclude=self._instrument)
-            self._target = pose
-            t_done = self.now()
-            with self._lock:
-                self.servo.add_target(pose, received_s=t_recv, tracked_s=t_done)
-            with self._metrics_lock:
-                self._results.append(("target", t_acq, t_recv, t_done, pose.found))
-            self._publish_state(t_acq, truth)
+    def _target_step(self, item, instrument_pose) -> None:
+        volume, truth, t_acq, t_recv = item
+        exclude = instrument_pose if instrument_pose is not None else self._instrument
+        pose = self.target_tracker.update(volume, exclude=exclude)
+        self._target = pose
+        t_done = self.now()
+        with self._lock:
+            self.servo.add_target(pose, received_s=t_recv, tracked_s=t_done)
+        with self._metrics_lock:
+            self._results.append(("target", t_acq, t_recv, t_done, pose.found))
+        self._publish_state(t_acq, truth)
 
     def _publish_state(self, t_acq, truth) -> None:
         """Report the newest poses of both trackers in the us frame (the schema of :mod:`echoguide.web.hub`).
@@ -889,17 +934,20 @@ class RealtimeTracking(_ThreadedLoop):
 
     Latencies are measured from a volume's arrival: the sender's clock is
     not ours, so the scanner's own delay is not included.
+    ``parallel_trackers`` as for :class:`RealtimeServo`.
     """
 
     def __init__(self, source, *, instrument_tracker, target_tracker, on_volume: Callable | None = None,
-                 on_state: Callable | None = None, max_results: int = 200_000) -> None:
+                 on_state: Callable | None = None, max_results: int = 200_000,
+                 parallel_trackers: bool | None = None) -> None:
+        self.parallel_trackers = _usable_cpus() >= 4 if parallel_trackers is None else bool(parallel_trackers)
         self.source = source
         self.instrument_tracker = instrument_tracker
         self.target_tracker = target_tracker
         self.on_volume = on_volume
         self.on_state = on_state
         self._init_threads()
-        self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}
+        self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step, self._target_step)
         self._instrument = None
         self._target = None
         self._lock = threading.Lock()
@@ -910,8 +958,7 @@ class RealtimeTracking(_ThreadedLoop):
 
     def start(self) -> "RealtimeTracking":
         self._perf0, self._unix0 = time.perf_counter(), time.time()
-        self._start_threads((("receive", self._receive), ("track-instrument", self._track_instrument),
-                             ("track-target", self._track_target)))
+        self._start_threads((("receive", self._receive), *self._trackers))
         return self
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -948,29 +995,23 @@ class RealtimeTracking(_ThreadedLoop):
                                "normal": target.normal.tolist() if target.found else None, "status": target.status}
         self.on_state(state)
 
-    def _track_instrument(self) -> None:
-        while not self._stop.is_set():
-            got = self._volumes["instrument"].get(0.2)
-            if got is None:
-                continue
-            volume, t = got
-            pose = self.instrument_tracker.update(volume)
-            self._instrument = pose
-            with self._lock:
-                self._results.append(("instrument", t, t, time.perf_counter() - self._perf0, pose.found))
-            self._publish(volume, t)
+    def _instrument_step(self, item):
+        volume, t = item
+        pose = self.instrument_tracker.update(volume)
+        self._instrument = pose
+        with self._lock:
+            self._results.append(("instrument", t, t, time.perf_counter() - self._perf0, pose.found))
+        self._publish(volume, t)
+        return pose
 
-    def _track_target(self) -> None:
-        while not self._stop.is_set():
-            got = self._volumes["target"].get(0.2)
-            if got is None:
-                continue
-            volume, t = got
-            pose = self.target_tracker.update(volume, exclude=self._instrument)
-            self._target = pose
-            with self._lock:
-                self._results.append(("target", t, t, time.perf_counter() - self._perf0, pose.found))
-            self._publish(volume, t)
+    def _target_step(self, item, instrument_pose) -> None:
+        volume, t = item
+        exclude = instrument_pose if instrument_pose is not None else self._instrument
+        pose = self.target_tracker.update(volume, exclude=exclude)
+        self._target = pose
+        with self._lock:
+            self._results.append(("target", t, t, time.perf_counter() - self._perf0, pose.found))
+        self._publish(volume, t)
 
     def metrics(self, *, settle_s: float = 0.0) -> dict:
         """Volume count, skipped volumes, receive-to-pose latency percentiles (ms), found fractions.

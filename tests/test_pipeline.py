@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import sys
 import threading
 import time
 
@@ -123,7 +125,12 @@ def test_realtime_servo_runs_and_stops_cleanly(parallel):
                        simulator_threads=1)
     with rt:
         assert done.wait(60.0), "no registered target state within 60 s"
-        names = {th.name for th in threading.enumerate()}
+        threads = {th.name: th for th in threading.enumerate()}
+        names = set(threads)
+        if sys.platform.startswith("linux"):  # the simulator (the scanner's stand-in) yields the CPU
+            base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-acquire"].native_id) == min(19, base + 10)
+            assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-control"].native_id) == base
     assert rt.failed is None
     assert {"echoguide-acquire", "echoguide-control"} <= names
     assert ({"echoguide-track-instrument", "echoguide-track-target"} <= names) == parallel
@@ -142,6 +149,9 @@ def test_realtime_servo_rejects_bad_thread_counts():
     for bad in (0, -1, 1.5):
         with pytest.raises(ValueError, match="simulator_threads"):
             RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, simulator_threads=bad)
+    for bad in (-1, 20, 2.0):
+        with pytest.raises(ValueError, match="simulator_nice"):
+            RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, simulator_nice=bad)
 
 
 def test_realtime_tracking_reports_poses_of_streamed_volumes():

@@ -31,6 +31,7 @@ import collections
 import logging
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -629,6 +630,21 @@ def _percentiles(values_ms) -> dict:
     return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
 
 
+def _lower_thread_priority(nice: int) -> None:
+    """Lower the calling thread's CPU priority by ``nice`` (Linux only: elsewhere a no-op).
+
+    Linux applies ``setpriority`` to a thread id alone; threads the caller
+    starts afterwards inherit it. Lowering needs no privilege.
+    """
+    if nice <= 0 or not sys.platform.startswith("linux"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError as exc:  # e.g. a sandbox that forbids it: run at normal priority
+        logger.warning("could not lower the simulator thread's priority: %s", exc)
+
+
 def _usable_cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -658,9 +674,13 @@ class RealtimeServo(_ThreadedLoop):
     running the instrument tracker and then the target tracker on each
     volume; default parallel only with 4 or more usable CPUs (see
     :meth:`_ThreadedLoop._tracking_workers`). ``simulator_threads``: numba
-    threads of the acquisition thread's simulator (default all usable CPUs
-    but one, at least 1), so that the simulator, which stands in for the
-    scanner, leaves a core to the trackers and the control loop.
+    threads of the acquisition thread's simulator (default all usable
+    CPUs). ``simulator_nice``: on Linux the acquisition thread (and the
+    numba threads it starts) runs at this lower priority (nice value,
+    default 10): the simulator stands in for the scanner, a separate
+    machine in real use, and must not delay the trackers or the control
+    loop when they need a core; it has slack (it renders in about half a
+    volume period).
 
     The acquisition thread renders the rig's scene at ``rate_hz`` on the wall
     clock with the instrument where the robot is, waits out the modelled
@@ -675,12 +695,15 @@ class RealtimeServo(_ThreadedLoop):
                  robot: Robot | None = None, timing: PipelineTiming = PipelineTiming(),
                  on_volume: Callable | None = None, on_state: Callable | None = None,
                  history_s: float = 2.0, trace_s: float = 3600.0, parallel_trackers: bool | None = None,
-                 simulator_threads: int | None = None) -> None:
+                 simulator_threads: int | None = None, simulator_nice: int = 10) -> None:
         cpus = _usable_cpus()
         if simulator_threads is not None and (not isinstance(simulator_threads, int) or simulator_threads < 1):
             raise ValueError(f"simulator_threads must be a positive int or None, got {simulator_threads!r}")
         self.parallel_trackers = cpus >= 4 if parallel_trackers is None else bool(parallel_trackers)
-        self.simulator_threads = max(1, cpus - 1) if simulator_threads is None else simulator_threads
+        if not isinstance(simulator_nice, int) or not 0 <= simulator_nice <= 19:
+            raise ValueError(f"simulator_nice must be an int in [0, 19], got {simulator_nice!r}")
+        self.simulator_threads = cpus if simulator_threads is None else simulator_threads
+        self.simulator_nice = simulator_nice
         self.rig = rig
         self.servo = servo
         self.instrument_tracker = instrument_tracker
@@ -733,6 +756,7 @@ class RealtimeServo(_ThreadedLoop):
         import numba  # the simulator's kernels are numba's; its thread count is per calling thread
 
         numba.set_num_threads(min(self.simulator_threads, numba.config.NUMBA_NUM_THREADS))
+        _lower_thread_priority(self.simulator_nice)
         period = 1.0 / self.timing.rate_hz
         n = 0
         while not self._stop.is_set():

@@ -675,12 +675,13 @@ class RealtimeServo(_ThreadedLoop):
     volume; default parallel only with 4 or more usable CPUs (see
     :meth:`_ThreadedLoop._tracking_workers`). ``simulator_threads``: numba
     threads of the acquisition thread's simulator (default all usable
-    CPUs). ``simulator_nice``: on Linux the acquisition thread (and the
-    numba threads it starts) runs at this lower priority (nice value,
-    default 10): the simulator stands in for the scanner, a separate
-    machine in real use, and must not delay the trackers or the control
-    loop when they need a core; it has slack (it renders in about half a
-    volume period).
+    CPUs but one, at least 1). ``simulator_nice``: on Linux the
+    acquisition thread (and the numba threads it starts) runs at this
+    lower priority (nice value, default 10): the simulator stands in for
+    the scanner, a separate machine in real use, and must not delay the
+    trackers or the control loop when they need a core. (A parallel
+    simulator at low priority is worse: each parallel region waits for its
+    slowest, preempted thread; on 2 cores it fell to 15 volumes/s.)
 
     The acquisition thread renders the rig's scene at ``rate_hz`` on the wall
     clock with the instrument where the robot is, waits out the modelled
@@ -702,7 +703,7 @@ class RealtimeServo(_ThreadedLoop):
         self.parallel_trackers = cpus >= 4 if parallel_trackers is None else bool(parallel_trackers)
         if not isinstance(simulator_nice, int) or not 0 <= simulator_nice <= 19:
             raise ValueError(f"simulator_nice must be an int in [0, 19], got {simulator_nice!r}")
-        self.simulator_threads = cpus if simulator_threads is None else simulator_threads
+        self.simulator_threads = max(1, cpus - 1) if simulator_threads is None else simulator_threads
         self.simulator_nice = simulator_nice
         self.rig = rig
         self.servo = servo

@@ -8,23 +8,38 @@ Pipeline for one volume (``detect``: whole volume; ``update``: around the last p
    by ridge contrast (a shaft is bright, the lines beside it are not; a
    tissue plate is bright beside itself too), keeps several distinct
    candidates (non-maximum suppression) and refines each coarse to fine.
-   ``update`` searches the thesis' window (+-5 voxels, +-10 degrees) around
-   the last segment, coarse to fine. A robust least-squares line through
-   ridge centres along the whole visible shaft then gives sub-voxel,
-   sub-degree accuracy.
+   ``update`` searches a window around the last segment (the thesis' +-5
+   voxels, +-10 degrees, widened to +-3.6 mm, +-12 degrees), coarse to fine;
+   the segment covers the shaft's visible part from the tip (not the field
+   beyond its edge). When that yields no pose, a wider local search (+-7 mm,
+   +-20 degrees, candidates ranked by ridge contrast, a pose only with its
+   markers identified) runs before the whole volume is searched again: a
+   shaft on the beating mitral annulus moves up to ~5 mm and ~10 degrees
+   between volumes, twice that when a volume is skipped. A robust
+   least-squares line through ridge centres (the leading surface: the
+   nearest strong peak to the probe) along the whole visible shaft then gives
+   sub-voxel, sub-degree accuracy, iterated while tracking until it settles.
 2. **Gate.** The median projection of the volume along the candidate (its
    cross section) must match the shaft template by NCC (Eq. 3.12) >=
    ``ncc_threshold`` (thesis: 0.85) to detect, ``track_ncc_threshold`` inside
    the tracking window (hysteresis), and the line must be a ridge
    (``min_contrast``): a bright tissue slab, an empty or pure-noise volume,
-   or a beating heart without an instrument yields no pose.
+   or a beating heart without an instrument yields no pose. Both gates look
+   at the visible shaft (up to one segment from the tip).
 3. **Extent.** The ridge profile along the line gives the shaft's visible
    extent: the end inside the volume is the tip (fallback when markers are
    not seen), the end at the volume boundary is the handle side, fixing
-   ``direction``; a shaft must enter the field and be long enough.
+   ``direction``; a shaft must enter the field and be long enough (while
+   tracking a shorter one, leaving the field, if its markers are found).
+   Bridged stretches (tissue crossing the shaft, dark gaps) count only if the
+   ridge resumes for long enough after them.
 4. **Markers.** On a slice through the axis, NCC template matching finds the
    rings and the helix; the triple must fit the model's spacing, the extent
-   and the previous frame; tip = ring 1 - 3 mm, roll from the helix position.
+   and the previous frame (tip within the distance the shaft can slide, roll
+   within 20 degrees); tip = ring 1 - 3 mm, roll from the helix position.
+   While tracking, two markers with the helix where the previous roll puts
+   it, or a fainter triple, may stand in when tissue hides one; without
+   markers the previous tip is kept where the visible tip is hidden.
 
 The axis is the surface line moved by the shaft radius away from the probe.
 """
@@ -40,10 +55,10 @@ import numpy as np
 from echoguide import geometry
 from echoguide.markers import MarkerLayout
 from echoguide.track import markers as mk
-from echoguide.track.cross_section import cross_section_basis, cross_section_grid, ncc, shaft_template
+from echoguide.track.cross_section import cross_section_basis, cross_section_grid, shaft_template
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
-from echoguide.track.search import (Line, coarse_candidates, exhaustive_grid_search, fit_ridge_line, refine_line,
-                                    ridge_contrast)
+from echoguide.track.search import (Line, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
+                                    local_candidates, refine_line, ridge_contrast)
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
@@ -75,6 +90,10 @@ class InstrumentModel:
         takes the best NCC over the bank, on the probe-facing half of the cross
         section.
     marker_ncc_threshold : minimum NCC of a marker candidate on the axis slice.
+    track_marker_ncc_threshold : while tracking, when no triple or pair is found at
+        ``marker_ncc_threshold``, a full triple of fainter peaks down to this NCC is accepted
+        if it agrees with the previous frame's tip and roll (tissue touching the shaft
+        dims the markers).
     roll_from : ``"distance"`` (default) or ``"ratio"`` (the thesis' x2 / x1); see
         :func:`echoguide.track.markers.assign_markers`.
     min_visible_length_mm : shortest visible shaft accepted (an instrument enters the
@@ -89,11 +108,29 @@ class InstrumentModel:
     track_ncc_threshold : NCC gate while tracking, i.e. for a candidate found in the window
         around the previous pose (hysteresis: continuity is evidence too; a leaflet lying
         along the shaft can pull a true instrument's NCC below the detection gate).
+    track_min_visible_length_mm : shortest visible shaft accepted while tracking (a shaft
+        followed from the previous frame may leave the field: at the deep phase of the beat
+        only 17-20 mm of the heart rig's shaft lies inside the 80 mm field; measured over
+        the closed-loop heart, true shafts showed >= 16.7 mm). Shorter than
+        ``min_visible_length_mm`` only with the markers identified.
+    track_recover_mm, track_recover_deg : when the thesis' window around the previous
+        segment yields no pose, a wider local search (offsets across the line up to
+        ``track_recover_mm``, tilts up to ``track_recover_deg``, ranked by ridge contrast)
+        runs before the whole volume is searched again (a beating heart moves the shaft
+        up to ~5 mm and ~10 degrees between volumes at 25 Hz, twice that when a volume is
+        skipped).
+    extent_resume_mm : after a bridged stretch (dark gap or bright tissue), the ridge must
+        resume for this long to count as the shaft again (a leaflet crossing the line just
+        beyond the tip is a ridge for only a millimetre or two).
     detect_candidates : distinct coarse lines refined and gated per detection.
     memory_s : how long after a loss the last pose still guides re-detection (orientation,
         tip continuity, marker checks).
     max_tip_jump_mm : when tracking without markers, an along-axis tip jump larger than
         this from the previous frame is not believed; the previous tip is kept on the new axis.
+    max_tip_speed_mm_s : how fast the instrument may slide along its axis: a marker triple
+        must lie within ``max_tip_jump_mm + max_tip_speed_mm_s * dt`` of the previous
+        frame's tip (a robot holding the tip on the beating mitral annulus moves it up to
+        ~6 mm along the shaft between volumes at 25 Hz).
     """
 
     diameter_mm: float = 5.2
@@ -104,19 +141,26 @@ class InstrumentModel:
     template_pixel_mm: float = 0.3
     template_margin_mm: float = 2.5
     marker_ncc_threshold: float = 0.5
+    track_marker_ncc_threshold: float = 0.35
     roll_from: str = "distance"
     min_visible_length_mm: float = 20.0
     extent_gap_mm: float = 4.0
     extent_bridge_mm: float = 15.0
     marker_search_back_mm: float = 25.0
     max_tip_jump_mm: float = 4.0
+    max_tip_speed_mm_s: float = 150.0
     max_handle_gap_mm: float = 5.0
     track_ncc_threshold: float = 0.75
+    track_min_visible_length_mm: float = 15.0
+    track_recover_mm: float = 7.0
+    track_recover_deg: float = 20.0
+    extent_resume_mm: float = 3.0
     detect_candidates: int = 14
     memory_s: float = 1.0
     rim_lobes_deg: tuple = (None, 20.0, 10.0, 5.0)
     templates: tuple = field(init=False, repr=False)
     template_mask: np.ndarray = field(init=False, repr=False)
+    _gate: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (0.5 <= self.diameter_mm <= 15):
@@ -132,10 +176,16 @@ class InstrumentModel:
         object.__setattr__(self, "templates", tuple(
             shaft_template(self.radius_mm, self.half_width_mm, self.template_pixel_mm, rim_lobe_deg=lobe)
             for lobe in self.rim_lobes_deg))
-        a, _ = cross_section_grid(self.half_width_mm, self.template_pixel_mm)
+        a, b = cross_section_grid(self.half_width_mm, self.template_pixel_mm)
         # Compare only the probe-facing half: what lies behind the rim (acoustic shadow, or the
         # comet tail of metal) depends on the material and on the tissue behind the shaft.
         object.__setattr__(self, "template_mask", a >= -0.3 * self.radius_mm)
+        # The gate's cross-section pixels (only the compared ones are sampled) and the bank,
+        # masked, zero-mean, unit norm: Eq. 3.12 is then one dot product per template.
+        mask = self.template_mask
+        bank = np.stack([t[mask] - t[mask].mean() for t in self.templates])
+        bank /= np.linalg.norm(bank, axis=1, keepdims=True)
+        object.__setattr__(self, "_gate", (a[mask] - self.radius_mm, b[mask], bank))
 
     @property
     def radius_mm(self) -> float:
@@ -189,7 +239,14 @@ class _Background:
 
     @classmethod
     def of(cls, voxels: np.ndarray) -> "_Background":
-        return cls(float(np.median(voxels[::4, ::4, ::4])))
+        sub = voxels[::4, ::4, ::4]
+        if sub.dtype != np.uint8:
+            return cls(float(np.median(sub)))
+        # np.median through the histogram (5x faster on uint8): mean of the two middle order statistics
+        cum = np.cumsum(np.bincount(sub.ravel(), minlength=256))
+        n = int(cum[-1])
+        lo, hi = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")
+        return cls(0.5 * (float(lo) + float(hi)))
 
 
 class InstrumentTracker:
@@ -203,6 +260,9 @@ class InstrumentTracker:
         ``exhaustive`` is the thesis' plain grid search (5 voxels / 10 degrees
         for detection, +-5 voxels / +-10 degrees for tracking) without
         refinement, kept as a baseline.
+
+    ``reinit_count`` counts re-acquisitions by whole-volume detection after a
+    loss, ``recover_count`` the updates found by the wider local search.
     """
 
     def __init__(self, model: InstrumentModel, *, backend: str = "numba", search: str = "coarse-to-fine") -> None:
@@ -216,21 +276,26 @@ class InstrumentTracker:
         self.backend = backend
         self.search = search
         self.reinit_count = 0
+        self.recover_count = 0  # updates found by the wider local search (the thesis' window missed)
         self._ever_found = False
         self._recent: InstrumentPose | None = None  # last found pose, kept through losses
         self._line_hint: Line | None = None  # its Radon segment
         self._line: Line | None = None
+        self._line_length_mm = model.segment_length_mm  # the search segment's length along self._line
         self._last: InstrumentPose | None = None
+        self._rejected: list[str] = []  # why the last candidates were rejected (debug logging)
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
         """Forget everything (the next ``update`` is a first acquisition)."""
         self._line = None
+        self._line_length_mm = self.model.segment_length_mm
         self._last = None
         self._recent = None
         self._line_hint = None
         self._ever_found = False
         self.reinit_count = 0
+        self.recover_count = 0
 
     @property
     def last_pose(self) -> InstrumentPose | None:
@@ -296,72 +361,135 @@ class InstrumentTracker:
         return self._best_pose(sampler, bg, candidates, t_s, status, prev=prev)
 
     def _track(self, sampler: RadonSampler, bg: _Background, t_s: float) -> InstrumentPose:
-        L = self.model.segment_length_mm
+        m = self.model
+        L = m.segment_length_mm
         prev = self._line
+        track = {"ncc_threshold": m.track_ncc_threshold, "min_length_mm": m.track_min_visible_length_mm,
+                 "local": True}
         if self.search == "exhaustive":
             cand = exhaustive_grid_search(sampler, L, spatial_step_voxels=1, angular_step_deg=2.0,
                                           center_mm=prev.center_mm, window_voxels=5, window_deg=10.0,
                                           direction=prev.direction)
+            return self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last, **track)
+        # The search segment covers the shaft from the tip, clipped to its visible part: samples
+        # beyond the field's edge read 0 and would tilt the segment into the field.
+        Ls = self._line_length_mm
+        # Pool only around the last segment (+-window and margin): the coarse level of the
+        # tracking window needs nothing else, and pooling the whole volume costs ~1.5 ms.
+        self._restrict(sampler, prev, Ls, 0.5 * Ls * math.tan(math.radians(12.0)) + m.radius_mm + 6.0)
+        cand = refine_line(sampler, Line(prev.center_mm, prev.direction, -math.inf), Ls, self._track_levels)
+        pose = self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last, **track)
+        if pose.found:
+            return pose
+        # Second local attempt, before the whole volume: a wider window, several candidates
+        # ranked by ridge contrast (the shaft moved farther than the thesis' window, or bright
+        # tissue beside it pulled the hill climb off).
+        tilt = math.radians(m.track_recover_deg)
+        self._restrict(sampler, prev, Ls, m.track_recover_mm + 0.5 * Ls * math.sin(tilt) + m.radius_mm + 4.0)
+        cands = local_candidates(sampler, prev, Ls, offset_mm=m.track_recover_mm, tilt_deg=m.track_recover_deg,
+                                 ridge_offset_mm=m.radius_mm + 2.0)
+        cands = [refine_line(sampler, c, Ls, self._recover_levels) for c in cands]
+        # The wider window reaches tissue the thesis' window does not: a pose found there must show
+        # the instrument's own signature, its markers (or, without markers, pass the detection gates).
+        recover = {**track, "require_markers": True} if m.markers is not None else {"local": True}
+        pose = self._best_pose(sampler, bg, cands, t_s, "tracking", prev=self._last, **recover)
+        if pose.found:
+            self.recover_count += 1
         else:
-            # Pool only around the last segment (+-window and margin): the coarse level of the
-            # tracking window needs nothing else, and pooling the whole volume costs ~1.5 ms.
-            ends = np.stack([prev.center_mm - 0.5 * L * prev.direction, prev.center_mm + 0.5 * L * prev.direction])
-            margin = 0.5 * L * math.tan(math.radians(12.0)) + self.model.radius_mm + 6.0
-            sampler.restrict_coarse(ends.min(axis=0) - margin, ends.max(axis=0) + margin)
-            cand = refine_line(sampler, Line(prev.center_mm, prev.direction, -math.inf), L, self._track_levels)
-        return self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last,
-                               ncc_threshold=self.model.track_ncc_threshold)
+            logger.debug("local tracking failed at t=%.3f s: %s", t_s, self._rejected)
+        return pose
+
+    def _restrict(self, sampler: RadonSampler, line: Line, length_mm: float, margin_mm: float) -> None:
+        ends = np.stack([line.center_mm - 0.5 * length_mm * line.direction,
+                         line.center_mm + 0.5 * length_mm * line.direction])
+        sampler.restrict_coarse(ends.min(axis=0) - margin_mm, ends.max(axis=0) + margin_mm)
 
     _detect_levels = ((1.2, 5.0, 2, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
-    # +-2.4 mm / +-10 degrees on the pooled volume (the thesis' +-5 voxel, +-10 degree window), then fine.
-    _track_levels = ((1.2, 5.0, 2, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
+    # +-3.6 mm / +-12 degrees on the pooled volume (the thesis' window is +-5 voxels, +-10 degrees;
+    # a shaft on the beating annulus moves up to ~5 mm / 10 degrees between volumes), then fine.
+    _track_levels = ((1.8, 6.0, 2, True), (0.6, 2.0, 1, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False),
+                     (0.12, 0.35, 1, False))
+    # after local_candidates' 1.2 mm / 4 degree grid
+    _recover_levels = ((0.6, 2.0, 1, True), (0.5, 1.5, 1, False), (0.25, 0.75, 1, False), (0.12, 0.35, 1, False))
 
-    def _best_pose(self, sampler, bg, candidates, t_s, status, prev, ncc_threshold=None) -> InstrumentPose:
+    def _best_pose(self, sampler, bg, candidates, t_s, status, prev, ncc_threshold=None,
+                   min_length_mm=None, require_markers: bool = False, local: bool = False) -> InstrumentPose:
         best = None
+        self._rejected = []
         for line in candidates:
             ev = self._evaluate(sampler, bg, line, prev,
-                                self.model.ncc_threshold if ncc_threshold is None else ncc_threshold)
+                                self.model.ncc_threshold if ncc_threshold is None else ncc_threshold,
+                                self.model.min_visible_length_mm if min_length_mm is None else min_length_mm, t_s,
+                                require_markers, local)
             if ev is not None and (best is None or ev[0] > best[0]):
                 best = ev
         if best is None:
             return InstrumentPose("lost", float(t_s))
-        _, line, pose_kw = best
+        _, line, length, pose_kw = best
         self._line = line
+        self._line_length_mm = length
         return InstrumentPose(status=status, timestamp_s=float(t_s), **pose_kw)
 
+    def _reject(self, why: str) -> None:
+        """Note why a candidate is rejected (debug log); ``return self._reject(...)`` returns None."""
+        self._rejected.append(why)
+
     def _evaluate(self, sampler: RadonSampler, bg: _Background, line: Line, prev: InstrumentPose | None,
-                  ncc_threshold: float):
-        """Gate a candidate and turn it into pose fields; None if rejected."""
+                  ncc_threshold: float, min_length_mm: float, t_s: float, require_markers: bool = False,
+                  local: bool = False):
+        """Gate a candidate and turn it into pose fields; None if rejected.
+
+        ``local``: the candidate comes from the search around the previous segment (tracking), so
+        the markers may be matched with the previous frame's tip and roll as priors (pairs, fainter
+        triples, a visible tip that runs into tissue); a whole-volume candidate gets none of that.
+        """
         m = self.model
         if not np.isfinite(line.value) or line.value <= bg.median:
-            return None
+            return self._reject("dark")
         d = line.direction / np.linalg.norm(line.direction)
         if prev is not None and prev.direction is not None and np.dot(d, prev.direction) < 0:
             d = -d
-        ext = self._extent(sampler, bg, line.center_mm, d, prev)
-        if ext is None:
-            return None
-        tip_s, end_s, d = ext
-        if end_s - tip_s < m.min_visible_length_mm:
-            return None  # too short for a shaft entering the field (e.g. a target string)
         c = line.center_mm
+        ext = self._extent(sampler, bg, c, d, prev)
+        if ext is None or ext[1] - ext[0] < min_length_mm:
+            # The search's segment may be a degree or two off a shaft that is only partly in view
+            # (so the ridge seems to end early): fit the ridge along the segment, then look again.
+            fit = fit_ridge_line(sampler, c, d, -0.5 * m.segment_length_mm, 0.5 * m.segment_length_mm,
+                                 half_width_mm=m.radius_mm + 1.5, iterations=2)
+            if fit is None:
+                return self._reject("extent" if ext is None else "short")
+            c, d = fit.center_mm, fit.direction if np.dot(fit.direction, d) > 0 else -fit.direction
+            ext = self._extent(sampler, bg, c, d, prev)
+            if ext is None:
+                return self._reject("extent")
+        tip_s, end_s, d, firm_s = ext
+        if end_s - tip_s < min_length_mm:
+            return self._reject("short")  # too short for a shaft entering the field (e.g. a target string)
         # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
-        # (one iteration when tracking: the search started from last frame's accurate axis)
-        fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0),
-                             half_width_mm=m.radius_mm + 1.5, iterations=1 if prev is not None else 2)
+        # When tracking, iterate until the line turns by less than 0.3 degrees (usually once: the
+        # search started from last frame's accurate axis; a shaft that moved far needs up to four).
+        # On each cross-section the ridge is the leading surface: the strong peak nearest the probe, not
+        # a metal shaft's reverberation a chord length deeper (or tissue below it).
+        fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0), half_width_mm=m.radius_mm + 1.5,
+                             leading_peak=0.7,
+                             **({"iterations": 4, "tol_deg": 0.3} if prev is not None else {"iterations": 2}))
         if fit is not None:
             c, d = fit.center_mm, fit.direction
             ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True)
             if ext is None:
-                return None
-            tip_s, end_s, d = ext
+                return self._reject("extent after fit")
+            tip_s, end_s, d, firm_s = ext
+            if end_s - tip_s < min_length_mm:
+                return self._reject("short after fit")
         surface_tip = c + tip_s * d
-        centre = surface_tip + 0.5 * m.segment_length_mm * d
-        value = float(sampler.segment_means(centre[None], d[None], m.segment_length_mm)[0])
-        contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), m.segment_length_mm,
+        # The gates look at the visible shaft (up to one segment): the field's edge is not dark tissue.
+        length = float(min(m.segment_length_mm, end_s - tip_s))
+        centre = surface_tip + 0.5 * length * d
+        value = float(sampler.segment_means(centre[None], d[None], length)[0])
+        contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), length,
                                         offset_mm=m.radius_mm + 2.0)[0])
         if contrast < m.min_contrast:
-            return None
+            return self._reject(f"contrast {contrast:.0f}")
         u, w = cross_section_basis(d)
         # The gate looks at up to three overlapping windows along the visible shaft and keeps the
         # best: tissue lying along part of it (an open leaflet) must not hide the whole instrument.
@@ -369,52 +497,68 @@ class InstrumentTracker:
         starts = np.linspace(0.0, spare, 1 if spare == 0 else min(3, 1 + math.ceil(spare / (0.5 * m.segment_length_mm))))
         score = -1.0
         for s0 in starts:
-            score = max(score, self._cross_section_ncc(sampler, centre + s0 * d, d, u, w))
+            score = max(score, self._cross_section_ncc(sampler, centre + s0 * d, d, u, w, length))
             if score >= ncc_threshold:
                 break
         if score < ncc_threshold:
-            return None
+            return self._reject(f"ncc {score:.2f}")
         tip_source, roll, found = "extent", None, None
         if m.markers is not None:
-            fit_m = self._markers(sampler, surface_tip, d, u, prev)
+            fit_m = self._markers(sampler, surface_tip, d, u, prev, t_s, firm_mm=firm_s - tip_s, local=local)
             if fit_m is not None:
                 surface_tip = surface_tip + fit_m.tip_offset_mm * d
                 roll = fit_m.roll_rad
                 tip_source = "markers"
                 found = (surface_tip[None] + (fit_m.offsets_mm - fit_m.tip_offset_mm)[:, None] * d[None]
                          - m.radius_mm * u[None])
+        if require_markers and tip_source != "markers":
+            return self._reject("no markers")
+        if tip_source != "markers" and end_s - tip_s < m.min_visible_length_mm:
+            # A shaft shorter than a detection accepts (the tracking minimum lets one leaving the field
+            # be followed) must show its markers: a line that runs off a short visible shaft into
+            # tissue beyond its tip (the X, a leaflet) is as long, but has none.
+            return self._reject("short without markers")
         if tip_source == "extent" and prev is not None and prev.tip_source in ("markers", "previous"):
+            # Without markers the visible tip is a poor guess (tissue touching the tip hides its end or
+            # runs on from it): keep the previous tip on the new axis where it lies beyond the visible
+            # shaft (hidden); where the shaft is seen beyond it, the instrument has advanced.
+            # (a re-detection keeps it only where the visible tip jumped implausibly far from it)
             prev_s = float(np.dot(prev.tip_mm + m.radius_mm * u - surface_tip, d))
-            if abs(prev_s) > m.max_tip_jump_mm:  # the instrument cannot jump along itself between frames
+            if (prev_s < 1.5) if local else (abs(prev_s) > m.max_tip_jump_mm):
                 surface_tip = surface_tip + prev_s * d
                 tip_source = "previous"
         tip = surface_tip - m.radius_mm * u
-        centre = surface_tip + 0.5 * m.segment_length_mm * d  # next frame's segment: on the shaft by the tip
+        # next frame's segment: on the shaft from the tip, over its visible part (at least 15 mm)
+        length = float(np.clip(end_s - tip_s, 15.0, m.segment_length_mm))
+        centre = surface_tip + 0.5 * length * d
         us_from_instr = geometry.frame_from_axis(tip, d, roll if roll is not None else 0.0)
-        kw = dict(tip_mm=tip, direction=d, roll_rad=roll, us_from_instr=us_from_instr,
-                  axis_score=float(contrast), ncc=float(score), markers=found, tip_source=tip_source)
-        return contrast * score, Line(centre, d, value), kw
+        kw = {"tip_mm": tip, "direction": d, "roll_rad": roll, "us_from_instr": us_from_instr,
+              "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
+        return contrast * score, Line(centre, d, value), length, kw
 
-    def _cross_section_ncc(self, sampler, center, d, u, w) -> float:
+    def _cross_section_ncc(self, sampler, center, d, u, w, length_mm: float | None = None) -> float:
         """Eq. 3.12 between the template and the median projection along the candidate segment.
 
         The median (not the mean) along the segment keeps clutter that crosses
         only part of it (a wall, a leaflet) out of the cross-section.
         """
         m = self.model
-        a, b = cross_section_grid(m.half_width_mm, m.template_pixel_mm)
-        s = np.arange(-0.5, 0.5 + 1e-9, 1.0 / 30) * m.segment_length_mm
-        plane = (a.ravel()[:, None] - m.radius_mm) * u[None] + b.ravel()[:, None] * w[None]
+        pa, pb, bank = m._gate  # the probe-facing pixels compared with the template bank
+        s = np.arange(-0.5, 0.5 + 1e-9, 1.0 / 30) * (m.segment_length_mm if length_mm is None else length_mm)
+        plane = pa[:, None] * u[None] + pb[:, None] * w[None]
         pts = center[None, None] + s[:, None, None] * d[None, None] + plane[None]
-        vals = sampler.sample(pts.reshape(-1, 3)).reshape(len(s), -1)
-        img = np.median(vals, axis=0).reshape(a.shape)[m.template_mask]
-        return max(ncc(img, t[m.template_mask]) for t in m.templates)
+        img = np.median(sampler.sample(pts.reshape(-1, 3)).reshape(len(s), -1), axis=0)
+        img = img - img.mean()
+        den = float(np.sqrt(img @ img))
+        return float(np.max(bank @ img)) / den if den > 0 else 0.0
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False):
-        """Visible shaft along the line: (tip offset, far-end offset) from ``center`` along the
-        returned direction, oriented tip -> handle; None if the line is not a ridge there."""
+        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset):
+        offsets from ``center`` along the returned direction, oriented tip -> handle; the firm tip
+        is where the ridge from the centre was first interrupted (the tip end is less sure beyond
+        it). None if the line is not a ridge there."""
         nz, ny, nx = sampler.voxels.shape
-        reach = 0.5 * float(np.linalg.norm(np.linalg.inv(sampler.ijk_from_us)[:3, :3] @ np.array([nx, ny, nz])))
+        reach = sampler.half_diagonal_mm
         step = 0.25
         s = np.arange(-reach, reach + step, step)
         pts = center[None] + s[:, None] * d[None]
@@ -427,15 +571,25 @@ class InstrumentTracker:
         off = self.model.radius_mm + 2.0
         k = max(1, int(round(1.5 / step)))
         box = np.ones(k) / k
-        q = np.convolve(sampler.sample(pts), box, mode="same")
-        side = np.stack([np.convolve(sampler.sample(pts + off * e[None]), box, mode="same")
-                         for e in (e1, -e1, e2, -e2)])
-        qs = q - side.max(axis=0)
         c0 = int(np.argmin(np.abs(s)))
         half = int(round(0.5 * self.model.segment_length_mm / step))
+        inside_idx = np.flatnonzero(inside)  # one run: a line meets the box in one interval
+        if inside_idx.size == 0 or not inside[c0]:
+            return self._reject("centre outside")  # refined past the field's edge: no shaft here
+        # Only the samples that are used (the field's part of the line and the level window), with
+        # the box filter's margin, are taken; the rest stays 0 and is never read.
+        a0 = max(min(int(inside_idx[0]), c0 - half) - k, 0)
+        a1 = min(max(int(inside_idx[-1]), c0 + half) + k, len(s) - 1) + 1
+        q = np.zeros(len(s))
+        side = np.zeros((4, len(s)))
+        run = pts[a0:a1]
+        q[a0:a1] = np.convolve(sampler.sample(run), box, mode="same")
+        for r, e in enumerate((e1, -e1, e2, -e2)):
+            side[r, a0:a1] = np.convolve(sampler.sample(run + off * e[None]), box, mode="same")
+        qs = q - side.max(axis=0)
         level = float(np.median(qs[max(c0 - half, 0): c0 + half + 1]))
         if not (level > 0 and q[c0] > bg.median):
-            return None
+            return self._reject(f"no ridge (level {level:.0f})")
         thr = 0.4 * level
         # Bright along the line but not a ridge: the shaft beside bright tissue (it crosses a
         # wall or runs along a leaflet). Such stretches are bridged up to extent_bridge_mm;
@@ -444,27 +598,39 @@ class InstrumentTracker:
         q_thr = bg.median + 0.6 * (q_level - bg.median)
         gap = int(round(self.model.extent_gap_mm / step))
         bridge = int(round(self.model.extent_bridge_mm / step))
+        resume = max(1, round(self.model.extent_resume_mm / step))
+        ridge = (qs >= thr) & inside
+
+        def resumes(i, sign, bridged):
+            # After a bridged stretch the ridge must go on for as long as it was interrupted, and at
+            # least extent_resume_mm (mostly ridge, or up to the field's edge): a structure crossing
+            # the line beyond the tip is a ridge for only a millimetre or two.
+            j = i + sign * max(resume, bridged)
+            lo, hi = (i, min(j, len(s))) if sign > 0 else (max(j + 1, 0), i + 1)
+            n_in = int(inside[lo:hi].sum())
+            return n_in < 4 or ridge[lo:hi].sum() >= 0.6 * n_in
 
         def walk(sign):
-            i, last_bright, dark, masked = c0, c0, 0, 0
+            """(last ridge index, whether the walk left the field inside bright tissue,
+            last ridge index before the first bridged stretch)"""
+            i, last_bright, dark, masked, firm = c0, c0, 0, 0, -1
             while 0 <= i < len(s) and inside[i]:
-                if qs[i] >= thr:
+                if ridge[i] and (dark == 0 and masked == 0 or resumes(i, sign, abs(i - last_bright) - 1)):
                     last_bright, dark, masked = i, 0, 0
                 elif q[i] >= q_thr:
+                    firm = last_bright if firm < 0 else firm
                     masked += 1
                     if masked > bridge:
-                        break
+                        return last_bright, False, firm
                 else:
+                    firm = last_bright if firm < 0 else firm
                     dark += 1
                     if dark > gap:
-                        break
+                        return last_bright, False, firm
                 i += sign
-            return last_bright
+            return last_bright, masked > 0, (last_bright if firm < 0 else firm)
 
-        inside_idx = np.flatnonzero(inside)
-        if inside_idx.size == 0 or not inside[c0]:
-            return None  # the candidate's centre left the field (refined past its edge): no shaft here
-        lo, hi = walk(-1), walk(+1)
+        (lo, lo_through, lo_firm), (hi, hi_through, hi_firm) = walk(-1), walk(+1)
         # Distances (mm, along the line) from each end of the visible shaft to the volume boundary.
         to_edge_lo = (lo - inside_idx[0]) * step
         to_edge_hi = (inside_idx[-1] - hi) * step
@@ -474,14 +640,22 @@ class InstrumentTracker:
             # The shaft enters from outside the field: its handle end is the one nearer the
             # boundary; its tip ends inside.
             handle_plus = to_edge_hi <= to_edge_lo
-        handle_gap_mm = to_edge_hi if handle_plus else to_edge_lo
+        # A shaft that runs into bright tissue reaching the field's edge (a wall it crosses) and is
+        # not seen again does reach the edge.
+        handle_gap_mm = (0.0 if hi_through else to_edge_hi) if handle_plus else (0.0 if lo_through else to_edge_lo)
         if handle_gap_mm > self.model.max_handle_gap_mm:
-            return None  # both ends inside the field: not a shaft entering it (e.g. a target string)
+            # both ends inside the field: not a shaft entering it (e.g. a target string)
+            return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
+        # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         if handle_plus:
-            return float(s[lo]), float(s[hi]), d
-        return -float(s[hi]), -float(s[lo]), -d
+            return float(s[lo]), float(s[hi]), d, float(s[lo_firm])
+        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm])
 
-    def _markers(self, sampler, surface_tip, d, u, prev) -> mk.MarkerFit | None:
+    def _markers(self, sampler, surface_tip, d, u, prev, t_s: float, firm_mm: float = 0.0,
+                 local: bool = False) -> mk.MarkerFit | None:
+        """Marker triple on the axis slice; ``firm_mm``: how far beyond the visible tip the ridge is
+        sure (the visible tip may lie in tissue touching the shaft's tip, up to that far beyond it);
+        ``local``: see :meth:`_evaluate` (without it, only the previous tip is a prior)."""
         layout = self.model.markers
         px = 0.2
         back = self.model.marker_search_back_mm
@@ -492,8 +666,31 @@ class InstrumentTracker:
         tmpl = mk.marker_template(layout, px, h)
         score = mk.match_profile(img, tmpl)
         offset0 = s[0] + 0.5 * (tmpl.shape[1] - 1) * px  # s of the template centre at column 0
-        peaks = mk.find_peaks(score, px, min_score=self.model.marker_ncc_threshold, min_separation_mm=2.0)
-        if len(peaks) < 3:
+        prev_tip, prev_tol, prev_roll = None, 0.0, None
+        if prev is not None and prev.tip_mm is not None and prev.tip_source == "markers":
+            prev_surface = prev.tip_mm + self.model.radius_mm * u
+            prev_tip = float(np.dot(prev_surface - surface_tip, d))
+            if local:
+                prev_tol = self.model.max_tip_jump_mm + self.model.max_tip_speed_mm_s * abs(t_s - prev.timestamp_s)
+                prev_roll = prev.roll_rad
+            else:  # a re-detection: as far as the previous tip may be, and no other priors
+                prev_tol = 4.0
+        kw = {"extent_tip_mm": 0.0, "prev_tip_mm": prev_tip, "prev_tol_mm": prev_tol, "extent_before_mm": back + 3.0,
+              "extent_tol_mm": 3.0 + (float(np.clip(firm_mm, 0.0, 8.0)) if prev_roll is not None else 0.0),
+              "roll_from": self.model.roll_from}
+        fit = self._assign(score, px, offset0, self.model.marker_ncc_threshold,
+                           {**kw, "layout": layout, "prev_roll_rad": prev_roll})
+        if fit is None and prev_roll is not None and self.model.track_marker_ncc_threshold < self.model.marker_ncc_threshold:
+            # Tissue touching the shaft dims the markers: while tracking, a full triple that agrees
+            # with the previous tip and roll may be fainter (no pairs at this level).
+            fit = self._assign(score, px, offset0, self.model.track_marker_ncc_threshold,
+                               {**kw, "layout": layout, "prev_roll_rad": prev_roll, "pairs": False})
+        return fit
+
+    @staticmethod
+    def _assign(score, px, offset0, min_score, kw) -> mk.MarkerFit | None:
+        peaks = mk.find_peaks(score, px, min_score=min_score, min_separation_mm=2.0)
+        if len(peaks) < 2:
             return None
         pk = np.asarray(peaks)
         inner = np.clip(pk, 1, len(score) - 2)
@@ -501,10 +698,4 @@ class InstrumentTracker:
         den = fm - 2 * f0 + fp
         frac = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1.0), -0.5, 0.5), 0.0)
         peak_mm = offset0 + (pk + frac) * px  # sub-pixel (parabolic) marker positions
-        prev_tip = None
-        if prev is not None and prev.tip_mm is not None and prev.tip_source == "markers":
-            prev_surface = prev.tip_mm + self.model.radius_mm * u
-            prev_tip = float(np.dot(prev_surface - surface_tip, d))
-        return mk.assign_markers(peak_mm, score[peaks], layout, extent_tip_mm=0.0, prev_tip_mm=prev_tip,
-                                 extent_before_mm=back + 3.0,
-                                 roll_from=self.model.roll_from)
+        return mk.assign_markers(peak_mm, score[peaks], **kw)

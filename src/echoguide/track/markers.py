@@ -77,7 +77,10 @@ def find_peaks(score: np.ndarray, pixel_mm: float, *, min_score: float, min_sepa
 def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayout, *, extent_tip_mm: float,
                    tol_mm: float = 1.2, extent_tol_mm: float = 3.0, extent_before_mm: float = 3.0,
                    prev_tip_mm: float | None = None,
-                   prev_tol_mm: float = 4.0, roll_from: str = "distance") -> MarkerFit | None:
+                   prev_tol_mm: float = 4.0, roll_from: str = "distance",
+                   prev_roll_rad: float | None = None, roll_tol_rad: float = math.radians(20.0),
+                   pair_extent_tol_mm: float = 3.0, pair_prev_tol_mm: float = 4.0,
+                   pairs: bool = True) -> MarkerFit | None:
     """The best triple consistent with the layout (and the visible extent / previous tip), or None.
 
     ``peaks_mm`` are candidate offsets along the shaft (increasing away from
@@ -90,6 +93,17 @@ def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayou
     ring gap x1 amplifies localisation noise: 0.1 mm on x1 is ~7 degrees);
     ``"distance"`` uses x2 in millimetres (for a calibrated probe, about half
     the roll noise).
+    ``prev_roll_rad``: the roll of the previous frame's fit, when tracking. A triple must
+    then give a roll within ``roll_tol_rad`` of it (a shaft does not spin between two
+    volumes; a triple that does has taken a tissue echo for a marker). With it, a
+    *pair* of markers is accepted when no triple is (tissue beside the shaft can hide one
+    marker): ring 1 and ring 2 (roll kept), or either ring and the helix where the
+    previous roll puts it (roll from the pair), within ``tol_mm``. A pair is weaker
+    evidence (the helix and the echo of its end a few mm on mimic ring 2 and the helix),
+    so its tip must agree with the extent within ``pair_extent_tol_mm`` and with the
+    previous tip within ``pair_prev_tol_mm`` (or the triple's tolerances where tighter),
+    and a pair that fits two hypotheses with different tips is ambiguous and rejected
+    (``pairs=False``: triples only).
     """
     if roll_from not in ("distance", "ratio"):
         raise ValueError(f"roll_from must be 'distance' or 'ratio', got {roll_from!r}")
@@ -120,7 +134,55 @@ def assign_markers(peaks_mm: np.ndarray, scores: np.ndarray, layout: MarkerLayou
                     helix_from_tip = r2 + ((x2 / x1) * ring_gap if roll_from == "ratio" else x2)
                     roll = layout.roll_from_helix_offset(float(np.clip(
                         helix_from_tip, layout.helix_start_mm, layout.helix_start_mm + layout.helix_pitch_mm)))
+                    if prev_roll_rad is not None and _angle_diff(roll, prev_roll_rad) > roll_tol_rad:
+                        continue
                     best_score = total
                     best = MarkerFit(np.array([peaks_mm[a], peaks_mm[b], peaks_mm[c]]),
                                      np.array([scores[a], scores[b], scores[c]]), float(tip), roll)
+    if best is not None or prev_roll_rad is None or not pairs:
+        return best
+    return _assign_pair(peaks_mm, scores, layout, extent_tip_mm=extent_tip_mm, tol_mm=tol_mm,
+                        extent_tol_mm=min(extent_tol_mm, pair_extent_tol_mm), extent_before_mm=extent_before_mm,
+                        prev_tip_mm=prev_tip_mm, prev_tol_mm=min(prev_tol_mm, pair_prev_tol_mm),
+                        prev_roll_rad=prev_roll_rad)
+
+
+def _angle_diff(a: float, b: float) -> float:
+    """|a - b| wrapped to [0, pi]."""
+    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
+def _assign_pair(peaks_mm, scores, layout: MarkerLayout, *, extent_tip_mm, tol_mm, extent_tol_mm, extent_before_mm,
+                 prev_tip_mm, prev_tol_mm, prev_roll_rad) -> MarkerFit | None:
+    """Two of the three markers, the helix where ``prev_roll_rad`` puts it (see :func:`assign_markers`)."""
+    r1, r2 = layout.ring_offsets_mm
+    h = layout.helix_visible_offset_mm(prev_roll_rad)
+    # (first marker's offset from the tip, spacing to the second, which markers)
+    hypotheses = ((r1, r2 - r1, "rings"), (r1, h - r1, "ring1+helix"), (r2, h - r2, "ring2+helix"))
+    fits = []
+    n = len(peaks_mm)
+    for a in range(n):
+        for b in range(a + 1, n):
+            x = peaks_mm[b] - peaks_mm[a]
+            for first, spacing, kind in hypotheses:
+                if abs(x - spacing) > tol_mm:
+                    continue
+                tip = peaks_mm[a] - first
+                if not (-extent_before_mm <= tip - extent_tip_mm <= extent_tol_mm):
+                    continue
+                if prev_tip_mm is not None and abs(tip - prev_tip_mm) > prev_tol_mm:
+                    continue
+                if kind == "rings":
+                    roll, offs = float(prev_roll_rad) % (2 * math.pi), (r1, r2, h)
+                else:
+                    helix = float(np.clip(x + first, layout.helix_start_mm, layout.helix_start_mm + layout.helix_pitch_mm))
+                    roll, offs = layout.roll_from_helix_offset(helix), (r1, r2, helix)
+                fits.append((scores[a] + scores[b], MarkerFit(tip + np.array(offs, dtype=float),
+                                                              np.array([scores[a], scores[b], 0.0]), float(tip), roll)))
+    if not fits:
+        return None
+    fits.sort(key=lambda f: -f[0])
+    best = fits[0][1]
+    if any(abs(f.tip_offset_mm - best.tip_offset_mm) > tol_mm for _, f in fits[1:]):
+        return None  # the peaks fit two marker hypotheses with different tips: ambiguous
     return best

@@ -106,6 +106,9 @@ class RadonSampler:
             _voxels, _ijk_from_us = volume.voxels, volume.ijk_from_us
         self.voxels = _voxels
         self.ijk_from_us = np.asarray(_ijk_from_us, dtype=np.float64)
+        self._rot_t = np.ascontiguousarray(self.ijk_from_us[:3, :3].T)  # hot path of to_ijk
+        self._shift = self.ijk_from_us[:3, 3].copy()
+        self._half_diagonal_mm: float | None = None
         self.backend = backend
         self.volume = volume
         self._coarse: RadonSampler | None = None
@@ -113,10 +116,19 @@ class RadonSampler:
     # conversions -------------------------------------------------------------
     def to_ijk(self, points_mm: np.ndarray) -> np.ndarray:
         p = np.asarray(points_mm, dtype=np.float64)
-        return p @ self.ijk_from_us[:3, :3].T + self.ijk_from_us[:3, 3]
+        return p @ self._rot_t + self._shift
 
     def vectors_to_ijk(self, vectors_mm: np.ndarray) -> np.ndarray:
-        return np.asarray(vectors_mm, dtype=np.float64) @ self.ijk_from_us[:3, :3].T
+        return np.asarray(vectors_mm, dtype=np.float64) @ self._rot_t
+
+    @property
+    def half_diagonal_mm(self) -> float:
+        """Half the length of the volume's diagonal (mm): no line inside it is longer than twice this."""
+        if self._half_diagonal_mm is None:
+            nz, ny, nx = self.voxels.shape
+            size = np.linalg.solve(self.ijk_from_us[:3, :3], np.array([nx, ny, nz], dtype=float))
+            self._half_diagonal_mm = 0.5 * float(np.linalg.norm(size))
+        return self._half_diagonal_mm
 
     @staticmethod
     def n_samples(length_mm: float, step_mm: float) -> int:

@@ -18,7 +18,7 @@ from echoguide import geometry
 from echoguide.track.radon import RadonSampler
 
 __all__ = ["Line", "hemisphere_directions", "thesis_directions", "perturbation_basis", "refine_line",
-           "coarse_candidates", "ridge_contrast", "exhaustive_grid_search", "fit_ridge_line", "non_maximum_suppression", "line_distance_mm"]
+           "coarse_candidates", "local_candidates", "ridge_contrast", "exhaustive_grid_search", "fit_ridge_line", "non_maximum_suppression", "line_distance_mm"]
 
 
 @dataclass(frozen=True)
@@ -55,8 +55,18 @@ def thesis_directions(step_deg: float = 10.0) -> np.ndarray:
 def perturbation_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors perpendicular to ``direction``: :func:`echoguide.geometry.roll_reference`
     (toward the probe, and across), without its input validation (hot path, trusted input)."""
-    e1, e2 = perturbation_bases(np.asarray(direction, dtype=float)[None])
-    return e1[0], e2[0]
+    d = np.asarray(direction, dtype=float)
+    dx, dy, dz = float(d[0]), float(d[1]), float(d[2])
+    # up = (0, 0, -1): e1 = up - (d . up) d, written out for one vector (the batched version costs
+    # ~25 us a call, and trackers call this a dozen times per volume)
+    e1x, e1y, e1z = dz * dx, dz * dy, dz * dz - 1.0
+    n1 = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+    if n1 < 1e-6:
+        e1, e2 = perturbation_bases(d[None])
+        return e1[0], e2[0]
+    e1x, e1y, e1z = e1x / n1, e1y / n1, e1z / n1
+    return (np.array([e1x, e1y, e1z]),
+            np.array([dy * e1z - dz * e1y, dz * e1x - dx * e1z, dx * e1y - dy * e1x]))
 
 
 def perturbation_bases(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -146,6 +156,53 @@ def _perturbed(c, d, e1, e2, off_mm, tan_tilt, grid):
     dirs = d[None] + tan_tilt * (grid[:, 2:3] * e1[None] + grid[:, 3:4] * e2[None])
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     return centers, dirs
+
+
+@functools.lru_cache(maxsize=8)
+def _local_grid(n_offset: int, n_tilt: int) -> np.ndarray:
+    """Rows (o1, o2, t1, t2) of :func:`local_candidates`: a disc of offsets x a cone of tilts (read-only, cached)."""
+    ro, rt = np.arange(-n_offset, n_offset + 1), np.arange(-n_tilt, n_tilt + 1)
+    offs = np.array([(a, b) for a in ro for b in ro if a * a + b * b <= n_offset * n_offset + 1e-9], dtype=float)
+    tilts = np.array([(a, b) for a in rt for b in rt if a * a + b * b <= n_tilt * n_tilt + 1e-9], dtype=float)
+    grid = np.concatenate([np.repeat(offs, len(tilts), axis=0), np.tile(tilts, (len(offs), 1))], axis=1)
+    grid.setflags(write=False)
+    return grid
+
+
+def local_candidates(sampler: RadonSampler, line: Line, length_mm: float, *, offset_mm: float, tilt_deg: float,
+                     offset_step_mm: float = 1.2, tilt_step_deg: float = 4.0, max_keep: int = 3,
+                     ridge_offset_mm: float = 2.5, brightest: int = 300, step_mm: float = 1.0) -> list[Line]:
+    """A wide local search around ``line`` on the pooled volume, ranked by ridge contrast (tracking fallback).
+
+    Every line of a 4-D grid around ``line`` is evaluated: its centre moved
+    across the line within a disc of radius ``offset_mm`` (steps of
+    ``offset_step_mm`` along the two :func:`perturbation_basis` vectors), its
+    direction tilted within a cone of ``tilt_deg`` (steps of ``tilt_step_deg``).
+    The ``brightest`` lines are ranked by :func:`ridge_contrast` (side lines
+    ``ridge_offset_mm`` away), as in :func:`coarse_candidates`, so that bright
+    tissue near the line does not crowd out a shaft; the ``max_keep``
+    strongest distinct lines (non-maximum suppression) are returned, valued
+    by their mean intensity on the pooled volume. Refine them with
+    :func:`refine_line`. Pool only around the search region first
+    (:meth:`RadonSampler.restrict_coarse`).
+    """
+    coarse = sampler.coarse()
+    c = np.asarray(line.center_mm, dtype=float)
+    d = np.asarray(line.direction, dtype=float)
+    e1, e2 = perturbation_basis(d)
+    grid = _local_grid(max(1, math.ceil(offset_mm / offset_step_mm - 1e-9)),
+                       max(1, math.ceil(tilt_deg / tilt_step_deg - 1e-9)))
+    centers, dirs = _perturbed(c, d, e1, e2, offset_step_mm, math.tan(math.radians(tilt_step_deg)), grid)
+    vals = coarse.segment_means(centers, dirs, length_mm, step_mm)
+    if len(vals) > brightest:
+        top = np.argpartition(vals, len(vals) - brightest)[len(vals) - brightest:]
+        centers, dirs, vals = centers[top], dirs[top], vals[top]
+    ridge = ridge_contrast(coarse, centers, dirs, vals, length_mm, offset_mm=ridge_offset_mm, step_mm=step_mm)
+    lines = [Line(centers[p], dirs[p], float(ridge[p])) for p in np.argsort(-ridge)[: 20 * max_keep]]
+    kept = non_maximum_suppression(lines, max_keep=max_keep, angle_deg=2 * tilt_step_deg,
+                                   distance_mm=2 * offset_step_mm)
+    return [Line(k.center_mm, k.direction, float(coarse.segment_means(k.center_mm[None], k.direction[None],
+                                                                       length_mm, step_mm)[0])) for k in kept]
 
 
 def line_distance_mm(a: Line, b: Line) -> float:
@@ -301,7 +358,7 @@ def exhaustive_grid_search(sampler: RadonSampler, length_mm: float, *, spatial_s
 
 def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.ndarray, s_from_mm: float,
                    s_to_mm: float, *, half_width_mm: float, step_mm: float = 1.5, iterations: int = 2,
-                   use_slice=None) -> Line | None:
+                   use_slice=None, tol_deg: float | None = None, leading_peak: float | None = None) -> Line | None:
     """Sub-voxel, sub-degree axis refinement: a least-squares line through per-slice ridge centres.
 
     The mean along a segment barely changes when the segment tilts inside
@@ -314,7 +371,13 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
     line fit through those centres gives the axis. Returns None with fewer
     than 5 usable cross-sections. ``use_slice``, if given, maps the (n, 3) slice
     centres to a boolean mask of the cross-sections to use (e.g. to leave out
-    those in an instrument's acoustic shadow).
+    those in an instrument's acoustic shadow). ``tol_deg``, if given, ends the iterations
+    early once one turns the line by less than that (the cross-sections are perpendicular to the
+    current line, and the ribbon leaves their window at the ends of a line a few degrees off, so a
+    rough start needs more than one iteration). ``leading_peak``, if given (a fraction, e.g.
+    0.7), takes on each cross-section the peak nearest the probe (largest u) among the local
+    maxima at least that fraction of the brightest, instead of the brightest: the leading
+    surface of a metal shaft, not its reverberations a chord length deeper.
     """
     c = np.asarray(point_mm, dtype=float)
     d = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
@@ -341,7 +404,14 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
         bc = np.where(ok, (wts * b[None]).sum(axis=1) / np.where(sw > 0, sw, 1), 0.0)
         col = np.clip(np.rint((bc - b[0]) / 0.25).astype(int), 0, len(b) - 1)
         prof_u = img[np.arange(len(s)), :, col]  # (n, na)
-        iu = np.clip(np.argmax(prof_u, axis=1), 1, len(a) - 2)
+        iu = np.argmax(prof_u, axis=1)
+        if leading_peak is not None:
+            inner = prof_u[:, 1:-1]
+            cand = ((inner >= prof_u[:, :-2]) & (inner >= prof_u[:, 2:])
+                    & (inner >= leading_peak * prof_u.max(axis=1, keepdims=True)))
+            last = len(a) - 3 - np.argmax(cand[:, ::-1], axis=1)  # largest u among them
+            iu = np.where(cand.any(axis=1), last + 1, iu)
+        iu = np.clip(iu, 1, len(a) - 2)
         fm, f0, fp = (prof_u[np.arange(len(s)), iu + k] for k in (-1, 0, 1))
         den = fm - 2 * f0 + fp
         du = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1), -0.5, 0.5), 0.0)
@@ -362,6 +432,9 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
             pts_fit, wt = pts_fit[keep], wt[keep]
         # re-anchor the centre at the original point's projection onto the new line
         c = centre + np.dot(c - centre, dn) * dn
+        turned = float(np.dot(dn, d))
         d = dn
+        if tol_deg is not None and turned >= math.cos(math.radians(tol_deg)):
+            break
     value = float(sampler.segment_means(c[None], d[None], max(s_to_mm - s_from_mm, 5.0))[0])
     return Line(c, d, value)

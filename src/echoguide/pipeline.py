@@ -574,8 +574,8 @@ class _ThreadedLoop:
             th.join(max(0.0, deadline - time.monotonic()))
         self._threads = []
 
-    def _tracking_workers(self, parallel: bool, instrument_step, target_step) -> tuple:
-        """Thread bodies running both trackers on the newest volume; also sets ``self._volumes``.
+    def _tracking_workers(self, parallel: bool, instrument_step, target_step) -> tuple[dict, tuple]:
+        """The mailboxes (name -> LatestSlot) and thread bodies running both trackers on the newest volume.
 
         ``parallel``: one thread per tracker, each with its own mailbox.
         Otherwise one thread runs the instrument tracker, then the target
@@ -595,11 +595,11 @@ class _ThreadedLoop:
             return run
 
         if parallel:
-            self._volumes = {"instrument": LatestSlot(), "target": LatestSlot()}
-            return (("track-instrument", drain(self._volumes["instrument"], instrument_step)),
-                    ("track-target", drain(self._volumes["target"], lambda item: target_step(item, None))))
-        self._volumes = {"trackers": LatestSlot()}
-        return (("track", drain(self._volumes["trackers"], lambda item: target_step(item, instrument_step(item)))),)
+            slots = {"instrument": LatestSlot(), "target": LatestSlot()}
+            return slots, (("track-instrument", drain(slots["instrument"], instrument_step)),
+                           ("track-target", drain(slots["target"], lambda item: target_step(item, None))))
+        slots = {"trackers": LatestSlot()}
+        return slots, (("track", drain(slots["trackers"], lambda item: target_step(item, instrument_step(item)))),)
 
     @property
     def failed(self) -> BaseException | None:
@@ -715,7 +715,8 @@ class RealtimeServo(_ThreadedLoop):
         self.on_state = on_state
         self._lock = threading.Lock()  # servo + robot
         self._init_threads()
-        self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step, self._target_step)
+        self._volumes, self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step,
+                                                               self._target_step)
         self._instrument = None
         self._target = None
         self._t0 = 0.0
@@ -972,7 +973,8 @@ class RealtimeTracking(_ThreadedLoop):
         self.on_volume = on_volume
         self.on_state = on_state
         self._init_threads()
-        self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step, self._target_step)
+        self._volumes, self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step,
+                                                               self._target_step)
         self._instrument = None
         self._target = None
         self._lock = threading.Lock()

@@ -302,7 +302,7 @@ def _cmd_experiment(args) -> int:
                                       quick=args.quick, stroke_mm=args.stroke_mm or THESIS_CAM_STROKE_MM,
                                       variability=args.variability, premature_beat_rate=args.premature,
                                       probe_drift_mm_s=args.probe_drift, duration_s=args.duration,
-                                      progress=not (args.quiet or args.json))
+                                      registration=args.registration, progress=not (args.quiet or args.json))
         payload = {"experiment": "servo", "predictors": result.figures,
                    "by_bpm": result.figures[predictors[0]], "settings": result.settings, "paths": result.paths}
     elif args.name == "bode":
@@ -435,6 +435,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "each premature beat are reported, see echoguide.experiments.rhythm)")
     g.add_argument("--probe-drift", type=float, default=0.0, help="probe drift relative to the robot (mm/s)")
     g.add_argument("--duration", type=float, help="seconds per run (default 3 s settling + max(10 s, 4 cycles))")
+    g.add_argument("--registration", choices=("trajectory", "thesis"), default="trajectory",
+                   help="robot-to-ultrasound registration: rotation from the tip's motion and the shaft axis, "
+                        "drift-aware (default), or the thesis' clustering of full poses (Eqs. 4.8-4.12)")
     e.set_defaults(func=_cmd_experiment)
 
     r = sub.add_parser("render", help="ray-cast a recording to PNG frames (mono or stereo, with overlays)")

@@ -268,7 +268,12 @@ class ServoRun:
     ``instrument_tip_true_us_mm``, ``target_latency_s`` (acquisition to
     first use by the control loop, NaN if never used).
     ``registration_error_mm`` / ``registration_error_deg``: per volume, the
-    estimate's error against the true ``robot_from_us`` (NaN before the first sample).
+    estimate's error against the true ``robot_from_us`` (NaN before the first
+    sample) at the field centre (0, 0, 48) mm and in rotation;
+    ``registration_workspace_error_mm``: the largest error over the servo's
+    workspace, the true target and the six points 20 mm from it along the us
+    axes (a rotation error shows there even when the translation makes up for
+    it at the shaft).
     """
 
     t_s: np.ndarray
@@ -285,19 +290,26 @@ class ServoRun:
     target_latency_s: np.ndarray
     registration_error_mm: np.ndarray
     registration_error_deg: np.ndarray
+    registration_workspace_error_mm: np.ndarray
     motion_axis_robot: np.ndarray
     timing: PipelineTiming
     tracking_compute_ms: dict
 
 
-def _registration_error(est, T_true) -> tuple[float, float]:
+WORKSPACE_RADIUS_MM = 20.0
+"""Half-size of the workspace over which :class:`ServoRun` measures the registration error."""
+
+
+def _registration_error(est, T_true, target_us) -> tuple[float, float, float]:
+    """(error at the field centre mm, rotation error deg, largest error over the workspace mm)."""
     if est is None:
-        return math.nan, math.nan
+        return math.nan, math.nan, math.nan
     T = est.robot_from_us
-    # error at the us-frame origin region that matters: compare the transforms' effect on the field centre
     p = np.array([0.0, 0.0, 48.0])
     d_mm = float(np.linalg.norm(geometry.apply_transform(T, p) - geometry.apply_transform(T_true, p)))
-    return d_mm, math.degrees(geometry.rotation_angle_rad(T[:3, :3], T_true[:3, :3]))
+    pts = np.asarray(target_us, dtype=float) + WORKSPACE_RADIUS_MM * np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])
+    ws_mm = float(np.linalg.norm(geometry.apply_transform(T, pts) - geometry.apply_transform(T_true, pts), axis=1).max())
+    return d_mm, math.degrees(geometry.rotation_angle_rad(T[:3, :3], T_true[:3, :3])), ws_mm
 
 
 class _Worker:
@@ -361,6 +373,7 @@ def simulate_servo(rig: ServoRig, duration_s: float, *, servo: UltrasoundServo, 
     latency = np.full(n_vol, np.nan)
     reg_mm = np.full(n_vol, np.nan)
     reg_deg = np.full(n_vol, np.nan)
+    reg_ws = np.full(n_vol, np.nan)
 
     volumes: dict[int, object] = {}  # index -> Volume, only the newest few are kept
     acq_step: dict[int, int] = {}
@@ -404,7 +417,8 @@ def simulate_servo(rig: ServoRig, duration_s: float, *, servo: UltrasoundServo, 
                         tgt_us[vi] = result.position_mm
                         awaiting_use = vi
                 est = servo.registration_estimate
-                reg_mm[vi], reg_deg[vi] = _registration_error(est, rig.robot_from_us_at(vi * period * dt))
+                reg_mm[vi], reg_deg[vi], reg_ws[vi] = _registration_error(est, rig.robot_from_us_at(vi * period * dt),
+                                                                          tgt_true[vi])
         ready = [j for j in volumes if acq_step[j] + delay <= k]
         newest = max(ready) if ready else -1
         for w in workers.values():
@@ -445,7 +459,7 @@ def simulate_servo(rig: ServoRig, duration_s: float, *, servo: UltrasoundServo, 
                       "p99_ms": round(float(np.percentile(w.compute_ms, 99)), 3) if w.compute_ms else None,
                       "runs": len(w.compute_ms)} for name, w in workers.items()}
     return ServoRun(t_log, tip, desired, wrist_true, force, tracking, v_t, tgt_us, tgt_true, ins_us, ins_true,
-                    latency, reg_mm, reg_deg, axis, timing, compute)
+                    latency, reg_mm, reg_deg, reg_ws, axis, timing, compute)
 
 
 # --------------------------------------------------------------------------- metrics
@@ -499,6 +513,7 @@ class ServoMetrics:
     latency_ms_p99: float
     registration_error_mm: float
     registration_error_deg: float
+    registration_workspace_error_mm: float
     rms_1d_mm: float
     window_s: tuple[float, float]
 
@@ -536,6 +551,7 @@ def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None,
     inst = np.isfinite(run.instrument_tip_us_mm[vm, 0])
     rm = run.registration_error_mm[vm]
     rd = run.registration_error_deg[vm]
+    rw = run.registration_workspace_error_mm[vm]
     return ServoMetrics(
         rms_mm=float(np.sqrt(np.mean(en ** 2))), max_mm=float(en.max()), lag_ms=1e3 * lag,
         target_rms_mm=float(np.sqrt(np.mean(te[tf] ** 2))) if tf.any() else math.nan,
@@ -547,6 +563,7 @@ def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None,
         latency_ms_p99=1e3 * float(np.percentile(lat, 99)) if lat.size else math.nan,
         registration_error_mm=float(np.nanmax(rm)) if np.isfinite(rm).any() else math.nan,
         registration_error_deg=float(np.nanmax(rd)) if np.isfinite(rd).any() else math.nan,
+        registration_workspace_error_mm=float(np.nanmax(rw)) if np.isfinite(rw).any() else math.nan,
         rms_1d_mm=float(np.sqrt(np.mean((e @ axis) ** 2))),
         window_s=(float(start_s), float(min(end_s, run.t_s[-1]))))
 

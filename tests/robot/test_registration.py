@@ -148,3 +148,115 @@ def test_running_sums_match_the_means_recomputed_over_the_window():
     assert est.spread_mm == pytest.approx(spread, rel=1e-9)
     ang = np.array([geometry.quaternion_angle_rad(q, q_ref) for q in qs[-window:]])
     assert est.spread_deg == pytest.approx(np.degrees(np.sqrt(np.mean(ang ** 2))), rel=0.01)  # small angles
+
+
+# ---------------------------------------------------------------- TrajectoryRegistrationFilter
+
+from echoguide.robot import TrajectoryRegistrationFilter  # noqa: E402
+
+
+def _servo_samples(rng, n, *, roll_bias_deg=10.0, drift_mm_s=(0.0, 0.0, 0.0), amplitude_mm=2.5, rate_hz=25.0,
+                   tip_noise_mm=0.15, axis_noise_deg=0.5, roll_noise_deg=3.0, outlier_every=0):
+    """Tracked poses of a tip moving with a beating target, as the servo sees them.
+
+    The tip moves +-``amplitude_mm`` along a direction 25 degrees off the shaft (the tank rig), at 1 Hz;
+    the tracker's roll is biased by ``roll_bias_deg``; the probe drifts at ``drift_mm_s`` (us frame).
+    Yields (t_s, us_from_instr measured, wrist_from_robot, true robot_from_us at t_s).
+    """
+    d = np.array([-math.cos(math.radians(25.0)), 0.0, -math.sin(math.radians(25.0))])
+    motion = np.array([1.0, 0.0, 0.0])
+    for i in range(n):
+        t = i / rate_hz
+        T_true = TRUE @ geometry.make_transform(None, np.asarray(drift_mm_s) * t)
+        tip = np.array([0.0, 0.0, 50.0]) + amplitude_mm * math.sin(2 * math.pi * t) * motion
+        axis = geometry.axis_angle_to_rotation(np.array([0, 1.0, 0]), 0.03 * math.sin(t)) @ d
+        us_true = geometry.frame_from_axis(tip, axis, 0.4)
+        robot_from_instr = T_true @ us_true
+        wobble = geometry.axis_angle_to_rotation(rng.normal(size=3), math.radians(axis_noise_deg) * abs(rng.normal()))
+        tip_meas = tip + rng.normal(scale=tip_noise_mm, size=3)
+        if outlier_every and i % outlier_every == outlier_every - 1:
+            tip_meas = tip_meas + 8.0 * axis  # a misidentified tip marker, 8 mm up the shaft
+        roll = 0.4 + math.radians(roll_bias_deg + roll_noise_deg * rng.normal())
+        us_meas = geometry.frame_from_axis(tip_meas, wobble @ axis, roll)
+        yield t, us_meas, geometry.invert_transform(robot_from_instr), T_true
+
+
+def _errors(T, T_true, p=np.array([0.0, 0.0, 50.0]), radius_mm=20.0):
+    """Rotation error (deg) and the largest position error over a 20 mm ball's axes around p (mm)."""
+    pts = p + radius_mm * np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])
+    pos = np.linalg.norm(geometry.apply_transform(T, pts) - geometry.apply_transform(T_true, pts), axis=1).max()
+    return math.degrees(geometry.rotation_angle_rad(T[:3, :3], T_true[:3, :3])), float(pos)
+
+
+def test_trajectory_registration_is_free_of_the_roll_bias_that_biases_eq_4_2():
+    rng = np.random.default_rng(3)
+    thesis, traj = RegistrationFilter(), TrajectoryRegistrationFilter()
+    for t, us, w, T_true in _servo_samples(rng, 250, roll_bias_deg=10.0):
+        e_thesis = thesis.add_pose(us, np.eye(4), w)
+        e_traj = traj.add_pose(us, np.eye(4), w, t_s=t)
+    deg_thesis, _ = _errors(e_thesis.robot_from_us, T_true)
+    deg, mm = _errors(e_traj.robot_from_us, T_true)
+    assert deg_thesis > 7.0  # the thesis' estimate inherits the roll bias (about the shaft axis)
+    # 200 samples of 0.15 mm tip noise on a +-2.5 mm stroke 25 degrees off the shaft: ~0.3 degrees expected
+    assert deg < 1.0 and mm < 0.5
+    assert e_traj.cluster_sizes == (200, 0) and len(traj) == 200  # the 8 s window
+    assert geometry.is_rigid(e_traj.robot_from_us)
+
+
+def test_trajectory_registration_follows_a_drifting_probe():
+    rng = np.random.default_rng(4)
+    drift = (0.6, 0.0, 0.8)  # 1 mm/s
+    worst = {True: 0.0, False: 0.0}
+    for model_drift in (True, False):
+        f = TrajectoryRegistrationFilter(drift=model_drift)
+        for t, us, w, T_true in _servo_samples(rng, 500, drift_mm_s=drift):
+            est = f.add_pose(us, np.eye(4), w, t_s=t)
+            if t >= 3.0:
+                worst[model_drift] = max(worst[model_drift], _errors(est.robot_from_us, T_true)[1])
+    assert worst[True] < 1.0  # within 1 mm of the truth over a 20 mm ball, from 3 s on
+    assert worst[False] > 2.0  # a window mean lags the drift by about half the window (4 mm)
+
+
+def test_trajectory_registration_drops_misidentified_tips():
+    rng = np.random.default_rng(5)
+    f = TrajectoryRegistrationFilter()
+    for t, us, w, T_true in _servo_samples(rng, 250, outlier_every=6):
+        est = f.add_pose(us, np.eye(4), w, t_s=t)
+    inliers, outliers = est.cluster_sizes
+    assert outliers >= 33 and inliers >= 160  # 33 of the 200 in the window are 8 mm off
+    deg, mm = _errors(est.robot_from_us, T_true)
+    assert deg < 1.0 and mm < 0.5
+
+
+def test_trajectory_registration_falls_back_on_the_pose_rotation_without_motion():
+    rng = np.random.default_rng(6)
+    thesis, traj = RegistrationFilter(window=200), TrajectoryRegistrationFilter()
+    for t, us, w, T_true in _servo_samples(rng, 250, amplitude_mm=0.0, roll_bias_deg=0.0):
+        e_thesis = thesis.add_pose(us, np.eye(4), w)
+        e_traj = traj.add_pose(us, np.eye(4), w, t_s=t)
+    # a still tip leaves the rotation about the shaft to the prior (the thesis' mean, unbiased here) and to the
+    # shaft's own +-1.7 degree wobble: no worse than the thesis' estimate
+    deg_thesis, deg = _errors(e_thesis.robot_from_us, T_true)[0], _errors(e_traj.robot_from_us, T_true)[0]
+    assert deg < max(1.0, deg_thesis + 0.3)
+
+
+def test_trajectory_registration_rejects_bad_input():
+    with pytest.raises(ValueError, match="window_s"):
+        TrajectoryRegistrationFilter(window_s=0.0)
+    with pytest.raises(ValueError, match="max_samples"):
+        TrajectoryRegistrationFilter(max_samples=2)
+    f = TrajectoryRegistrationFilter()
+    with pytest.raises(ValueError, match="no registration samples"):
+        f.estimate()
+    bad = np.eye(4)
+    bad[0, 0] = 2.0
+    with pytest.raises(ValueError, match="rigid"):
+        f.add_pose(bad, np.eye(4), np.eye(4), t_s=0.0)
+    f.add_pose(np.eye(4), np.eye(4), np.eye(4), t_s=1.0)
+    with pytest.raises(ValueError, match="time order"):
+        f.add_pose(np.eye(4), np.eye(4), np.eye(4), t_s=0.5)
+    with pytest.raises(ValueError, match="finite"):
+        f.add_pose(np.eye(4), np.eye(4), np.eye(4), t_s=math.nan)
+    assert len(f) == 1
+    f.reset()
+    assert len(f) == 0

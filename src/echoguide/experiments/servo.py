@@ -18,6 +18,10 @@ Measured per rate, over the steady state after registration and settling:
   axis, at the peak of their cross-correlation;
 * ``target_rms_mm`` / ``target_max_mm``: tracked target against the true
   target at its volume's acquisition time (Fig. 4.6);
+* ``registration_error_mm`` / ``registration_error_deg`` /
+  ``registration_workspace_error_mm``: the largest error of the estimated
+  ``robot_from_us`` at the field centre, in rotation, and over the workspace
+  (20 mm around the target; :class:`echoguide.pipeline.ServoRun`);
 * with an irregular rhythm (``variability`` or ``premature_beat_rate`` > 0),
   ``rhythm``: per-beat maximum and RMS errors and the recovery after each
   premature beat (:mod:`echoguide.experiments.rhythm` defines it).
@@ -32,6 +36,13 @@ with a smaller stroke: scaling our run linearly, its 60 bpm RMS implies
 :data:`THESIS_CAM_STROKE_MM` = 5 mm, one number calibrated on the 60 bpm
 figures; the 20 and 40 bpm results and all lags are then predictions.
 ``stroke_mm=14.4`` runs the full human amplitude.
+
+Registration: ``"trajectory"`` (default,
+:class:`~echoguide.robot.TrajectoryRegistrationFilter`: rotation from the
+tip's motion and the shaft axis over an 8 s window, translation with a
+linear drift, so neither the markers' roll bias nor a drifting probe biases
+it) or ``"thesis"`` (:class:`~echoguide.robot.RegistrationFilter`, Eqs.
+4.8-4.12; with a drifting probe it keeps each cluster's newest 25 samples).
 
 Outputs (``out_dir``, each written atomically): ``servo.json``,
 ``servo.md`` (side-by-side with the thesis), ``fig4_6_target.png``,
@@ -53,8 +64,11 @@ from echoguide.io import write_json_atomic
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["THESIS_CAM_STROKE_MM", "TIP_OFFSET_US_MM", "ServoExperimentResult", "run_servo_case",
-           "run_servo_experiment"]
+__all__ = ["REGISTRATIONS", "THESIS_CAM_STROKE_MM", "TIP_OFFSET_US_MM", "ServoExperimentResult",
+           "make_registration", "run_servo_case", "run_servo_experiment"]
+
+REGISTRATIONS = ("trajectory", "thesis")
+"""Registration filters the experiment can run (see the module docstring)."""
 
 THESIS_CAM_STROKE_MM = 5.0
 """Peak-to-peak cam travel implied by the thesis' 60 bpm figures (see the module docstring)."""
@@ -109,6 +123,17 @@ class ServoExperimentResult:
         return "\n".join(lines)
 
 
+def make_registration(name: str, *, drifting: bool = False):
+    """A fresh registration filter by name (:data:`REGISTRATIONS`); ``drifting``: the probe is not clamped."""
+    from echoguide.robot import RegistrationFilter, TrajectoryRegistrationFilter
+
+    if name == "trajectory":
+        return TrajectoryRegistrationFilter()
+    if name == "thesis":
+        return RegistrationFilter(window=25 if drifting else None)
+    raise ValueError(f"unknown registration {name!r}; choose from {REGISTRATIONS}")
+
+
 def _predictor(name: str):
     if name == "none":
         return None
@@ -120,13 +145,13 @@ def _predictor(name: str):
 def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, duration_s: float = 15.0,
                    stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
                    premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0, lead_s: float | None = None,
-                   registration_window: int | None = None, progress: bool = False) -> tuple[ServoCase, object]:
+                   registration: str = "trajectory", progress: bool = False) -> tuple[ServoCase, object]:
     """Run one closed-loop case; returns the case and the full :class:`~echoguide.pipeline.ServoRun`.
 
     ``lead_s``: how far past "now" a predictor is asked; default :data:`PREDICTOR_LEAD_S`.
+    ``registration``: one of :data:`REGISTRATIONS` (see the module docstring).
     """
     from echoguide.pipeline import servo_metrics, servo_tank_rig, simulate_servo
-    from echoguide.robot import RegistrationFilter
     from echoguide.robot.servo import UltrasoundServo
     from echoguide.sim.cardiac import CardiacRhythm
     from echoguide.track import InstrumentModel, InstrumentTracker
@@ -141,7 +166,8 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
     rig = servo_tank_rig(bpm=bpm, rhythm=rhythm, seed=seed, cam_stroke_mm=stroke_mm,
                          tip_offset_us_mm=TIP_OFFSET_US_MM, probe_drift_mm_s=probe_drift_mm_s)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=_predictor(predictor),
-                            lead_s=PREDICTOR_LEAD_S if lead_s is None else lead_s, registration=RegistrationFilter(window=registration_window))
+                            lead_s=PREDICTOR_LEAD_S if lead_s is None else lead_s,
+                            registration=make_registration(registration, drifting=bool(probe_drift_mm_s)))
     run = simulate_servo(rig, duration_s, servo=servo,
                          instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
                          target_tracker=TargetTracker(), progress=progress)
@@ -165,7 +191,8 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
                          predictors: Sequence[str] = ("none",), seed: int = 0, quick: bool = False,
                          stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
                          premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0,
-                         duration_s: float | None = None, progress: bool = True) -> ServoExperimentResult:
+                         duration_s: float | None = None, registration: str = "trajectory",
+                         progress: bool = True) -> ServoExperimentResult:
     """Run every predictor at every rate (same seed, same scene), write JSON, plots and a table.
 
     Parameters
@@ -180,6 +207,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
         (0: the thesis' constant-speed motor).
     probe_drift_mm_s : speed of a probe drifting relative to the robot (0: clamped, as in the thesis).
     duration_s : run length; default settling plus max(10 s, 4 cycles).
+    registration : one of :data:`REGISTRATIONS` (see the module docstring).
     """
     out = prepare_out_dir(out_dir)
     bpms = [float(b) for b in bpms]
@@ -187,6 +215,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
         raise ValueError(f"bpms must be rates in [20, 200], got {bpms}")
     if not predictors:
         raise ValueError("predictors must not be empty")
+    make_registration(registration)  # fail before the first run
     if not (math.isfinite(stroke_mm) and stroke_mm > 0):
         raise ValueError(f"stroke_mm must be positive, got {stroke_mm}")
     figures: dict = {}
@@ -194,7 +223,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
     settings = {"seed": int(seed), "quick": bool(quick), "stroke_mm": float(stroke_mm), "bpms": bpms,
                 "predictors": list(predictors), "variability": float(variability),
                 "premature_beat_rate": float(premature_beat_rate), "probe_drift_mm_s": float(probe_drift_mm_s),
-                "tip_offset_us_mm": list(TIP_OFFSET_US_MM), "settle_s": SETTLE_S,
+                "registration": registration, "tip_offset_us_mm": list(TIP_OFFSET_US_MM), "settle_s": SETTLE_S,
                 "timing": {"rate_hz": 25.0, "imaging_delay_s": 0.03, "tracking_s": 0.03, "control_hz": 1000.0},
                 "gains": {"kp_N_per_mm": 0.22, "kd_N_per_mm_s": 0.005}}
     bar = None
@@ -208,7 +237,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
             case, _ = run_servo_case(bpm, predictor=pred, seed=seed, duration_s=dur, stroke_mm=stroke_mm,
                                      variability=variability, premature_beat_rate=premature_beat_rate,
                                      probe_drift_mm_s=probe_drift_mm_s,
-                                     registration_window=25 if probe_drift_mm_s else None)
+                                     registration=registration)
             figures[pred][_bpm_key(bpm)] = case.metrics
             cases.append(case)
             if bar is not None:
@@ -252,9 +281,10 @@ def _markdown(figures: dict, settings: dict, thesis: dict, thesis_target: dict) 
                      f"{settings['premature_beat_rate']:g} of beats.")
     if settings["probe_drift_mm_s"]:
         lines.append(f"Probe drifting {settings['probe_drift_mm_s']:g} mm/s relative to the robot.")
+    lines.append(f"Registration: {settings['registration']} (see echoguide.experiments.servo).")
     lines += ["", "| predictor | bpm | tip RMS (mm) | thesis | tip max (mm) | thesis | lag (ms) | thesis "
-              "| target RMS (mm) | target max (mm) | registration error (mm) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| target RMS (mm) | target max (mm) | registration error: workspace (mm) | rotation (deg) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by_t = thesis["by_bpm"]
     for pred, by in figures.items():
         for bpm, m in by.items():
@@ -262,7 +292,7 @@ def _markdown(figures: dict, settings: dict, thesis: dict, thesis_target: dict) 
             lines.append(f"| {pred} | {bpm} | {_fmt(m['rms_mm'])} | {_fmt(t.get('rms_mm'), 1)} | {_fmt(m['max_mm'])} | "
                          f"{_fmt(t.get('max_mm'), 1)} | {_fmt(m['lag_ms'], 0)} | {_fmt(t.get('lag_ms'), 0)} | "
                          f"{_fmt(m['target_rms_mm'])} | {_fmt(m['target_max_mm'])} | "
-                         f"{_fmt(m['registration_error_mm'])} |")
+                         f"{_fmt(m['registration_workspace_error_mm'])} | {_fmt(m['registration_error_deg'], 1)} |")
     rows = [(pred, bpm, m["rhythm"]) for pred, by in figures.items() for bpm, m in by.items() if "rhythm" in m]
     if rows:
         lines += ["", "Per beat (R-peak to R-peak) and after premature beats: recovery = beats from the premature "

@@ -126,7 +126,7 @@ class UltrasoundServo:
             return self._estimate
         wrist_from_robot = self.kinematics.wrist_from_robot(wrist_mm_at_acquisition)
         self._estimate = self.registration.add_pose(pose.us_from_instr, self.kinematics.instr_from_wrist,
-                                                    wrist_from_robot)
+                                                    wrist_from_robot, t_s=getattr(pose, "timestamp_s", None))
         return self._estimate
 
     def add_target(self, pose, *, received_s: float, tracked_s: float) -> ServoTarget | None:

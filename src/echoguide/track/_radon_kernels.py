@@ -128,36 +128,67 @@ def sample_points(vol, points):
     return out
 
 
+@numba.njit(inline="always", **_OPTS)
+def _pool_slab(vol, tmp, k):
+    """Slab k of the 2x max-pool of ``vol`` into ``tmp``."""
+    nz, ny, nx = vol.shape
+    _, cy, cx = tmp.shape
+    for j in range(cy):
+        for i in range(cx):
+            m = 0.0
+            for dk in range(2):
+                kk = min(2 * k + dk, nz - 1)
+                for dj in range(2):
+                    jj = min(2 * j + dj, ny - 1)
+                    for di in range(2):
+                        ii = min(2 * i + di, nx - 1)
+                        v = vol[kk, jj, ii]
+                        if v > m:
+                            m = v
+            tmp[k, j, i] = m
+
+
+@numba.njit(inline="always", **_OPTS)
+def _smooth_slab(src, dst, k, axis):
+    """Slab k of the [1, 2, 1] / 4 smoothing of ``src`` along ``axis`` (0 z, 1 y, 2 x), clamped edges."""
+    cz, cy, cx = src.shape
+    for j in range(cy):
+        for i in range(cx):
+            if axis == 2:
+                a, b = src[k, j, max(i - 1, 0)], src[k, j, min(i + 1, cx - 1)]
+            elif axis == 1:
+                a, b = src[k, max(j - 1, 0), i], src[k, min(j + 1, cy - 1), i]
+            else:
+                a, b = src[max(k - 1, 0), j, i], src[min(k + 1, cz - 1), j, i]
+            dst[k, j, i] = 0.25 * (a + 2.0 * src[k, j, i] + b)
+
+
 @numba.njit(parallel=True, **_OPTS)
 def pool_smooth(vol, out):
     """2x max-pool each axis, then a separable [1, 2, 1] / 4 smoothing; ``out`` (ceil(n/2),) * 3 float32."""
-    nz, ny, nx = vol.shape
-    cz, cy, cx = out.shape
-    tmp = np.empty((cz, cy, cx), dtype=np.float32)
+    cz = out.shape[0]
+    tmp = np.empty(out.shape, dtype=np.float32)
     for k in prange(cz):
-        for j in range(cy):
-            for i in range(cx):
-                m = 0.0
-                for dk in range(2):
-                    kk = min(2 * k + dk, nz - 1)
-                    for dj in range(2):
-                        jj = min(2 * j + dj, ny - 1)
-                        for di in range(2):
-                            ii = min(2 * i + di, nx - 1)
-                            v = vol[kk, jj, ii]
-                            if v > m:
-                                m = v
-                tmp[k, j, i] = m
-    # separable smoothing with clamped edges: x, then y, then z (ping-pong between out and tmp)
+        _pool_slab(vol, tmp, k)
+    # separable smoothing: x, then y, then z (ping-pong between out and tmp)
     for k in prange(cz):
-        for j in range(cy):
-            for i in range(cx):
-                out[k, j, i] = 0.25 * (tmp[k, j, max(i - 1, 0)] + 2.0 * tmp[k, j, i] + tmp[k, j, min(i + 1, cx - 1)])
+        _smooth_slab(tmp, out, k, 2)
     for k in prange(cz):
-        for j in range(cy):
-            for i in range(cx):
-                tmp[k, j, i] = 0.25 * (out[k, max(j - 1, 0), i] + 2.0 * out[k, j, i] + out[k, min(j + 1, cy - 1), i])
+        _smooth_slab(out, tmp, k, 1)
     for k in prange(cz):
-        for j in range(cy):
-            for i in range(cx):
-                out[k, j, i] = 0.25 * (tmp[max(k - 1, 0), j, i] + 2.0 * tmp[k, j, i] + tmp[min(k + 1, cz - 1), j, i])
+        _smooth_slab(tmp, out, k, 0)
+
+
+@numba.njit(**_OPTS)
+def pool_smooth_serial(vol, out):
+    """:func:`pool_smooth` without threads, for a tracking region (see :func:`segment_means_serial`)."""
+    cz = out.shape[0]
+    tmp = np.empty(out.shape, dtype=np.float32)
+    for k in range(cz):
+        _pool_slab(vol, tmp, k)
+    for k in range(cz):
+        _smooth_slab(tmp, out, k, 2)
+    for k in range(cz):
+        _smooth_slab(out, tmp, k, 1)
+    for k in range(cz):
+        _smooth_slab(tmp, out, k, 0)

@@ -54,10 +54,11 @@ import numpy as np
 
 from echoguide import geometry
 from echoguide.markers import MarkerLayout
+from echoguide.track import _search_kernels as _sk
 from echoguide.track import markers as mk
 from echoguide.track.cross_section import cross_section_basis, cross_section_grid, shaft_template
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
-from echoguide.track.search import (Line, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
+from echoguide.track.search import (Line, _norm, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
                                     local_candidates, refine_line, ridge_contrast)
 from echoguide.volume import Volume
 
@@ -446,7 +447,7 @@ class InstrumentTracker:
         m = self.model
         if not np.isfinite(line.value) or line.value <= bg.median:
             return self._reject("dark")
-        d = line.direction / np.linalg.norm(line.direction)
+        d = line.direction / _norm(line.direction)
         if prev is not None and prev.direction is not None and np.dot(d, prev.direction) < 0:
             d = -d
         c = line.center_mm
@@ -600,37 +601,9 @@ class InstrumentTracker:
         bridge = int(round(self.model.extent_bridge_mm / step))
         resume = max(1, round(self.model.extent_resume_mm / step))
         ridge = (qs >= thr) & inside
-
-        def resumes(i, sign, bridged):
-            # After a bridged stretch the ridge must go on for as long as it was interrupted, and at
-            # least extent_resume_mm (mostly ridge, or up to the field's edge): a structure crossing
-            # the line beyond the tip is a ridge for only a millimetre or two.
-            j = i + sign * max(resume, bridged)
-            lo, hi = (i, min(j, len(s))) if sign > 0 else (max(j + 1, 0), i + 1)
-            n_in = int(inside[lo:hi].sum())
-            return n_in < 4 or ridge[lo:hi].sum() >= 0.6 * n_in
-
-        def walk(sign):
-            """(last ridge index, whether the walk left the field inside bright tissue,
-            last ridge index before the first bridged stretch)"""
-            i, last_bright, dark, masked, firm = c0, c0, 0, 0, -1
-            while 0 <= i < len(s) and inside[i]:
-                if ridge[i] and (dark == 0 and masked == 0 or resumes(i, sign, abs(i - last_bright) - 1)):
-                    last_bright, dark, masked = i, 0, 0
-                elif q[i] >= q_thr:
-                    firm = last_bright if firm < 0 else firm
-                    masked += 1
-                    if masked > bridge:
-                        return last_bright, False, firm
-                else:
-                    firm = last_bright if firm < 0 else firm
-                    dark += 1
-                    if dark > gap:
-                        return last_bright, False, firm
-                i += sign
-            return last_bright, masked > 0, (last_bright if firm < 0 else firm)
-
-        (lo, lo_through, lo_firm), (hi, hi_through, hi_firm) = walk(-1), walk(+1)
+        walk = _sk.extent_walk if self.backend == "numba" else _extent_walk_python
+        (lo, lo_through, lo_firm), (hi, hi_through, hi_firm) = (
+            walk(ridge, q, inside, q_thr, c0, sign, gap, bridge, resume) for sign in (-1, 1))
         # Distances (mm, along the line) from each end of the visible shaft to the volume boundary.
         to_edge_lo = (lo - inside_idx[0]) * step
         to_edge_hi = (inside_idx[-1] - hi) * step
@@ -699,3 +672,52 @@ class InstrumentTracker:
         frac = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1.0), -0.5, 0.5), 0.0)
         peak_mm = offset0 + (pk + frac) * px  # sub-pixel (parabolic) marker positions
         return mk.assign_markers(peak_mm, score[peaks], **kw)
+
+
+def _extent_walk_python(ridge, q, inside, q_thr: float, c0: int, sign: int, gap: int, bridge: int, resume: int):
+    """Follow the shaft's ridge from sample ``c0`` of the line in direction ``sign`` (reference for
+    ``_sk.extent_walk``; see :meth:`InstrumentTracker._extent`).
+
+    Parameters
+    ----------
+    ridge, inside : (n,) bool arrays
+        Samples on the ridge, and inside the field.
+    q : (n,) array
+        The line's (box-filtered) intensity; a non-ridge sample with ``q >= q_thr`` is bright
+        tissue beside the shaft (bridged up to ``bridge`` samples), else dark (``gap`` samples).
+    resume : int
+        After a bridged stretch the ridge must go on for this many samples, and at least as
+        long as it was interrupted.
+
+    Returns
+    -------
+    (last ridge index, whether the walk left the field inside bright tissue, last ridge index
+    before the first bridged stretch)
+    """
+    n = len(ridge)
+
+    def resumes(i, bridged):
+        # After a bridged stretch the ridge must go on for as long as it was interrupted, and at
+        # least extent_resume_mm (mostly ridge, or up to the field's edge): a structure crossing
+        # the line beyond the tip is a ridge for only a millimetre or two.
+        j = i + sign * max(resume, bridged)
+        lo, hi = (i, min(j, n)) if sign > 0 else (max(j + 1, 0), i + 1)
+        n_in = int(inside[lo:hi].sum())
+        return n_in < 4 or ridge[lo:hi].sum() >= 0.6 * n_in
+
+    i, last_bright, dark, masked, firm = c0, c0, 0, 0, -1
+    while 0 <= i < n and inside[i]:
+        if ridge[i] and (dark == 0 and masked == 0 or resumes(i, abs(i - last_bright) - 1)):
+            last_bright, dark, masked = i, 0, 0
+        elif q[i] >= q_thr:
+            firm = last_bright if firm < 0 else firm
+            masked += 1
+            if masked > bridge:
+                return last_bright, False, firm
+        else:
+            firm = last_bright if firm < 0 else firm
+            dark += 1
+            if dark > gap:
+                return last_bright, False, firm
+        i += sign
+    return last_bright, masked > 0, (last_bright if firm < 0 else firm)

@@ -21,7 +21,12 @@ from echoguide.volume import Volume
 __all__ = ["RadonSampler", "line_integral", "BACKENDS", "check_tracking_volume"]
 
 BACKENDS = ("numba", "numpy")
-_SERIAL_BELOW = 4000  # trilinear samples; smaller batches run single-threaded (see _radon_kernels)
+# Batches smaller than these run single-threaded (see _radon_kernels.segment_means_serial): a
+# parallel region waits for every worker thread, and on a loaded machine (the demo's control loop
+# and simulator share the CPUs) a preempted worker stalls it for a scheduler slice, 100x the work
+# itself at the tracking steady state's sizes (5-20 thousand samples, a 0.1-0.3 M voxel region).
+_SERIAL_BELOW = 50_000  # trilinear samples
+_POOL_SERIAL_BELOW = 400_000  # voxels pooled
 
 
 # ---------------------------------------------------------------- numpy reference
@@ -192,7 +197,8 @@ class RadonSampler:
         nz, ny, nx = sub.shape
         if self.backend == "numba":
             pooled = np.empty(((nz + 1) // 2, (ny + 1) // 2, (nx + 1) // 2), dtype=np.float32)
-            _k.pool_smooth(np.ascontiguousarray(sub), pooled)
+            kernel = _k.pool_smooth_serial if sub.size < _POOL_SERIAL_BELOW else _k.pool_smooth
+            kernel(np.ascontiguousarray(sub), pooled)
         else:
             pooled = pool_smooth_numpy(sub)
         fine_from_coarse = np.array([[2.0, 0, 0, 0.5 + lo[0]], [0, 2.0, 0, 0.5 + lo[1]],

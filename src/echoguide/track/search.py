@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from echoguide import geometry
+from echoguide.track import _search_kernels as _sk
 from echoguide.track.radon import RadonSampler
 
 __all__ = ["Line", "hemisphere_directions", "thesis_directions", "perturbation_basis", "refine_line",
@@ -28,6 +29,19 @@ class Line:
     center_mm: np.ndarray
     direction: np.ndarray
     value: float
+
+
+def _norm(v: np.ndarray) -> float:
+    """``np.linalg.norm`` of one 3-vector, bit for bit, in one call instead of eight (hot path)."""
+    return math.sqrt(v.dot(v))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, bit for bit (the same products and differences), without its
+    dozen Python-level calls (hot path)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def hemisphere_directions(spacing_deg: float) -> np.ndarray:
@@ -154,7 +168,7 @@ def _perturbed(c, d, e1, e2, off_mm, tan_tilt, grid):
     """Centres and unit directions for grid rows (o1, o2, t1, t2) around (c, d)."""
     centers = c[None] + off_mm * (grid[:, 0:1] * e1[None] + grid[:, 1:2] * e2[None])
     dirs = d[None] + tan_tilt * (grid[:, 2:3] * e1[None] + grid[:, 3:4] * e2[None])
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs /= np.sqrt(np.add.reduce(dirs * dirs, axis=1, keepdims=True))  # np.linalg.norm, fewer calls
     return centers, dirs
 
 
@@ -208,7 +222,7 @@ def local_candidates(sampler: RadonSampler, line: Line, length_mm: float, *, off
 def line_distance_mm(a: Line, b: Line) -> float:
     """Distance from b's centre to line a (mm)."""
     v = b.center_mm - a.center_mm
-    return float(np.linalg.norm(v - np.dot(v, a.direction) * a.direction))
+    return _norm(v - np.dot(v, a.direction) * a.direction)
 
 
 def non_maximum_suppression(lines: list[Line], *, max_keep: int, angle_deg: float = 12.0,
@@ -380,7 +394,8 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
     surface of a metal shaft, not its reverberations a chord length deeper.
     """
     c = np.asarray(point_mm, dtype=float)
-    d = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
+    d = np.asarray(direction, dtype=float)
+    d = d / _norm(d)
     if s_to_mm - s_from_mm < 4 * step_mm:
         return None
     a = np.arange(-1.4, 1.4 + 1e-9, 0.2)
@@ -392,30 +407,14 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
         base = c[None] + s[:, None] * d[None]
         pts = base[:, None, :] + aa.ravel()[None, :, None] * u + bb.ravel()[None, :, None] * w
         img = sampler.sample(pts.reshape(-1, 3)).reshape(len(s), len(a), len(b))
-        prof_w = img.max(axis=1)  # (n, nb)
-        peak = prof_w.max(axis=1)
-        wts = np.clip(prof_w - 0.5 * peak[:, None], 0.0, None)
-        sw = wts.sum(axis=1)
-        ok = (sw > 0) & (peak > 0)
+        if sampler.backend == "numba":
+            ac, bc, peak, ok = _sk.ridge_centres(img, a, b, -1.0 if leading_peak is None else float(leading_peak))
+        else:
+            ac, bc, peak, ok = ridge_centres_numpy(img, a, b, leading_peak)
         if use_slice is not None:
             ok &= np.asarray(use_slice(base), dtype=bool)
         if ok.sum() < 5:
             return None
-        bc = np.where(ok, (wts * b[None]).sum(axis=1) / np.where(sw > 0, sw, 1), 0.0)
-        col = np.clip(np.rint((bc - b[0]) / 0.25).astype(int), 0, len(b) - 1)
-        prof_u = img[np.arange(len(s)), :, col]  # (n, na)
-        iu = np.argmax(prof_u, axis=1)
-        if leading_peak is not None:
-            inner = prof_u[:, 1:-1]
-            cand = ((inner >= prof_u[:, :-2]) & (inner >= prof_u[:, 2:])
-                    & (inner >= leading_peak * prof_u.max(axis=1, keepdims=True)))
-            last = len(a) - 3 - np.argmax(cand[:, ::-1], axis=1)  # largest u among them
-            iu = np.where(cand.any(axis=1), last + 1, iu)
-        iu = np.clip(iu, 1, len(a) - 2)
-        fm, f0, fp = (prof_u[np.arange(len(s)), iu + k] for k in (-1, 0, 1))
-        den = fm - 2 * f0 + fp
-        du = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1), -0.5, 0.5), 0.0)
-        ac = a[iu] + du * 0.2
         pts_fit = base + ac[:, None] * u[None] + bc[:, None] * w[None]
         pts_fit, wt = pts_fit[ok], peak[ok]
         for _trim in range(2):
@@ -424,7 +423,8 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
             _, _, vt = np.linalg.svd(X, full_matrices=False)
             dn = vt[0] if np.dot(vt[0], d) > 0 else -vt[0]
             r = pts_fit - centre
-            res = np.linalg.norm(r - (r @ dn)[:, None] * dn[None], axis=1)
+            x = r - (r @ dn)[:, None] * dn[None]
+            res = np.sqrt(np.add.reduce(x * x, axis=1))  # np.linalg.norm(x, axis=1), fewer calls
             mad = np.median(res) + 1e-6
             keep = res < 3.0 * 1.4826 * mad + 0.1
             if keep.all() or keep.sum() < 5:
@@ -438,3 +438,47 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
             break
     value = float(sampler.segment_means(c[None], d[None], max(s_to_mm - s_from_mm, 5.0))[0])
     return Line(c, d, value)
+
+
+def ridge_centres_numpy(img: np.ndarray, a: np.ndarray, b: np.ndarray, leading_peak: float | None = None):
+    """Ridge centre on each cross-section of a shaft or string (reference for ``_sk.ridge_centres``).
+
+    Parameters
+    ----------
+    img : (n, na, nb) array
+        Samples on n cross-sections, on the grid ``a`` (na,) along u (toward the probe, 0.2 mm
+        steps) x ``b`` (nb,) along w (across, 0.25 mm steps), mm from the line.
+    leading_peak : float, optional
+        See :func:`fit_ridge_line`.
+
+    Returns
+    -------
+    ac, bc : (n,) arrays
+        The centre's u (parabolic peak across the ribbon) and w (the ribbon's intensity
+        centroid), mm.
+    peak : (n,) array
+        The cross-section's brightest sample (the fit's weight).
+    ok : (n,) bool array
+        Cross-sections with a ribbon (a positive peak and centroid weight).
+    """
+    n, na = img.shape[0], len(a)
+    prof_w = img.max(axis=1)  # (n, nb)
+    peak = prof_w.max(axis=1)
+    wts = np.clip(prof_w - 0.5 * peak[:, None], 0.0, None)
+    sw = wts.sum(axis=1)
+    ok = (sw > 0) & (peak > 0)
+    bc = np.where(ok, (wts * b[None]).sum(axis=1) / np.where(sw > 0, sw, 1), 0.0)
+    col = np.clip(np.rint((bc - b[0]) / 0.25).astype(int), 0, len(b) - 1)
+    prof_u = img[np.arange(n), :, col]  # (n, na)
+    iu = np.argmax(prof_u, axis=1)
+    if leading_peak is not None:
+        inner = prof_u[:, 1:-1]
+        cand = ((inner >= prof_u[:, :-2]) & (inner >= prof_u[:, 2:])
+                & (inner >= leading_peak * prof_u.max(axis=1, keepdims=True)))
+        last = na - 3 - np.argmax(cand[:, ::-1], axis=1)  # largest u among them
+        iu = np.where(cand.any(axis=1), last + 1, iu)
+    iu = np.clip(iu, 1, na - 2)
+    fm, f0, fp = (prof_u[np.arange(n), iu + k] for k in (-1, 0, 1))
+    den = fm - 2 * f0 + fp
+    du = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1), -0.5, 0.5), 0.0)
+    return a[iu] + du * 0.2, bc, peak, ok

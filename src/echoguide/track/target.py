@@ -39,10 +39,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from echoguide.track import _radon_kernels as _k
+from echoguide.track import _search_kernels as _sk
 from echoguide.track.instrument import InstrumentPose
 from echoguide.track.radon import _SERIAL_BELOW, BACKENDS, RadonSampler, check_tracking_volume, sample_numpy
-from echoguide.track.search import (Line, _parabolic_offset, coarse_candidates, fit_ridge_line, perturbation_bases,
-                                    perturbation_basis, refine_line, ridge_contrast)
+from echoguide.track.search import (Line, _cross, _norm, _parabolic_offset, coarse_candidates, fit_ridge_line,
+                                    perturbation_bases, perturbation_basis, refine_line, ridge_contrast)
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
@@ -193,11 +194,11 @@ def _closest_points(c1, d1, c2, d2):
     b = float(np.dot(d1, d2))
     den = 1.0 - b * b
     if den < 1e-9:
-        return 0.0, float(np.dot(w, d2)), float(np.linalg.norm(w - np.dot(w, d2) * d2))
+        return 0.0, float(np.dot(w, d2)), _norm(w - np.dot(w, d2) * d2)
     dd, e = float(np.dot(d1, w)), float(np.dot(d2, w))
     t1 = (b * e - dd) / den
     t2 = (e - b * dd) / den
-    gap = float(np.linalg.norm((c1 + t1 * d1) - (c2 + t2 * d2)))
+    gap = _norm((c1 + t1 * d1) - (c2 + t2 * d2))
     return t1, t2, gap
 
 
@@ -341,12 +342,12 @@ class TargetTracker:
             ang = math.degrees(math.acos(min(1.0, abs(float(np.dot(line.direction, exclude.direction))))))
             v = line.center_mm - exclude.tip_mm
             s = float(np.dot(v, exclude.direction))
-            dist = float(np.linalg.norm(v - s * exclude.direction))
+            dist = _norm(v - s * exclude.direction)
             if ang < m.instrument_angle_deg and dist < m.instrument_clearance_mm + 2.0 and s > -m.string_length_mm:
                 return True  # along the shaft
             if s > m.tip_margin_mm and dist < m.instrument_clearance_mm:
                 return True  # on the shaft's body: its markers and rim make short ridges in any direction
-            if detecting and float(np.linalg.norm(v)) < m.instrument_clearance_mm + 1.0:
+            if detecting and _norm(v) < m.instrument_clearance_mm + 1.0:
                 return True  # centred on the tip's echo (its end cap); a string touched by the tip is
                 # still found through candidates centred elsewhere along it
         # shaft-like: a long ridge, or one that runs to the field's boundary
@@ -373,25 +374,8 @@ class TargetTracker:
                     float(np.median(ridge[c0 - 10: c0 - 3])))
         if level <= 0:
             return 0.0
-        thr = 0.5 * level
-        edge_mm = 2.0
-        length = 0.0
-        for sign in (-1, 1):
-            i, dark, last = c0, 0, c0
-            while 0 <= i < len(s) and inside[i]:
-                if ridge[i] >= thr:
-                    last, dark = i, 0
-                elif abs(i - c0) > 3:  # the 1.5 mm under a crossing string never ends the ridge
-                    dark += 1
-                    if dark > 6:
-                        break
-                i += sign
-            # bright up to (nearly) the boundary: the line leaves the field while still a ridge
-            j = last + sign * int(round(edge_mm / step))
-            if j < 0 or j >= len(s) or not inside[j]:
-                return math.inf
-            length += abs(last - c0) * step
-        return length
+        run = _sk.string_extent if sampler.backend == "numba" else _string_extent_python
+        return run(ridge, inside, 0.5 * level, c0, int(round(2.0 / step)), step)
 
     def _detect(self, sampler, t_s, exclude, status, center=None, radius=None) -> TargetPose:
         m = self.model
@@ -551,8 +535,8 @@ class TargetTracker:
         m = self.model
         h = m.search_step_mm
         hn = 0.5 * h
-        n = np.cross(d1, d2)
-        n /= np.linalg.norm(n)
+        n = _cross(d1, d2)
+        n /= _norm(n)
         radius = m.search_radius_mm if radius_mm is None else radius_mm
         R = max(1, round(radius / h))
         Rn = max(1, round(radius / hn))
@@ -691,10 +675,12 @@ class TargetTracker:
             wd, wz = w @ d, w @ dz
             t_beam = (b * wd - wz) / den  # along the beam from the point (negative: above it)
             s_axis = (wd - b * wz) / den
-            gap = np.linalg.norm(w + t_beam[:, None] * dz[None] - s_axis[:, None] * d[None], axis=1)
+            x = w + t_beam[:, None] * dz[None] - s_axis[:, None] * d[None]
+            gap = np.sqrt(np.add.reduce(x * x, axis=1))  # np.linalg.norm(x, axis=1), fewer calls
             shadowed = (gap < reach) & (s_axis > 0.0) & (t_beam < 0.0)
             along = np.maximum(wd, 0.0)  # the tip's end, then the shaft
-            near = np.linalg.norm(w - along[:, None] * d[None], axis=1) < clearance
+            x = w - along[:, None] * d[None]
+            near = np.sqrt(np.add.reduce(x * x, axis=1)) < clearance
             return ~(shadowed | near)
 
         return keep
@@ -740,11 +726,11 @@ class TargetTracker:
         t1, t2, gap = geometry
         p = 0.5 * ((a.center_mm + t1 * a.direction) + (b.center_mm + t2 * b.direction))
         d1, d2 = self._oriented(a.direction, b.direction)
-        n = np.cross(d1, d2)
-        n /= np.linalg.norm(n)
+        n = _cross(d1, d2)
+        n /= _norm(n)
         us_from_target = np.eye(4)
-        y = np.cross(n, d1)
-        y /= np.linalg.norm(y)
+        y = _cross(n, d1)
+        y /= _norm(y)
         us_from_target[:3, 0], us_from_target[:3, 1], us_from_target[:3, 2] = d1, y, n
         us_from_target[:3, 3] = p
         score = float(np.min(self._contrasts(sampler, a, b)))
@@ -754,11 +740,43 @@ class TargetTracker:
     @staticmethod
     def _oriented(d1: np.ndarray, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signs chosen so d1 has a positive largest component and d1 x d2 points toward the probe (-z)."""
-        d1 = d1 / np.linalg.norm(d1)
-        d2 = d2 / np.linalg.norm(d2)
+        d1 = d1 / _norm(d1)
+        d2 = d2 / _norm(d2)
         if d1[int(np.argmax(np.abs(d1)))] < 0:
             d1 = -d1
-        if np.cross(d1, d2)[2] > 0:
+        if _cross(d1, d2)[2] > 0:
             d2 = -d2
         return d1, d2
 
+
+def _string_extent_python(ridge, inside, thr: float, c0: int, edge: int, step_mm: float) -> float:
+    """Length (mm) of the ridge through sample ``c0`` of a line, inf if it runs to the field's edge
+    (reference for ``_sk.string_extent``; see :meth:`TargetTracker._extent_mm`).
+
+    Parameters
+    ----------
+    ridge : (n,) array
+        Ridge profile along the line, ``step_mm`` apart; the ridge is where it reaches ``thr``.
+    inside : (n,) bool array
+        Samples inside the field.
+    edge : int
+        A ridge ending within this many samples of the field's boundary runs to it.
+    """
+    n = len(ridge)
+    length = 0.0
+    for sign in (-1, 1):
+        i, dark, last = c0, 0, c0
+        while 0 <= i < n and inside[i]:
+            if ridge[i] >= thr:
+                last, dark = i, 0
+            elif abs(i - c0) > 3:  # the 1.5 mm under a crossing string never ends the ridge
+                dark += 1
+                if dark > 6:
+                    break
+            i += sign
+        # bright up to (nearly) the boundary: the line leaves the field while still a ridge
+        j = last + sign * edge
+        if j < 0 or j >= n or not inside[j]:
+            return math.inf
+        length += abs(last - c0) * step_mm
+    return length

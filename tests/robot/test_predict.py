@@ -31,9 +31,9 @@ from predict_support import LATENCY_S, NOISE_MM, RATE_HZ
 from predict_support import simulate as _simulate
 
 @functools.cache
-def _errors(name, bpm, variability=0.0, premature=0.0, seed=1, duration_s=20.0, h_s=0.09):
+def _errors(name, bpm, variability=0.0, premature=0.0, seed=1, duration_s=20.0, h_s=0.09, drift_mm_s=None):
     err, target_t, settled, rhythm, _ = _simulate(name, bpm=bpm, variability=variability, premature=premature,
-                                                  seed=seed, duration_s=duration_s, h_s=h_s)
+                                                  seed=seed, duration_s=duration_s, h_s=h_s, drift_mm_s=drift_mm_s)
     return err, target_t, settled, rhythm
 
 
@@ -63,6 +63,18 @@ def test_regular_rhythm_prediction_cancels_the_latency(name, bpm):
     assert rms <= REGULAR_RMS_MM[bpm], (rms, mx)
     assert mx <= REGULAR_MAX_MM[bpm], (rms, mx)
     assert rms < 0.06 * rms_none
+
+
+@pytest.mark.parametrize("name", ["fourier-ekf", "ekg-fourier"])
+def test_prediction_locks_on_motion_that_drifts(name):
+    # a probe sliding 1 mm/s relative to the robot carries the whole motion with it: the start-up
+    # fit takes the trend out (fourier-ekf fitted the ramp as motion before: 12 mm RMS, worse than
+    # no prediction) and the mean position follows it as a random walk, which lags the ramp.
+    # Measured: fourier-ekf 0.56 / 1.71 mm, ekg-fourier 0.50 / 1.16 mm (RMS / max); none 7.6 mm RMS
+    rms, mx = _rms_max(name, 60, drift_mm_s=(0.6, 0.0, 0.8))
+    rms_none, _ = _rms_max("none", 60, drift_mm_s=(0.6, 0.0, 0.8))
+    assert rms <= 0.6 and rms < 0.1 * rms_none, (rms, mx)
+    assert mx <= 2.0, (rms, mx)
 
 
 @pytest.mark.parametrize("h_s", [0.03, 0.06, 0.1])

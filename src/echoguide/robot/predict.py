@@ -669,12 +669,19 @@ class FourierEKF(_FourierBase):
         if t[-1] - t[0] < self.acquire_s:
             return False
         y = np.array([p[1] for p in pts])
+        # a linear trend (a drifting probe moves the whole motion in the robot frame) is taken out
+        # before the rate search and the fit, and its value at t_end goes into the mean position,
+        # which the EKF then follows as a random walk
+        tt = t - t[-1]
+        A = np.column_stack([np.ones_like(tt), tt])
+        trend = np.linalg.lstsq(A, y, rcond=None)[0]  # (2, 3): value at t_end, slope
+        y = y - A @ trend
         f = _search_rate(t, y, self.n_harmonics, 1.5)
         if f is None:
             return False
-        return self._init_from_fit(f * (t - t[-1]), y, t[-1], f)
+        return self._init_from_fit(f * tt, y, t[-1], f, offset_mm=trend[0])
 
-    def _init_from_fit(self, theta, y, t_end, f):
+    def _init_from_fit(self, theta, y, t_end, f, offset_mm=None):
         nh = self.n_harmonics
         while nh > 1 and 1.5 * (1 + 2 * nh) > len(theta):
             nh -= 1
@@ -687,6 +694,8 @@ class FourierEKF(_FourierBase):
         q = coef_nh.shape[1]
         coef = np.zeros((3, p))
         coef[:, :q] = coef_nh
+        if offset_mm is not None:
+            coef[:, 0] += offset_mm
         cov = np.diag(np.concatenate(([0.0], (_PRIOR_MM / np.repeat(np.arange(1, self.n_harmonics + 1), 2)) ** 2)))
         cov[:q, :q] = cov_nh
         theta_end = float(theta[-1])

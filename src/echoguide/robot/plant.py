@@ -105,9 +105,17 @@ class SimulatedPhantom(Robot):
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be positive, got {dt_s}")
         h = dt_s / self.substeps
-        for _ in range(self.substeps):
-            # F [N] = m [kg] a [m/s^2]; positions in mm: a_mm = 1000 * a
-            acc_mm = 1000.0 * (self._force - self.damping * self._v_mm_s / 1000.0) / self.mass_kg
-            self._v_mm_s = self._v_mm_s + h * acc_mm
-            self._x_mm = self._x_mm + h * self._v_mm_s
+        # F [N] = m [kg] a [m/s^2]; positions in mm: a_mm = 1000 F / m - (b / m) v_mm. Per axis on
+        # Python floats: this runs at 1 kHz in the control thread, where numpy's per-call overhead on
+        # 3-vectors (10 substeps) took 36 us of the 55 us tick, and held the GIL against the trackers.
+        g, k = 1000.0 / self.mass_kg, self.damping / self.mass_kg
+        x, v = self._x_mm.tolist(), self._v_mm_s.tolist()
+        for axis, f in enumerate(self._force.tolist()):
+            xa, va = x[axis], v[axis]
+            for _ in range(self.substeps):
+                va += h * (g * f - k * va)
+                xa += h * va
+            x[axis], v[axis] = xa, va
+        self._x_mm = np.array(x)
+        self._v_mm_s = np.array(v)
         self._t_s += dt_s

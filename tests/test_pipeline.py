@@ -106,9 +106,10 @@ def test_timing_validation():
         simulate_servo(rig, 0.0, servo=UltrasoundServo(rig.kinematics), instrument_tracker=None, target_tracker=None)
 
 
-@pytest.mark.parametrize("parallel", [False, True], ids=["one-tracking-thread", "thread-per-tracker"])
-def test_realtime_servo_runs_and_stops_cleanly(parallel):
+@pytest.mark.parametrize("mode", ["one-tracking-thread", "thread-per-tracker", "tracker-process"])
+def test_realtime_servo_runs_and_stops_cleanly(mode):
     """Real time: volumes flow, results arrive, the loop commands the robot; stop() ends every thread."""
+    parallel = mode == "thread-per-tracker"
     rig = servo_tank_rig(bpm=60.0, seed=1, cam_stroke_mm=5.0, tip_offset_us_mm=OFFSET)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm)
     states = []
@@ -122,8 +123,9 @@ def test_realtime_servo_runs_and_stops_cleanly(parallel):
     rt = RealtimeServo(rig, servo=servo,
                        instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
                        target_tracker=TargetTracker(), on_state=on_state, parallel_trackers=parallel,
-                       simulator_threads=1)
+                       simulator_threads=1, tracker_process=mode == "tracker-process")
     with rt:
+        child = rt._process.pid if rt.tracker_process else None
         assert done.wait(60.0), "no registered target state within 60 s"
         threads = {th.name: th for th in threading.enumerate()}
         names = set(threads)
@@ -136,11 +138,21 @@ def test_realtime_servo_runs_and_stops_cleanly(parallel):
     assert ({"echoguide-track-instrument", "echoguide-track-target"} <= names) == parallel
     assert ("echoguide-track" in names) != parallel
     assert not any(th.is_alive() for th in threading.enumerate() if th.name.startswith("echoguide-"))
+    if child is not None:  # stop() ended the tracker process too
+        assert rt._process is None and not _pid_alive(child)
     m = rt.metrics()
     assert m["frames"] > 10 and m["latency_ms_median"] is not None
     assert m["latency_ms_median"] >= 30.0  # at least the modelled imaging delay
     assert math.isfinite(m["tip_error_rms_mm"])
     assert set(m["found_fraction"]) == {"instrument", "target"} and m["found_fraction"]["target"] > 0.5
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 def test_realtime_servo_rejects_bad_thread_counts():
@@ -154,7 +166,8 @@ def test_realtime_servo_rejects_bad_thread_counts():
             RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, simulator_nice=bad)
 
 
-def test_realtime_tracking_reports_poses_of_streamed_volumes():
+@pytest.mark.parametrize("in_process", [False, True], ids=["thread", "tracker-process"])
+def test_realtime_tracking_reports_poses_of_streamed_volumes(in_process):
     """RealtimeTracking on an OpenIGTLink stream of one heart volume: the poses it publishes are the truth's."""
     from echoguide.pipeline import RealtimeTracking
     from echoguide.sim import BeatingHeartScene
@@ -172,7 +185,7 @@ def test_realtime_tracking_reports_poses_of_streamed_volumes():
         source = IgtlVolumeSource("127.0.0.1", sender.port)
         rt = RealtimeTracking(source, instrument_tracker=InstrumentTracker(
             InstrumentModel.from_instrument(scene.instrument)), target_tracker=TargetTracker(),
-            on_state=states.append)
+            on_state=states.append, tracker_process=in_process, warm_up=sim.volume if in_process else None)
         rt.start()
 
         def send():

@@ -142,7 +142,7 @@ def _cmd_demo(args) -> int:
             m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,
                          seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
                          duration_s=args.duration, headless=args.headless, report_dir=args.report,
-                         print_metrics=not (args.quiet or args.json))
+                         print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process")
         except (ValueError, OSError) as exc:
             print(f"echoguide demo: {exc}", file=sys.stderr)
             return 2
@@ -382,6 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motion predictor (default ekg-fourier)")
     d.add_argument("--imaging-delay-ms", type=float, default=30.0,
                    help="modelled scanner-to-PC delay of each volume (default 30 ms, the thesis')")
+    d.add_argument("--trackers", choices=("process", "thread"), default="process",
+                   help="run both trackers in a child process (default: its own GIL, away from the 1 kHz "
+                        "control loop) or in a thread of this one")
     d.add_argument("--duration", type=_positive_float,
                    help="stop after this many seconds (default: run until Ctrl-C)")
     d.add_argument("--report", metavar="DIR", help="write an HTML report of the run (plots, tables) into DIR")

@@ -39,8 +39,12 @@ SETTLE_S = 5.0
 
 
 def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier",
-               imaging_delay_s: float = 0.030, on_volume=None, on_state=None):
-    """The real-time servo of the demo (not started); kernels are compiled before it returns."""
+               imaging_delay_s: float = 0.030, on_volume=None, on_state=None, tracker_process: bool = True):
+    """The real-time servo of the demo (not started); kernels are compiled before it returns.
+
+    ``tracker_process``: the trackers run in a child process
+    (:class:`~echoguide.tracker_process.TrackerProcess`, started with the loop).
+    """
     from echoguide.experiments.servo import PREDICTOR_LEAD_S, THESIS_CAM_STROKE_MM, TIP_OFFSET_US_MM
     from echoguide.pipeline import PipelineTiming, RealtimeServo, servo_heart_rig, servo_tank_rig
     from echoguide.robot.predict import make_predictor
@@ -62,7 +66,7 @@ def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predic
     _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
     return RealtimeServo(rig, servo=servo, instrument_tracker=itrack, target_tracker=ttrack,
                          timing=PipelineTiming(imaging_delay_s=imaging_delay_s), on_volume=on_volume,
-                         on_state=on_state)
+                         on_state=on_state, tracker_process=tracker_process)
 
 
 def _warm_up(itrack, ttrack, volume) -> None:
@@ -73,7 +77,7 @@ def _warm_up(itrack, ttrack, volume) -> None:
     ttrack.reset()
 
 
-def _build_tracking(source_spec: str, on_volume=None, on_state=None):
+def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True):
     from echoguide.pipeline import RealtimeTracking
     from echoguide.sim import Instrument
     from echoguide.stream.sources import open_source
@@ -86,7 +90,7 @@ def _build_tracking(source_spec: str, on_volume=None, on_state=None):
     itrack = InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver()))
     ttrack = TargetTracker()
     return RealtimeTracking(source, instrument_tracker=itrack, target_tracker=ttrack, on_volume=on_volume,
-                            on_state=on_state)
+                            on_state=on_state, tracker_process=tracker_process)
 
 
 def _line(m: dict, t_s: float) -> str:
@@ -102,8 +106,10 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
              bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier", imaging_delay_s: float = 0.030,
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
-             on_started=None) -> dict:
+             on_started=None, tracker_process: bool = True) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set or Ctrl-C; returns the final metrics.
+
+    ``tracker_process``: the trackers run in a child process (default) or in a thread.
 
     ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
     ``on_started(url)``: called once the viewer serves (url None when headless).
@@ -127,10 +133,10 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
             hub.publish_state(state)
 
     if source is not None:
-        loop = _build_tracking(source, on_volume=on_volume, on_state=on_state)
+        loop = _build_tracking(source, on_volume=on_volume, on_state=on_state, tracker_process=tracker_process)
     else:
         loop = build_demo(scene=scene, bpm=bpm, seed=seed, predictor=predictor, imaging_delay_s=imaging_delay_s,
-                          on_volume=on_volume, on_state=on_state)
+                          on_volume=on_volume, on_state=on_state, tracker_process=tracker_process)
     stop_event = stop_event or threading.Event()
     t0 = time.monotonic()
     try:

@@ -591,8 +591,11 @@ class _ThreadedLoop:
             th.join(max(0.0, deadline - time.monotonic()))
         self._threads = []
 
-    def _tracking_workers(self, parallel: bool, instrument_step, target_step) -> tuple[dict, tuple]:
+    def _tracking_workers(self, parallel: bool, instrument_step, target_step, process_step=None) -> tuple[dict, tuple]:
         """The mailboxes (name -> LatestSlot) and thread bodies running both trackers on the newest volume.
+
+        ``process_step(item)``: the trackers run in a :class:`~echoguide.tracker_process.TrackerProcess`;
+        one thread hands it each newest volume (and waits, without the GIL, for its answers).
 
         ``parallel``: one thread per tracker, each with its own mailbox.
         Otherwise one thread runs the instrument tracker, then the target
@@ -611,6 +614,9 @@ class _ThreadedLoop:
                         step(item)
             return run
 
+        if process_step is not None:
+            slots = {"trackers": LatestSlot()}
+            return slots, (("track", drain(slots["trackers"], process_step)),)
         if parallel:
             slots = {"instrument": LatestSlot(), "target": LatestSlot()}
             return slots, (("track-instrument", drain(slots["instrument"], instrument_step)),
@@ -687,7 +693,14 @@ class RealtimeServo(_ThreadedLoop):
     :class:`LatestSlot` mailboxes (no queue anywhere); the servo state is
     guarded by one lock, held only for the short servo calls.
 
-    ``parallel_trackers``: one thread per tracker, or (False) one thread
+    ``tracker_process``: both trackers run in a child process
+    (:class:`~echoguide.tracker_process.TrackerProcess`, started by
+    :meth:`start`), one after the other on each newest volume, so their
+    Python work does not share this process' GIL with the control loop (on
+    2 cores a volume's tracking took ~16 ms in a thread against ~9 ms in a
+    process); the trackers must be picklable and the main module import-safe
+    (``if __name__ == "__main__"``), as for any spawned process.
+    ``parallel_trackers`` (threads only): one thread per tracker, or (False) one thread
     running the instrument tracker and then the target tracker on each
     volume; default parallel only with 4 or more usable CPUs (see
     :meth:`_ThreadedLoop._tracking_workers`). ``simulator_threads``: numba
@@ -713,7 +726,8 @@ class RealtimeServo(_ThreadedLoop):
                  robot: Robot | None = None, timing: PipelineTiming = PipelineTiming(),
                  on_volume: Callable | None = None, on_state: Callable | None = None,
                  history_s: float = 2.0, trace_s: float = 3600.0, parallel_trackers: bool | None = None,
-                 simulator_threads: int | None = None, simulator_nice: int = 10) -> None:
+                 simulator_threads: int | None = None, simulator_nice: int = 10,
+                 tracker_process: bool = False) -> None:
         cpus = _usable_cpus()
         if simulator_threads is not None and (not isinstance(simulator_threads, int) or simulator_threads < 1):
             raise ValueError(f"simulator_threads must be a positive int or None, got {simulator_threads!r}")
@@ -732,8 +746,11 @@ class RealtimeServo(_ThreadedLoop):
         self.on_state = on_state
         self._lock = threading.Lock()  # servo + robot
         self._init_threads()
-        self._volumes, self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step,
-                                                               self._target_step)
+        self.tracker_process = bool(tracker_process)
+        self._process = None
+        self._volumes, self._trackers = self._tracking_workers(
+            self.parallel_trackers, self._instrument_step, self._target_step,
+            self._process_step if self.tracker_process else None)
         self._instrument = None
         self._target = None
         self._t0 = 0.0
@@ -755,6 +772,12 @@ class RealtimeServo(_ThreadedLoop):
         return time.monotonic() - self._t0
 
     def start(self) -> "RealtimeServo":
+        """Start the threads (and first the tracker process, which takes a second or so)."""
+        if self.tracker_process:
+            from echoguide.tracker_process import TrackerProcess
+
+            self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
+                                           warm_up=self.rig.scene.simulate(0.0, 0).volume).start()
         self._t0 = time.monotonic()
         self.t0_unix_s = time.time()
         self._start_threads((("acquire", self._acquire), *self._trackers, ("control", self._control)))
@@ -765,6 +788,9 @@ class RealtimeServo(_ThreadedLoop):
         for slot in self._volumes.values():
             slot.close()
         self._join_threads(timeout_s)
+        if self._process is not None:
+            self._process.close()
+            self._process = None
 
     def _wrist_at(self, t_s: float) -> np.ndarray:
         with self._lock:
@@ -802,9 +828,18 @@ class RealtimeServo(_ThreadedLoop):
                 self.on_volume(sim.volume, sim.truth, self.t0_unix_s + t_acq)
             n += 1
 
+    def _process_step(self, item) -> None:
+        for kind, pose in self._process.track(item[0]):
+            if kind == "instrument":
+                self._use_instrument(item, pose)
+            else:
+                self._use_target(item, pose)
+
     def _instrument_step(self, item):
+        return self._use_instrument(item, self.instrument_tracker.update(item[0]))
+
+    def _use_instrument(self, item, pose):
         volume, truth, t_acq, t_recv = item
-        pose = self.instrument_tracker.update(volume)
         self._instrument = pose
         w = self._wrist_at(t_acq)
         with self._lock:
@@ -815,9 +850,11 @@ class RealtimeServo(_ThreadedLoop):
         return pose
 
     def _target_step(self, item, instrument_pose) -> None:
-        volume, truth, t_acq, t_recv = item
         exclude = instrument_pose if instrument_pose is not None else self._instrument
-        pose = self.target_tracker.update(volume, exclude=exclude)
+        self._use_target(item, self.target_tracker.update(item[0], exclude=exclude))
+
+    def _use_target(self, item, pose) -> None:
+        volume, truth, t_acq, t_recv = item
         self._target = pose
         t_done = self.now()
         with self._lock:
@@ -977,12 +1014,15 @@ class RealtimeTracking(_ThreadedLoop):
 
     Latencies are measured from a volume's arrival: the sender's clock is
     not ours, so the scanner's own delay is not included.
-    ``parallel_trackers`` as for :class:`RealtimeServo`.
+    ``parallel_trackers`` and ``tracker_process`` as for :class:`RealtimeServo`;
+    ``warm_up``: a volume the tracker process tracks once before :meth:`start`
+    returns (its kernels load then, not on the first streamed volume).
     """
 
     def __init__(self, source, *, instrument_tracker, target_tracker, on_volume: Callable | None = None,
                  on_state: Callable | None = None, max_results: int = 200_000,
-                 parallel_trackers: bool | None = None) -> None:
+                 parallel_trackers: bool | None = None, tracker_process: bool = False,
+                 warm_up=None) -> None:
         self.parallel_trackers = _usable_cpus() >= 4 if parallel_trackers is None else bool(parallel_trackers)
         self.source = source
         self.instrument_tracker = instrument_tracker
@@ -990,8 +1030,12 @@ class RealtimeTracking(_ThreadedLoop):
         self.on_volume = on_volume
         self.on_state = on_state
         self._init_threads()
-        self._volumes, self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step,
-                                                               self._target_step)
+        self.tracker_process = bool(tracker_process)
+        self._warm_up = warm_up
+        self._process = None
+        self._volumes, self._trackers = self._tracking_workers(
+            self.parallel_trackers, self._instrument_step, self._target_step,
+            self._process_step if self.tracker_process else None)
         self._instrument = None
         self._target = None
         self._lock = threading.Lock()
@@ -1001,6 +1045,13 @@ class RealtimeTracking(_ThreadedLoop):
         self._unix0 = time.time()
 
     def start(self) -> "RealtimeTracking":
+        """Start the threads (first the tracker process, with ``tracker_process``; ``warm_up``: a volume
+        it tracks once before the clock starts)."""
+        if self.tracker_process:
+            from echoguide.tracker_process import TrackerProcess
+
+            self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
+                                           warm_up=self._warm_up).start()
         self._perf0, self._unix0 = time.perf_counter(), time.time()
         self._start_threads((("receive", self._receive), *self._trackers))
         return self
@@ -1011,6 +1062,9 @@ class RealtimeTracking(_ThreadedLoop):
         for slot in self._volumes.values():
             slot.close()
         self._join_threads(timeout_s)
+        if self._process is not None:
+            self._process.close()
+            self._process = None
 
     def _receive(self) -> None:
         for item in self.source.received_volumes():
@@ -1039,9 +1093,18 @@ class RealtimeTracking(_ThreadedLoop):
                                "normal": target.normal.tolist() if target.found else None, "status": target.status}
         self.on_state(state)
 
+    def _process_step(self, item) -> None:
+        for kind, pose in self._process.track(item[0]):
+            if kind == "instrument":
+                self._use_instrument(item, pose)
+            else:
+                self._use_target(item, pose)
+
     def _instrument_step(self, item):
+        return self._use_instrument(item, self.instrument_tracker.update(item[0]))
+
+    def _use_instrument(self, item, pose):
         volume, t = item
-        pose = self.instrument_tracker.update(volume)
         self._instrument = pose
         with self._lock:
             self._results.append(("instrument", t, t, time.perf_counter() - self._perf0, pose.found))
@@ -1049,9 +1112,11 @@ class RealtimeTracking(_ThreadedLoop):
         return pose
 
     def _target_step(self, item, instrument_pose) -> None:
-        volume, t = item
         exclude = instrument_pose if instrument_pose is not None else self._instrument
-        pose = self.target_tracker.update(volume, exclude=exclude)
+        self._use_target(item, self.target_tracker.update(item[0], exclude=exclude))
+
+    def _use_target(self, item, pose) -> None:
+        volume, t = item
         self._target = pose
         with self._lock:
             self._results.append(("target", t, t, time.perf_counter() - self._perf0, pose.found))

@@ -1,0 +1,116 @@
+"""TrackerProcess: the real trackers give the same poses in the child; failures surface in the parent, bounded."""
+
+from __future__ import annotations
+
+import os
+import time
+from multiprocessing import shared_memory
+
+import numpy as np
+import pytest
+
+from echoguide.tracker_process import TrackerProcess, TrackerProcessError
+from echoguide.volume import Volume
+
+
+class _Echo:
+    """A picklable stand-in tracker: reports the volume's sum and shape, or misbehaves on request."""
+
+    def __init__(self, mode: str = "ok") -> None:
+        self.mode = mode
+        self.calls = 0
+
+    def update(self, volume, exclude=None):
+        self.calls += 1
+        if self.mode == "raise" and self.calls == 2:
+            raise ValueError("bad volume")
+        if self.mode == "hang":
+            time.sleep(30.0)
+        if self.mode == "die":
+            os._exit(3)
+        return {"sum": int(volume.voxels.sum()), "shape": volume.voxels.shape, "t": volume.timestamp_s,
+                "calls": self.calls, "exclude": exclude}
+
+    def reset(self) -> None:
+        self.calls = 0
+
+
+def _volume(shape=(4, 5, 6), value=1, t=0.0) -> Volume:
+    return Volume(np.full(shape, value, dtype=np.uint8), np.eye(4), timestamp_s=t, frame_index=0)
+
+
+def test_both_results_arrive_in_order_and_state_stays_in_the_child():
+    with TrackerProcess(_Echo(), _Echo(), warm_up=_volume()) as proc:
+        for n in range(3):
+            (k1, a), (k2, b) = proc.track(_volume(value=n + 1, t=0.04 * n))
+            assert (k1, k2) == ("instrument", "target")
+            assert a["sum"] == 120 * (n + 1) and a["t"] == pytest.approx(0.04 * n)
+            assert a["calls"] == n + 1  # warm-up then reset: the child's tracker counts from the first volume
+            assert b["exclude"] == a  # the target excludes the same volume's instrument pose
+        # a larger volume replaces the shared block
+        (_, a), _ = proc.track(_volume(shape=(20, 30, 40), value=2))
+        assert a["sum"] == 2 * 20 * 30 * 40 and a["shape"] == (20, 30, 40)
+        name = proc._shm.name
+    assert not proc.running
+    with pytest.raises(FileNotFoundError):  # the parent unlinked it
+        shared_memory.SharedMemory(name=name)
+    proc.close()  # idempotent
+
+
+def test_a_tracker_exception_is_raised_in_the_parent():
+    with TrackerProcess(_Echo("raise"), _Echo()) as proc:
+        list(proc.track(_volume()))
+        with pytest.raises(TrackerProcessError, match="ValueError: bad volume"):
+            list(proc.track(_volume()))
+        assert proc.running  # the child survives a failed volume
+        assert len(list(proc.track(_volume()))) == 2
+
+
+def test_a_hung_tracker_times_out():
+    with TrackerProcess(_Echo("hang"), _Echo(), reply_timeout_s=0.5) as proc:
+        t0 = time.monotonic()
+        with pytest.raises(TrackerProcessError, match="did not answer"):
+            list(proc.track(_volume()))
+        assert time.monotonic() - t0 < 5.0
+    assert not proc.running  # close() terminated it
+
+
+def test_a_dead_child_is_reported():
+    with TrackerProcess(_Echo("die"), _Echo()) as proc:
+        with pytest.raises(TrackerProcessError, match="died"):
+            list(proc.track(_volume()))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="positive"):
+        TrackerProcess(_Echo(), _Echo(), reply_timeout_s=0.0)
+    with pytest.raises(RuntimeError, match="not running"):
+        list(TrackerProcess(_Echo(), _Echo()).track(_volume()))
+
+
+def test_real_trackers_give_the_same_poses_in_the_child():
+    from echoguide.pipeline import servo_heart_rig
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.target import TargetTracker
+
+    rig = servo_heart_rig(bpm=60.0, seed=1)
+    volumes = [rig.scene.simulate(0.04 * i, i).volume for i in range(6)]
+
+    def trackers():
+        return InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)), TargetTracker()
+
+    itrack, ttrack = trackers()
+    here = []
+    for v in volumes:
+        p = itrack.update(v)
+        here.append((p, ttrack.update(v, exclude=p)))
+    with TrackerProcess(*trackers(), warm_up=volumes[0]) as proc:
+        there = [tuple(pose for _, pose in proc.track(v)) for v in volumes]
+    for (pi, ti), (pc, tc) in zip(here, there):
+        assert pi.status == pc.status and ti.status == tc.status
+        if pi.found:
+            np.testing.assert_array_equal(pi.us_from_instr, pc.us_from_instr)
+        if ti.found:
+            np.testing.assert_array_equal(ti.position_mm, tc.position_mm)
+    # the comparison covers found poses of both (the target is found in 3 of these first 6 volumes)
+    assert sum(p.found for p, _ in there) >= 5 and sum(t.found for _, t in there) >= 3

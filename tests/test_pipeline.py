@@ -125,7 +125,7 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
                        target_tracker=TargetTracker(), on_state=on_state, parallel_trackers=parallel,
                        simulator_threads=1, tracker_process=mode == "tracker-process")
     with rt:
-        child = rt._process.pid if rt.tracker_process else None
+        child = rt._process.pids[0] if rt.tracker_process else None
         assert done.wait(60.0), "no registered target state within 60 s"
         threads = {th.name: th for th in threading.enumerate()}
         names = set(threads)

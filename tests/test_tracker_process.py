@@ -57,6 +57,19 @@ def test_both_results_arrive_in_order_and_state_stays_in_the_child():
     proc.close()  # idempotent
 
 
+def test_parallel_children_track_the_same_volume_at_once():
+    with TrackerProcess(_Echo(), _Echo(), parallel=True, warm_up=_volume()) as proc:
+        assert len(set(proc.pids)) == 2
+        for n in range(3):
+            got = dict(proc.track(_volume(value=n + 1), exclude={"previous": n}))
+            assert set(got) == {"instrument", "target"}
+            assert got["instrument"]["sum"] == got["target"]["sum"] == 120 * (n + 1)
+            assert got["target"]["exclude"] == {"previous": n}  # the caller's pose, not this volume's
+            assert got["instrument"]["exclude"] is None
+        assert set(proc.last_compute_s) == {"instrument", "target"}
+    assert not proc.running
+
+
 def test_a_tracker_exception_is_raised_in_the_parent():
     with TrackerProcess(_Echo("raise"), _Echo()) as proc:
         list(proc.track(_volume()))
@@ -75,8 +88,9 @@ def test_a_hung_tracker_times_out():
     assert not proc.running  # close() terminated it
 
 
-def test_a_dead_child_is_reported():
-    with TrackerProcess(_Echo("die"), _Echo()) as proc:
+@pytest.mark.parametrize("parallel", [False, True])
+def test_a_dead_child_is_reported(parallel):
+    with TrackerProcess(_Echo(), _Echo("die"), parallel=parallel) as proc:
         with pytest.raises(TrackerProcessError, match="died"):
             list(proc.track(_volume()))
 

@@ -646,6 +646,13 @@ class _ThreadedLoop:
         self.stop()
 
 
+def _default_parallel(parallel_trackers: bool | None, tracker_process: bool, cpus: int) -> bool:
+    """One worker per tracker? Processes: yes (no shared GIL); threads: only with 4 or more CPUs."""
+    if parallel_trackers is not None:
+        return bool(parallel_trackers)
+    return bool(tracker_process) or cpus >= 4
+
+
 def _percentiles(values_ms) -> dict:
     v = np.asarray(values_ms, dtype=float)
     if not v.size:
@@ -693,17 +700,21 @@ class RealtimeServo(_ThreadedLoop):
     :class:`LatestSlot` mailboxes (no queue anywhere); the servo state is
     guarded by one lock, held only for the short servo calls.
 
-    ``tracker_process``: both trackers run in a child process
+    ``tracker_process``: the trackers run in child processes
     (:class:`~echoguide.tracker_process.TrackerProcess`, started by
-    :meth:`start`), one after the other on each newest volume, so their
-    Python work does not share this process' GIL with the control loop (on
-    2 cores a volume's tracking took ~16 ms in a thread against ~9 ms in a
-    process); the trackers must be picklable and the main module import-safe
-    (``if __name__ == "__main__"``), as for any spawned process.
-    ``parallel_trackers`` (threads only): one thread per tracker, or (False) one thread
-    running the instrument tracker and then the target tracker on each
-    volume; default parallel only with 4 or more usable CPUs (see
-    :meth:`_ThreadedLoop._tracking_workers`). ``simulator_threads``: numba
+    :meth:`start`), so their Python work does not share this process' GIL
+    with the control loop; the trackers must be picklable and the main
+    module import-safe (``if __name__ == "__main__"``), as for any spawned
+    process. ``parallel_trackers``: one worker per tracker on each newest
+    volume (the target then excludes the newest instrument pose known, from
+    an earlier volume), or (False) one worker running the instrument tracker
+    and then the target tracker with that volume's pose excluded. Default:
+    parallel with processes, and with threads only on 4 or more usable CPUs
+    (parallel threads fight over the GIL: see
+    :meth:`_ThreadedLoop._tracking_workers`). Measured on 2 cores, demo,
+    receive to pose median / p99: threads one after the other 12 / 22-28 ms,
+    one process 10-11 / 18-35 ms, a process per tracker 8.7 / 17-24 ms.
+    ``simulator_threads``: numba
     threads of the acquisition thread's simulator (default all usable
     CPUs but one, at least 1). ``simulator_nice``: on Linux the
     acquisition thread (and the numba threads it starts) runs at this
@@ -731,7 +742,7 @@ class RealtimeServo(_ThreadedLoop):
         cpus = _usable_cpus()
         if simulator_threads is not None and (not isinstance(simulator_threads, int) or simulator_threads < 1):
             raise ValueError(f"simulator_threads must be a positive int or None, got {simulator_threads!r}")
-        self.parallel_trackers = cpus >= 4 if parallel_trackers is None else bool(parallel_trackers)
+        self.parallel_trackers = _default_parallel(parallel_trackers, tracker_process, cpus)
         if not isinstance(simulator_nice, int) or not 0 <= simulator_nice <= 19:
             raise ValueError(f"simulator_nice must be an int in [0, 19], got {simulator_nice!r}")
         self.simulator_threads = max(1, cpus - 1) if simulator_threads is None else simulator_threads
@@ -777,6 +788,7 @@ class RealtimeServo(_ThreadedLoop):
             from echoguide.tracker_process import TrackerProcess
 
             self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
+                                           parallel=self.parallel_trackers,
                                            warm_up=self.rig.scene.simulate(0.0, 0).volume).start()
         self._t0 = time.monotonic()
         self.t0_unix_s = time.time()
@@ -829,7 +841,7 @@ class RealtimeServo(_ThreadedLoop):
             n += 1
 
     def _process_step(self, item) -> None:
-        for kind, pose in self._process.track(item[0]):
+        for kind, pose in self._process.track(item[0], exclude=self._instrument):
             if kind == "instrument":
                 self._use_instrument(item, pose)
             else:
@@ -1023,7 +1035,7 @@ class RealtimeTracking(_ThreadedLoop):
                  on_state: Callable | None = None, max_results: int = 200_000,
                  parallel_trackers: bool | None = None, tracker_process: bool = False,
                  warm_up=None) -> None:
-        self.parallel_trackers = _usable_cpus() >= 4 if parallel_trackers is None else bool(parallel_trackers)
+        self.parallel_trackers = _default_parallel(parallel_trackers, tracker_process, _usable_cpus())
         self.source = source
         self.instrument_tracker = instrument_tracker
         self.target_tracker = target_tracker
@@ -1051,7 +1063,7 @@ class RealtimeTracking(_ThreadedLoop):
             from echoguide.tracker_process import TrackerProcess
 
             self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
-                                           warm_up=self._warm_up).start()
+                                           parallel=self.parallel_trackers, warm_up=self._warm_up).start()
         self._perf0, self._unix0 = time.perf_counter(), time.time()
         self._start_threads((("receive", self._receive), *self._trackers))
         return self
@@ -1094,7 +1106,7 @@ class RealtimeTracking(_ThreadedLoop):
         self.on_state(state)
 
     def _process_step(self, item) -> None:
-        for kind, pose in self._process.track(item[0]):
+        for kind, pose in self._process.track(item[0], exclude=self._instrument):
             if kind == "instrument":
                 self._use_instrument(item, pose)
             else:

@@ -1,4 +1,4 @@
-"""Both trackers in a child process, fed the newest volume through shared memory.
+"""The trackers in child processes, fed the newest volume through shared memory.
 
 Why a process. The trackers are numba kernels glued by Python (about 3800
 Python-level calls per volume for both). In the live loop their Python parts
@@ -6,14 +6,17 @@ share the GIL with the 1 kHz control loop, the simulator and the web server:
 on the demo's 2-core machine a volume took 15.6 ms median (19.8 ms p90) in
 the tracking thread, while the same trackers on the same volumes took 8.2 ms
 (9.2 ms p90) in a separate process with the whole demo running beside it.
-A child process has its own GIL.
+A child process has its own GIL. With ``parallel=True`` each tracker has its
+own child and both work on a volume at once (8.7 ms median from a volume's
+arrival to its poses in the demo, against 10-11 ms for one child running both).
 
-Protocol (one :class:`multiprocessing.connection.Connection`, spawn
+Protocol (one :class:`multiprocessing.connection.Connection` per child, spawn
 context): the parent copies a volume's voxels into a shared-memory block and
-sends ``("track", shape, dtype, us_from_ijk, timestamp_s, frame_index)``;
-the child copies them out (its trackers may keep the volume), runs the
-instrument tracker, sends ``("instrument", pose)``, runs the target tracker
-with that pose excluded, and sends ``("target", pose)``. The parent sends
+sends ``("track", shape, dtype, us_from_ijk, timestamp_s, frame_index,
+exclude)``; the child copies them out (its trackers may keep the volume), runs the
+instrument tracker (if it has one), sends ``("instrument", pose, (wall_s, cpu_s))``, runs the
+target tracker (if it has one) with that pose (or ``exclude``) excluded, and sends ``("target", pose, (wall_s,
+cpu_s))`` (:attr:`TrackerProcess.last_compute_s`). The parent sends
 the next volume only after both answers, so the block is never written
 while the child reads it. A larger volume replaces the block (``("shm",
 name, size)``). A tracker exception travels back as ``("error", text)``
@@ -29,8 +32,10 @@ import logging
 import multiprocessing
 import os
 import pickle
+import time
 import traceback
 from collections.abc import Iterator
+from multiprocessing import connection as mp_connection
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -47,103 +52,129 @@ class TrackerProcessError(RuntimeError):
 
 
 class TrackerProcess:
-    """Run ``instrument_tracker`` then ``target_tracker`` on each volume in a child process.
+    """Run ``instrument_tracker`` and ``target_tracker`` on each volume in child processes.
 
     Parameters
     ----------
     instrument_tracker, target_tracker
         Picklable trackers (``update(volume)``, ``update(volume, exclude=pose)``,
-        ``reset()``); the child works on copies, their state stays in the child.
+        ``reset()``); the children work on copies, their state stays there.
+    parallel : bool
+        False: one child runs the instrument tracker and then the target
+        tracker with that pose excluded. True: one child per tracker, both on
+        the same volume at once; the target then excludes the ``exclude`` pose
+        passed to :meth:`track` (the newest instrument pose the caller has).
     warm_up : Volume, optional
-        Tracked once in the child before :meth:`start` returns, then the
+        Tracked once in each child before :meth:`start` returns, then the
         trackers are reset: numba kernels are loaded before the clock starts.
     start_timeout_s : float
-        Bound on the child's start-up (imports, kernel loading, warm-up).
+        Bound on a child's start-up (imports, kernel loading, warm-up).
     reply_timeout_s : float
         Bound on each answer; a whole-volume re-detection takes ~0.1-0.3 s.
     """
 
-    def __init__(self, instrument_tracker, target_tracker, *, warm_up: Volume | None = None,
-                 start_timeout_s: float = 120.0, reply_timeout_s: float = 10.0) -> None:
+    def __init__(self, instrument_tracker, target_tracker, *, parallel: bool = False,
+                 warm_up: Volume | None = None, start_timeout_s: float = 120.0, reply_timeout_s: float = 10.0) -> None:
         if not (start_timeout_s > 0 and reply_timeout_s > 0):
             raise ValueError("start_timeout_s and reply_timeout_s must be positive")
-        self._blob = pickle.dumps((instrument_tracker, target_tracker, warm_up))
+        self.parallel = bool(parallel)
+        if self.parallel:
+            self._blobs = [pickle.dumps((instrument_tracker, None, warm_up)),
+                           pickle.dumps((None, target_tracker, warm_up))]
+        else:
+            self._blobs = [pickle.dumps((instrument_tracker, target_tracker, warm_up))]
         self.start_timeout_s = float(start_timeout_s)
         self.reply_timeout_s = float(reply_timeout_s)
-        self._proc = None
-        self._conn = None
+        self._children: list[tuple] = []  # (process, connection)
         self._shm: shared_memory.SharedMemory | None = None
+        self.last_compute_s: dict[str, tuple[float, float]] = {}
+        """Per tracker, the newest volume's (wall, CPU) seconds in its child."""
 
     @property
     def running(self) -> bool:
-        return self._proc is not None and self._proc.is_alive()
+        return bool(self._children) and all(p.is_alive() for p, _ in self._children)
 
     @property
-    def pid(self) -> int | None:
-        return None if self._proc is None else self._proc.pid
+    def pids(self) -> tuple[int, ...]:
+        return tuple(p.pid for p, _ in self._children)
 
-    def start(self) -> "TrackerProcess":
-        """Start the child and wait until it is ready (raises :class:`TrackerProcessError`)."""
-        if self._proc is not None:
+    def start(self) -> TrackerProcess:
+        """Start the children and wait until they are ready (raises :class:`TrackerProcessError`)."""
+        if self._children:
             raise RuntimeError("TrackerProcess already started")
         ctx = multiprocessing.get_context("spawn")  # never fork a process that runs threads
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, self._blob, os.getpid()), name="echoguide-trackers",
-                                 daemon=True)
-        self._proc.start()
-        child.close()
         try:
-            kind, _ = self._receive(self.start_timeout_s, "start")
+            for i, blob in enumerate(self._blobs):
+                conn, child = ctx.Pipe()
+                proc = ctx.Process(target=_serve, args=(child, blob, os.getpid()), daemon=True,
+                                   name=f"echoguide-trackers-{i}")
+                proc.start()
+                child.close()
+                self._children.append((proc, conn))
+            for proc, conn in self._children:
+                kind, _, _ = self._receive(proc, conn, self.start_timeout_s, "start")
+                if kind != "ready":
+                    raise TrackerProcessError(f"tracker process sent {kind!r} instead of 'ready'")
         except BaseException:
             self.close()
             raise
-        if kind != "ready":
-            self.close()
-            raise TrackerProcessError(f"tracker process sent {kind!r} instead of 'ready'")
         return self
 
-    def track(self, volume: Volume) -> Iterator[tuple[str, object]]:
-        """Send one volume; yields ``("instrument", pose)`` and then ``("target", pose)`` as they arrive.
+    def track(self, volume: Volume, exclude=None) -> Iterator[tuple[str, object]]:
+        """Send one volume; yields ``("instrument", pose)`` and ``("target", pose)`` as they arrive.
 
-        Consume both before the next call (the shared block is reused).
+        Sequential children answer in that order; parallel ones in either.
+        ``exclude``: with ``parallel``, the instrument pose the target tracker
+        excludes. Consume both answers before the next call (the shared
+        block is reused).
         """
-        if self._conn is None:
+        if not self._children:
             raise RuntimeError("TrackerProcess is not running; call start()")
         data = np.ascontiguousarray(volume.voxels)
         if self._shm is None or self._shm.size < data.nbytes:
             self._replace_block(max(data.nbytes, 1))
         np.ndarray(data.shape, data.dtype, buffer=self._shm.buf)[...] = data
-        self._send(("track", data.shape, data.dtype.str, np.asarray(volume.us_from_ijk, dtype=float),
-                    float(volume.timestamp_s), int(volume.frame_index)))
-        for expected in ("instrument", "target"):
-            kind, payload = self._receive(self.reply_timeout_s, expected)
-            if kind != expected:
-                raise TrackerProcessError(f"tracker process sent {kind!r}, expected {expected!r}")
-            yield kind, payload
+        msg = ("track", data.shape, data.dtype.str, np.asarray(volume.us_from_ijk, dtype=float),
+               float(volume.timestamp_s), int(volume.frame_index), exclude if self.parallel else None)
+        for proc, conn in self._children:
+            self._send(conn, msg)
+        if not self.parallel:
+            (proc, conn), = self._children
+            for expected in ("instrument", "target"):
+                yield self._answer(proc, conn, expected)
+            return
+        waiting = {conn: (proc, name) for (proc, conn), name in zip(self._children, ("instrument", "target"))}
+        deadline = time.monotonic() + self.reply_timeout_s
+        while waiting:
+            ready = mp_connection.wait(list(waiting), max(0.0, deadline - time.monotonic()))
+            if not ready:
+                raise TrackerProcessError(f"tracker process did not answer ({', '.join(n for _, n in waiting.values())})"
+                                          f" within {self.reply_timeout_s:g} s")
+            for conn in ready:
+                proc, name = waiting.pop(conn)
+                yield self._answer(proc, conn, name)
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Stop the child (politely, then by force) and free the shared block. Idempotent."""
-        if self._conn is not None:
+        """Stop the children (politely, then by force) and free the shared block. Idempotent."""
+        for _, conn in self._children:
             try:
-                self._conn.send(("stop",))
+                conn.send(("stop",))
             except (OSError, ValueError):
                 pass
-        if self._proc is not None:
-            self._proc.join(timeout_s)
-            if self._proc.is_alive():
+        for proc, conn in self._children:
+            proc.join(timeout_s)
+            if proc.is_alive():
                 logger.warning("tracker process did not stop in %.1f s; terminating it", timeout_s)
-                self._proc.terminate()
-                self._proc.join(timeout_s)
-            self._proc = None
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
+                proc.terminate()
+                proc.join(timeout_s)
+            conn.close()
+        self._children = []
         if self._shm is not None:
             self._shm.close()
             self._shm.unlink()
             self._shm = None
 
-    def __enter__(self) -> "TrackerProcess":
+    def __enter__(self) -> TrackerProcess:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -153,28 +184,37 @@ class TrackerProcess:
     def _replace_block(self, size: int) -> None:
         old = self._shm
         self._shm = shared_memory.SharedMemory(create=True, size=size)
-        self._send(("shm", self._shm.name, size))
+        for _, conn in self._children:
+            self._send(conn, ("shm", self._shm.name, size))
         if old is not None:
             old.close()
             old.unlink()
 
-    def _send(self, msg) -> None:
+    @staticmethod
+    def _send(conn, msg) -> None:
         try:
-            self._conn.send(msg)
+            conn.send(msg)
         except (OSError, ValueError) as exc:
             raise TrackerProcessError(f"tracker process unreachable: {exc}") from exc
 
-    def _receive(self, timeout_s: float, what: str):
+    def _answer(self, proc, conn, expected: str):
+        kind, payload, timing = self._receive(proc, conn, self.reply_timeout_s, expected)
+        if kind != expected:
+            raise TrackerProcessError(f"tracker process sent {kind!r}, expected {expected!r}")
+        self.last_compute_s[kind] = timing
+        return kind, payload
+
+    @staticmethod
+    def _receive(proc, conn, timeout_s: float, what: str):
         try:
-            if not self._conn.poll(timeout_s):
+            if not conn.poll(timeout_s):
                 raise TrackerProcessError(f"tracker process did not answer ({what}) within {timeout_s:g} s")
-            msg = self._conn.recv()
+            msg = conn.recv()
         except (EOFError, OSError) as exc:
-            code = None if self._proc is None else self._proc.exitcode
-            raise TrackerProcessError(f"tracker process died ({what}; exit code {code})") from exc
+            raise TrackerProcessError(f"tracker process died ({what}; exit code {proc.exitcode})") from exc
         if msg[0] == "error":
             raise TrackerProcessError(f"tracker failed in the tracker process:\n{msg[1]}")
-        return msg[0], msg[1] if len(msg) > 1 else None
+        return msg[0], msg[1] if len(msg) > 1 else None, msg[2] if len(msg) > 2 else None
 
 
 def _serve(conn, blob: bytes, parent_pid: int) -> None:
@@ -183,9 +223,12 @@ def _serve(conn, blob: bytes, parent_pid: int) -> None:
     try:
         itrack, ttrack, warm_up = pickle.loads(blob)
         if warm_up is not None:
-            ttrack.update(warm_up, exclude=itrack.update(warm_up))
-            itrack.reset()
-            ttrack.reset()
+            pose = itrack.update(warm_up) if itrack is not None else None
+            if ttrack is not None:
+                ttrack.update(warm_up, exclude=pose)
+            for tracker in (itrack, ttrack):
+                if tracker is not None:
+                    tracker.reset()
         conn.send(("ready", os.getpid()))
         while True:
             if not conn.poll(1.0):
@@ -202,13 +245,18 @@ def _serve(conn, blob: bytes, parent_pid: int) -> None:
                 # resource tracker, so attaching here registers nothing new)
                 shm = shared_memory.SharedMemory(name=msg[1])
                 continue
-            _, shape, dtype, us_from_ijk, t_s, frame_index = msg
+            _, shape, dtype, us_from_ijk, t_s, frame_index, exclude = msg
             try:
                 voxels = np.ndarray(shape, np.dtype(dtype), buffer=shm.buf).copy()
                 volume = Volume(voxels, us_from_ijk, timestamp_s=t_s, frame_index=frame_index)
-                pose = itrack.update(volume)
-                conn.send(("instrument", pose))
-                conn.send(("target", ttrack.update(volume, exclude=pose)))
+                if itrack is not None:
+                    w0, c0 = time.perf_counter(), time.thread_time()
+                    exclude = itrack.update(volume)
+                    conn.send(("instrument", exclude, (time.perf_counter() - w0, time.thread_time() - c0)))
+                if ttrack is not None:
+                    w0, c0 = time.perf_counter(), time.thread_time()
+                    target = ttrack.update(volume, exclude=exclude)
+                    conn.send(("target", target, (time.perf_counter() - w0, time.thread_time() - c0)))
             except Exception:
                 conn.send(("error", traceback.format_exc()))
     except (EOFError, OSError, KeyboardInterrupt):

@@ -308,7 +308,8 @@ def _registration_error(est, T_true, target_us) -> tuple[float, float, float]:
     p = np.array([0.0, 0.0, 48.0])
     d_mm = float(np.linalg.norm(geometry.apply_transform(T, p) - geometry.apply_transform(T_true, p)))
     pts = np.asarray(target_us, dtype=float) + WORKSPACE_RADIUS_MM * np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])
-    ws_mm = float(np.linalg.norm(geometry.apply_transform(T, pts) - geometry.apply_transform(T_true, pts), axis=1).max())
+    diff = geometry.apply_transform(T, pts) - geometry.apply_transform(T_true, pts)
+    ws_mm = float(np.linalg.norm(diff, axis=1).max())
     return d_mm, math.degrees(geometry.rotation_angle_rad(T[:3, :3], T_true[:3, :3])), ws_mm
 
 

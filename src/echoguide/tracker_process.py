@@ -148,8 +148,8 @@ class TrackerProcess:
         while waiting:
             ready = mp_connection.wait(list(waiting), max(0.0, deadline - time.monotonic()))
             if not ready:
-                raise TrackerProcessError(f"tracker process did not answer ({', '.join(n for _, n in waiting.values())})"
-                                          f" within {self.reply_timeout_s:g} s")
+                names = ", ".join(n for _, n in waiting.values())
+                raise TrackerProcessError(f"tracker process did not answer ({names}) within {self.reply_timeout_s:g} s")
             for conn in ready:
                 proc, name = waiting.pop(conn)
                 yield self._answer(proc, conn, name)

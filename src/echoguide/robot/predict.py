@@ -675,11 +675,20 @@ class FourierEKF(_FourierBase):
         tt = t - t[-1]
         A = np.column_stack([np.ones_like(tt), tt])
         trend = np.linalg.lstsq(A, y, rcond=None)[0]  # (2, 3): value at t_end, slope
-        y = y - A @ trend
-        f = _search_rate(t, y, self.n_harmonics, 1.5)
-        if f is None:
+        # with and without the trend, the model that fits better (irregular beats give a spurious
+        # slope, and taking it out then degrades the fit)
+        best = None
+        for y_c, offset in ((y, None), (y - A @ trend, trend[0])):
+            f = _search_rate(t, y_c, self.n_harmonics, 1.5)
+            if f is None:
+                continue
+            rms = _ls_fit(f * tt, y_c, min(4, self.n_harmonics), self.measurement_noise_mm)[1]
+            if best is None or rms < best[0]:
+                best = (rms, f, y_c, offset)
+        if best is None:
             return False
-        return self._init_from_fit(f * tt, y, t[-1], f, offset_mm=trend[0])
+        _, f, y, offset = best
+        return self._init_from_fit(f * tt, y, t[-1], f, offset_mm=offset)
 
     def _init_from_fit(self, theta, y, t_end, f, offset_mm=None):
         nh = self.n_harmonics

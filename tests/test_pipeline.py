@@ -145,6 +145,10 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
     assert m["latency_ms_median"] >= 30.0  # at least the modelled imaging delay
     assert math.isfinite(m["tip_error_rms_mm"])
     assert set(m["found_fraction"]) == {"instrument", "target"} and m["found_fraction"]["target"] > 0.5
+    if mode == "tracker-process":  # each tracker's own time in its process
+        assert all(m["tracker_compute_ms"][k]["median"] > 0 for k in ("instrument", "target"))
+    else:
+        assert m["tracker_compute_ms"] is None
 
 
 def _pid_alive(pid: int) -> bool:

@@ -576,6 +576,8 @@ class _ThreadedLoop:
     """Named worker threads that stop together: the first one to fail stops the rest (``failed``)."""
 
     def _init_threads(self) -> None:
+        self._compute_ms = {"instrument": collections.deque(maxlen=10_000), "target": collections.deque(maxlen=10_000)}
+        self._compute_lock = threading.Lock()  # a deque cannot be copied while another thread appends
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._errors: list[BaseException] = []
@@ -624,6 +626,24 @@ class _ThreadedLoop:
                            ("track-target", drain(slots["target"], lambda item: target_step(item, None))))
         slots = {"trackers": LatestSlot()}
         return slots, (("track", drain(slots["trackers"], lambda item: target_step(item, instrument_step(item)))),)
+
+    def _process_step(self, item) -> None:
+        """Track one volume in the tracker process(es); use each pose as it arrives."""
+        for kind, pose in self._process.track(item[0], exclude=self._instrument):
+            if kind == "instrument":
+                self._use_instrument(item, pose)
+            else:
+                self._use_target(item, pose)
+            with self._compute_lock:
+                self._compute_ms[kind].append(1e3 * self._process.last_compute_s[kind][0])
+
+    def _compute_percentiles(self) -> dict | None:
+        """Per tracker, median and p99 (ms) of its compute time in the tracker process (None with threads)."""
+        if not self.tracker_process:
+            return None
+        with self._compute_lock:
+            held = {k: list(v) for k, v in self._compute_ms.items()}
+        return {k: _percentiles(v) for k, v in held.items()}
 
     @property
     def failed(self) -> BaseException | None:
@@ -841,13 +861,6 @@ class RealtimeServo(_ThreadedLoop):
                 self.on_volume(sim.volume, sim.truth, self.t0_unix_s + t_acq)
             n += 1
 
-    def _process_step(self, item) -> None:
-        for kind, pose in self._process.track(item[0], exclude=self._instrument):
-            if kind == "instrument":
-                self._use_instrument(item, pose)
-            else:
-                self._use_target(item, pose)
-
     def _instrument_step(self, item):
         return self._use_instrument(item, self.instrument_tracker.update(item[0]))
 
@@ -964,6 +977,8 @@ class RealtimeServo(_ThreadedLoop):
         tracker. ``tip_error_rms_mm``: over the last ``window_s``;
         ``tip_error_rms_mm_all`` / ``tip_error_max_mm_all``: over the run
         from ``settle_s`` on (registration and the first approach excluded).
+        ``tracker_compute_ms``: with ``tracker_process``, each tracker's own
+        time per volume in its process (median, p99), else None.
         """
         with self._metrics_lock:
             results = list(self._results)
@@ -986,7 +1001,8 @@ class RealtimeServo(_ThreadedLoop):
                 "tip_error_rms_mm_all": float(np.sqrt(np.mean(settled ** 2))) if settled.size else None,
                 "tip_error_max_mm_all": float(settled.max()) if settled.size else None,
                 "registered": bool(self.servo.registered),
-                "control_overruns": self.control_overruns}
+                "control_overruns": self.control_overruns,
+                "tracker_compute_ms": self._compute_percentiles()}
 
     def traces(self) -> dict:
         """The run's logs as arrays, for plots and reports.
@@ -1106,13 +1122,6 @@ class RealtimeTracking(_ThreadedLoop):
                                "normal": target.normal.tolist() if target.found else None, "status": target.status}
         self.on_state(state)
 
-    def _process_step(self, item) -> None:
-        for kind, pose in self._process.track(item[0], exclude=self._instrument):
-            if kind == "instrument":
-                self._use_instrument(item, pose)
-            else:
-                self._use_target(item, pose)
-
     def _instrument_step(self, item):
         return self._use_instrument(item, self.instrument_tracker.update(item[0]))
 
@@ -1148,7 +1157,7 @@ class RealtimeTracking(_ThreadedLoop):
         return {"frames": self.frames, "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
                 "latency_ms_median": lat["median"], "latency_ms_p99": lat["p99"], "receive_to_pose_ms": lat,
                 "latency_by_tracker_ms": by, "imaging_delay_ms": None, "found_fraction": _found_fractions(results),
-                "tip_error_rms_mm": None}
+                "tip_error_rms_mm": None, "tracker_compute_ms": self._compute_percentiles()}
 
     def traces(self) -> dict:
         with self._lock:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import sys
@@ -126,6 +127,8 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
                        simulator_threads=1, tracker_process=mode == "tracker-process")
     with rt:
         child = rt._process.pids[0] if rt.tracker_process else None
+        # start-up objects are out of the collector's way (a full collection stalled the 1 kHz loop ~85 ms)
+        assert gc.get_freeze_count() > 10_000
         assert done.wait(60.0), "no registered target state within 60 s"
         threads = {th.name: th for th in threading.enumerate()}
         names = set(threads)
@@ -138,6 +141,7 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
     assert ({"echoguide-track-instrument", "echoguide-track-target"} <= names) == parallel
     assert ("echoguide-track" in names) != parallel
     assert not any(th.is_alive() for th in threading.enumerate() if th.name.startswith("echoguide-"))
+    assert gc.get_freeze_count() == 0
     if child is not None:  # stop() ended the tracker process too
         assert rt._process is None and not _pid_alive(child)
     m = rt.metrics()

@@ -28,6 +28,7 @@ volume's acquisition), ``received_s`` (handed to the trackers), ``tracked_s``
 from __future__ import annotations
 
 import collections
+import gc
 import logging
 import math
 import os
@@ -583,6 +584,12 @@ class _ThreadedLoop:
         self._errors: list[BaseException] = []
 
     def _start_threads(self, workers) -> None:
+        # Every object alive now (numba, numpy, the scene: hundreds of thousands) moves to the
+        # collector's permanent generation: a full collection otherwise scans them all, holding the
+        # GIL for ~85 ms, and the stalled 1 kHz loop lets the robot run open loop (9-24 mm tip
+        # excursions measured on 2 cores). The collector still runs, on what the loop allocates.
+        gc.collect()
+        gc.freeze()
         for name, fn in workers:
             th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
             th.start()
@@ -593,6 +600,7 @@ class _ThreadedLoop:
         for th in self._threads:
             th.join(max(0.0, deadline - time.monotonic()))
         self._threads = []
+        gc.unfreeze()
 
     def _tracking_workers(self, parallel: bool, instrument_step, target_step, process_step=None) -> tuple[dict, tuple]:
         """The mailboxes (name -> LatestSlot) and thread bodies running both trackers on the newest volume.

@@ -28,6 +28,7 @@ connection closes, or when its parent is gone.
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing
 import os
@@ -229,6 +230,8 @@ def _serve(conn, blob: bytes, parent_pid: int) -> None:
             for tracker in (itrack, ttrack):
                 if tracker is not None:
                     tracker.reset()
+        gc.collect()
+        gc.freeze()  # a full collection would scan numba's objects, ~80 ms in the middle of a volume
         conn.send(("ready", os.getpid()))
         while True:
             if not conn.poll(1.0):

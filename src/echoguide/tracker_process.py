@@ -33,6 +33,7 @@ import logging
 import multiprocessing
 import os
 import pickle
+import signal
 import time
 import traceback
 from collections.abc import Iterator
@@ -220,6 +221,9 @@ class TrackerProcess:
 
 def _serve(conn, blob: bytes, parent_pid: int) -> None:
     """The child's loop (see the module docstring)."""
+    # Ctrl-C in a terminal reaches the whole process group: the parent stops us (with "stop"), so a
+    # child must not die first and have its loop report a dead tracker while shutting down
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     shm = None
     try:
         itrack, ttrack, warm_up = pickle.loads(blob)

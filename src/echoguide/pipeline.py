@@ -741,8 +741,8 @@ class RealtimeServo(_ThreadedLoop):
     parallel with processes, and with threads only on 4 or more usable CPUs
     (parallel threads fight over the GIL: see
     :meth:`_ThreadedLoop._tracking_workers`). Measured on 2 cores, demo,
-    receive to pose median / p99: threads one after the other 12 / 22-28 ms,
-    one process 10-11 / 18-35 ms, a process per tracker 8.7 / 17-24 ms.
+    receive to pose median / p99: threads one after the other 12-14 / 22-28 ms,
+    one process 9.5-12 / 18-35 ms, a process per tracker 8.6-10.5 / 17.5-23.5 ms.
     ``simulator_threads``: numba
     threads of the acquisition thread's simulator (default all usable
     CPUs but one, at least 1). ``simulator_nice``: on Linux the

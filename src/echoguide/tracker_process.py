@@ -7,8 +7,8 @@ on the demo's 2-core machine a volume took 15.6 ms median (19.8 ms p90) in
 the tracking thread, while the same trackers on the same volumes took 8.2 ms
 (9.2 ms p90) in a separate process with the whole demo running beside it.
 A child process has its own GIL. With ``parallel=True`` each tracker has its
-own child and both work on a volume at once (8.7 ms median from a volume's
-arrival to its poses in the demo, against 10-11 ms for one child running both).
+own child and both work on a volume at once (8.6-10.5 ms median from a volume's
+arrival to its poses in the demo, against 9.5-12 ms for one child running both).
 
 Protocol (one :class:`multiprocessing.connection.Connection` per child, spawn
 context): the parent copies a volume's voxels into a shared-memory block and

@@ -137,13 +137,14 @@ def _cmd_simulate(args) -> int:
 def _cmd_demo(args) -> int:
     if not args.offline:
         from echoguide.demo import run_demo
+        from echoguide.tracker_process import TrackerProcessError
 
         try:
             m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,
                          seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
                          duration_s=args.duration, headless=args.headless, report_dir=args.report,
                          print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process")
-        except (ValueError, OSError) as exc:
+        except (ValueError, OSError, TrackerProcessError) as exc:
             print(f"echoguide demo: {exc}", file=sys.stderr)
             return 2
         if args.report and not args.json:

@@ -384,8 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--imaging-delay-ms", type=float, default=30.0,
                    help="modelled scanner-to-PC delay of each volume (default 30 ms, the thesis')")
     d.add_argument("--trackers", choices=("process", "thread"), default="process",
-                   help="run both trackers in a child process (default: its own GIL, away from the 1 kHz "
-                        "control loop) or in a thread of this one")
+                   help="run the trackers in child processes, one each (default: their own GIL, away from "
+                        "the 1 kHz control loop), or in a thread of this one")
     d.add_argument("--duration", type=_positive_float,
                    help="stop after this many seconds (default: run until Ctrl-C)")
     d.add_argument("--report", metavar="DIR", help="write an HTML report of the run (plots, tables) into DIR")

@@ -42,8 +42,9 @@ def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predic
                imaging_delay_s: float = 0.030, on_volume=None, on_state=None, tracker_process: bool = True):
     """The real-time servo of the demo (not started); kernels are compiled before it returns.
 
-    ``tracker_process``: the trackers run in a child process
-    (:class:`~echoguide.tracker_process.TrackerProcess`, started with the loop).
+    ``tracker_process``: the trackers run in child processes
+    (:class:`~echoguide.tracker_process.TrackerProcess`, started and warmed up
+    with the loop), else in a thread (warmed up here).
     """
     from echoguide.experiments.servo import PREDICTOR_LEAD_S, THESIS_CAM_STROKE_MM, TIP_OFFSET_US_MM
     from echoguide.pipeline import PipelineTiming, RealtimeServo, servo_heart_rig, servo_tank_rig
@@ -63,7 +64,8 @@ def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predic
                             lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
     itrack = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument))
     ttrack = TargetTracker()
-    _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
+    if not tracker_process:  # the tracker processes warm up their own copies
+        _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
     return RealtimeServo(rig, servo=servo, instrument_tracker=itrack, target_tracker=ttrack,
                          timing=PipelineTiming(imaging_delay_s=imaging_delay_s), on_volume=on_volume,
                          on_state=on_state, tracker_process=tracker_process)
@@ -109,7 +111,7 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
              on_started=None, tracker_process: bool = True) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set or Ctrl-C; returns the final metrics.
 
-    ``tracker_process``: the trackers run in a child process (default) or in a thread.
+    ``tracker_process``: the trackers run in child processes (default) or in a thread.
 
     ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
     ``on_started(url)``: called once the viewer serves (url None when headless).

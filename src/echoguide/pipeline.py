@@ -576,7 +576,9 @@ def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None,
 class _ThreadedLoop:
     """Named worker threads that stop together: the first one to fail stops the rest (``failed``)."""
 
-    def _init_threads(self) -> None:
+    def _init_threads(self, tracker_process: bool = False) -> None:
+        self.tracker_process = bool(tracker_process)
+        self._process = None  # the TrackerProcess, while started
         self._compute_ms = {"instrument": collections.deque(maxlen=10_000), "target": collections.deque(maxlen=10_000)}
         self._compute_lock = threading.Lock()  # a deque cannot be copied while another thread appends
         self._stop = threading.Event()
@@ -602,11 +604,12 @@ class _ThreadedLoop:
         self._threads = []
         gc.unfreeze()
 
-    def _tracking_workers(self, parallel: bool, instrument_step, target_step, process_step=None) -> tuple[dict, tuple]:
+    def _tracking_workers(self, parallel: bool, instrument_step, target_step) -> tuple[dict, tuple]:
         """The mailboxes (name -> LatestSlot) and thread bodies running both trackers on the newest volume.
 
-        ``process_step(item)``: the trackers run in a :class:`~echoguide.tracker_process.TrackerProcess`;
-        one thread hands it each newest volume (and waits, without the GIL, for its answers).
+        With ``self.tracker_process`` the trackers run in a
+        :class:`~echoguide.tracker_process.TrackerProcess` (:meth:`_process_step`): one
+        thread hands it each newest volume and waits, without the GIL, for its answers.
 
         ``parallel``: one thread per tracker, each with its own mailbox.
         Otherwise one thread runs the instrument tracker, then the target
@@ -625,15 +628,28 @@ class _ThreadedLoop:
                         step(item)
             return run
 
-        if process_step is not None:
+        if self.tracker_process:
             slots = {"trackers": LatestSlot()}
-            return slots, (("track", drain(slots["trackers"], process_step)),)
+            return slots, (("track", drain(slots["trackers"], self._process_step)),)
         if parallel:
             slots = {"instrument": LatestSlot(), "target": LatestSlot()}
             return slots, (("track-instrument", drain(slots["instrument"], instrument_step)),
                            ("track-target", drain(slots["target"], lambda item: target_step(item, None))))
         slots = {"trackers": LatestSlot()}
         return slots, (("track", drain(slots["trackers"], lambda item: target_step(item, instrument_step(item)))),)
+
+    def _start_tracker_process(self, warm_up) -> None:
+        """With ``tracker_process``: start the tracker process(es), which track ``warm_up`` once first."""
+        if self.tracker_process:
+            from echoguide.tracker_process import TrackerProcess
+
+            self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
+                                           parallel=self.parallel_trackers, warm_up=warm_up).start()
+
+    def _close_tracker_process(self) -> None:
+        if self._process is not None:
+            self._process.close()
+            self._process = None
 
     def _process_step(self, item) -> None:
         """Track one volume in the tracker process(es); use each pose as it arrives."""
@@ -785,12 +801,9 @@ class RealtimeServo(_ThreadedLoop):
         self.on_volume = on_volume
         self.on_state = on_state
         self._lock = threading.Lock()  # servo + robot
-        self._init_threads()
-        self.tracker_process = bool(tracker_process)
-        self._process = None
-        self._volumes, self._trackers = self._tracking_workers(
-            self.parallel_trackers, self._instrument_step, self._target_step,
-            self._process_step if self.tracker_process else None)
+        self._init_threads(tracker_process)
+        self._volumes, self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step,
+                                                               self._target_step)
         self._instrument = None
         self._target = None
         self._t0 = 0.0
@@ -813,12 +826,7 @@ class RealtimeServo(_ThreadedLoop):
 
     def start(self) -> "RealtimeServo":
         """Start the threads (and first the tracker process, which takes a second or so)."""
-        if self.tracker_process:
-            from echoguide.tracker_process import TrackerProcess
-
-            self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
-                                           parallel=self.parallel_trackers,
-                                           warm_up=self.rig.scene.simulate(0.0, 0).volume).start()
+        self._start_tracker_process(self.rig.scene.simulate(0.0, 0).volume if self.tracker_process else None)
         self._t0 = time.monotonic()
         self.t0_unix_s = time.time()
         self._start_threads((("acquire", self._acquire), *self._trackers, ("control", self._control)))
@@ -829,9 +837,7 @@ class RealtimeServo(_ThreadedLoop):
         for slot in self._volumes.values():
             slot.close()
         self._join_threads(timeout_s)
-        if self._process is not None:
-            self._process.close()
-            self._process = None
+        self._close_tracker_process()
 
     def _wrist_at(self, t_s: float) -> np.ndarray:
         with self._lock:
@@ -1066,13 +1072,10 @@ class RealtimeTracking(_ThreadedLoop):
         self.target_tracker = target_tracker
         self.on_volume = on_volume
         self.on_state = on_state
-        self._init_threads()
-        self.tracker_process = bool(tracker_process)
+        self._init_threads(tracker_process)
         self._warm_up = warm_up
-        self._process = None
-        self._volumes, self._trackers = self._tracking_workers(
-            self.parallel_trackers, self._instrument_step, self._target_step,
-            self._process_step if self.tracker_process else None)
+        self._volumes, self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step,
+                                                               self._target_step)
         self._instrument = None
         self._target = None
         self._lock = threading.Lock()
@@ -1084,11 +1087,7 @@ class RealtimeTracking(_ThreadedLoop):
     def start(self) -> "RealtimeTracking":
         """Start the threads (first the tracker process, with ``tracker_process``; ``warm_up``: a volume
         it tracks once before the clock starts)."""
-        if self.tracker_process:
-            from echoguide.tracker_process import TrackerProcess
-
-            self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
-                                           parallel=self.parallel_trackers, warm_up=self._warm_up).start()
+        self._start_tracker_process(self._warm_up)
         self._perf0, self._unix0 = time.perf_counter(), time.time()
         self._start_threads((("receive", self._receive), *self._trackers))
         return self
@@ -1099,9 +1098,7 @@ class RealtimeTracking(_ThreadedLoop):
         for slot in self._volumes.values():
             slot.close()
         self._join_threads(timeout_s)
-        if self._process is not None:
-            self._process.close()
-            self._process = None
+        self._close_tracker_process()
 
     def _receive(self) -> None:
         for item in self.source.received_volumes():

@@ -669,14 +669,13 @@ class FourierEKF(_FourierBase):
         if t[-1] - t[0] < self.acquire_s:
             return False
         y = np.array([p[1] for p in pts])
-        # a linear trend (a drifting probe moves the whole motion in the robot frame) is taken out
-        # before the rate search and the fit, and its value at t_end goes into the mean position,
-        # which the EKF then follows as a random walk
+        # A drifting probe moves the whole motion in the robot frame: the rate search and the fit run
+        # with and without a linear trend, and the better fit wins (irregular beats give a spurious
+        # slope, and taking it out then degrades the fit). A removed trend's value at t_end goes into
+        # the mean position, which the EKF then follows as a random walk.
         tt = t - t[-1]
         A = np.column_stack([np.ones_like(tt), tt])
         trend = np.linalg.lstsq(A, y, rcond=None)[0]  # (2, 3): value at t_end, slope
-        # with and without the trend, the model that fits better (irregular beats give a spurious
-        # slope, and taking it out then degrades the fit)
         best = None
         for y_c, offset in ((y, None), (y - A @ trend, trend[0])):
             f = _search_rate(t, y_c, self.n_harmonics, 1.5)

@@ -495,7 +495,9 @@ class _FourierBase(Predictor):
     def _make_table(self):
         b0, b1, b2 = self._tables
         C = self._ekf.coef
-        self._tab = np.hstack([b0 @ C.T, b1 @ C.T, b2 @ C.T]).tolist()
+        # (M+1, 9) array; the 1 kHz predictions read two rows (a Python list of all 9225 values
+        # cost ~0.35 ms per measurement, with the GIL held)
+        self._tab = np.hstack([b0 @ C.T, b1 @ C.T, b2 @ C.T])
         self._tab_theta = float(self._ekf.x[0])
         self._tab_omega = float(self._ekf.x[1])
         self._tab_t = self._ekf.t
@@ -582,7 +584,7 @@ class _FourierBase(Predictor):
         if i >= _TABLE_SIZE:
             i = _TABLE_SIZE - 1
         w = u - i
-        a, b = tab[i], tab[i + 1]
+        a, b = tab[i:i + 2].tolist()
         w0 = 1.0 - w
         r2 = rate * rate
         return _prediction(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import gc
 import math
 import os
@@ -107,11 +108,13 @@ def test_timing_validation():
         simulate_servo(rig, 0.0, servo=UltrasoundServo(rig.kinematics), instrument_tracker=None, target_tracker=None)
 
 
-@pytest.mark.parametrize("mode", ["one-tracking-thread", "thread-per-tracker", "tracker-process"])
+@pytest.mark.parametrize("mode", ["one-tracking-thread", "thread-per-tracker", "tracker-process",
+                                  "tracker-and-scanner-process"])
 def test_realtime_servo_runs_and_stops_cleanly(mode):
     """Real time: volumes flow, results arrive, the loop commands the robot; stop() ends every thread."""
     parallel = mode == "thread-per-tracker"
-    rig = servo_tank_rig(bpm=60.0, seed=1, cam_stroke_mm=5.0, tip_offset_us_mm=OFFSET)
+    factory = functools.partial(servo_tank_rig, bpm=60.0, seed=1, cam_stroke_mm=5.0, tip_offset_us_mm=OFFSET)
+    rig = factory()
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm)
     states = []
     done = threading.Event()
@@ -124,9 +127,11 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
     rt = RealtimeServo(rig, servo=servo,
                        instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
                        target_tracker=TargetTracker(), on_state=on_state, parallel_trackers=parallel,
-                       simulator_threads=1, tracker_process=mode == "tracker-process")
+                       simulator_threads=1, tracker_process=mode.startswith("tracker-"),
+                       rig_factory=factory if mode == "tracker-and-scanner-process" else None)
     with rt:
         child = rt._process.pids[0] if rt.tracker_process else None
+        scanner = rt._scanner._child[0].pid if rt._scanner is not None else None
         # start-up objects are out of the collector's way (a full collection stalled the 1 kHz loop ~85 ms)
         assert gc.get_freeze_count() > 10_000
         assert done.wait(60.0), "no registered target state within 60 s"
@@ -134,8 +139,11 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
         names = set(threads)
         if sys.platform.startswith("linux"):  # the simulator (the scanner's stand-in) yields the CPU
             base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-            assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-acquire"].native_id) == min(19, base + 10)
+            low = os.getpriority(os.PRIO_PROCESS, scanner if scanner else threads["echoguide-acquire"].native_id)
+            assert low == min(19, base + 10)
             assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-control"].native_id) == base
+            if scanner:  # the acquisition thread only waits for the scanner's volumes
+                assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-acquire"].native_id) == base
     assert rt.failed is None
     assert {"echoguide-acquire", "echoguide-control"} <= names
     assert ({"echoguide-track-instrument", "echoguide-track-target"} <= names) == parallel
@@ -144,12 +152,15 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
     assert gc.get_freeze_count() == 0
     if child is not None:  # stop() ended the tracker process too
         assert rt._process is None and not _pid_alive(child)
+    if scanner is not None:
+        assert rt._scanner is None and not _pid_alive(scanner)
     m = rt.metrics()
     assert m["frames"] > 10 and m["latency_ms_median"] is not None
     assert m["latency_ms_median"] >= 30.0  # at least the modelled imaging delay
     assert math.isfinite(m["tip_error_rms_mm"])
     assert set(m["found_fraction"]) == {"instrument", "target"} and m["found_fraction"]["target"] > 0.5
-    if mode == "tracker-process":  # each tracker's own time in its process
+    assert m["robot_watchdog_trips"] >= 0 and m["control_step_max_ms"] >= 1.0
+    if rt.tracker_process:  # each tracker's own time in its process
         assert all(m["tracker_compute_ms"][k]["median"] > 0 for k in ("instrument", "target"))
     else:
         assert m["tracker_compute_ms"] is None
@@ -161,6 +172,18 @@ def _pid_alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     return True
+
+
+def test_realtime_servo_refuses_a_scanner_rig_unlike_its_own():
+    rig = servo_tank_rig(bpm=60.0, seed=1)
+    rt = RealtimeServo(rig, servo=UltrasoundServo(rig.kinematics), instrument_tracker=None, target_tracker=None,
+                       rig_factory=functools.partial(servo_tank_rig, bpm=72.0, seed=1))
+    with pytest.raises(ValueError, match="another rig"):
+        rt.start()
+    assert rt._scanner is None and not rt._threads
+    with pytest.raises(TypeError, match="rig_factory"):
+        RealtimeServo(rig, servo=UltrasoundServo(rig.kinematics), instrument_tracker=None, target_tracker=None,
+                      rig_factory="servo_tank_rig")
 
 
 def test_realtime_servo_rejects_bad_thread_counts():

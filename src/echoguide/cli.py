@@ -137,14 +137,16 @@ def _cmd_simulate(args) -> int:
 def _cmd_demo(args) -> int:
     if not args.offline:
         from echoguide.demo import run_demo
+        from echoguide.scanner_process import ScannerProcessError
         from echoguide.tracker_process import TrackerProcessError
 
         try:
             m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,
                          seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
                          duration_s=args.duration, headless=args.headless, report_dir=args.report,
-                         print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process")
-        except (ValueError, OSError, TrackerProcessError) as exc:
+                         print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process",
+                         simulator_process=args.simulator == "process")
+        except (ValueError, OSError, TrackerProcessError, ScannerProcessError) as exc:
             print(f"echoguide demo: {exc}", file=sys.stderr)
             return 2
         if args.report and not args.json:
@@ -386,6 +388,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--trackers", choices=("process", "thread"), default="process",
                    help="run the trackers in child processes, one each (default: their own GIL, away from "
                         "the 1 kHz control loop), or in a thread of this one")
+    d.add_argument("--simulator", choices=("process", "thread"), default="process",
+                   help="render the built-in simulator (the stand-in for the scanner) in a child process "
+                        "(default: its low priority and its GIL kept away from the control loop) or in a "
+                        "thread of this one")
     d.add_argument("--duration", type=_positive_float,
                    help="stop after this many seconds (default: run until Ctrl-C)")
     d.add_argument("--report", metavar="DIR", help="write an HTML report of the run (plots, tables) into DIR")

@@ -21,6 +21,7 @@ those images, so the loop is open.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -39,12 +40,16 @@ SETTLE_S = 5.0
 
 
 def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier",
-               imaging_delay_s: float = 0.030, on_volume=None, on_state=None, tracker_process: bool = True):
+               imaging_delay_s: float = 0.030, on_volume=None, on_state=None, tracker_process: bool = True,
+               simulator_process: bool = True):
     """The real-time servo of the demo (not started); kernels are compiled before it returns.
 
     ``tracker_process``: the trackers run in child processes
     (:class:`~echoguide.tracker_process.TrackerProcess`, started and warmed up
-    with the loop), else in a thread (warmed up here).
+    with the loop), else in a thread (warmed up here). ``simulator_process``:
+    the simulated scanner renders in a child process
+    (:class:`~echoguide.scanner_process.ScannerProcess`), else in the loop's
+    acquisition thread.
     """
     from echoguide.experiments.servo import PREDICTOR_LEAD_S, THESIS_CAM_STROKE_MM, TIP_OFFSET_US_MM
     from echoguide.pipeline import PipelineTiming, RealtimeServo, servo_heart_rig, servo_tank_rig
@@ -54,11 +59,13 @@ def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predic
     from echoguide.track.target import TargetTracker
 
     if scene == "heart":
-        rig = servo_heart_rig(bpm=bpm, seed=seed)
+        rig_factory = functools.partial(servo_heart_rig, bpm=bpm, seed=seed)
     elif scene == "tank":
-        rig = servo_tank_rig(bpm=bpm, seed=seed, cam_stroke_mm=THESIS_CAM_STROKE_MM, tip_offset_us_mm=TIP_OFFSET_US_MM)
+        rig_factory = functools.partial(servo_tank_rig, bpm=bpm, seed=seed, cam_stroke_mm=THESIS_CAM_STROKE_MM,
+                                        tip_offset_us_mm=TIP_OFFSET_US_MM)
     else:
         raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
+    rig = rig_factory()
     pred = None if predictor == "none" else make_predictor(predictor)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
                             lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
@@ -68,7 +75,8 @@ def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predic
         _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
     return RealtimeServo(rig, servo=servo, instrument_tracker=itrack, target_tracker=ttrack,
                          timing=PipelineTiming(imaging_delay_s=imaging_delay_s), on_volume=on_volume,
-                         on_state=on_state, tracker_process=tracker_process)
+                         on_state=on_state, tracker_process=tracker_process,
+                         rig_factory=rig_factory if simulator_process else None)
 
 
 def _warm_up(itrack, ttrack, volume) -> None:
@@ -108,10 +116,11 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
              bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier", imaging_delay_s: float = 0.030,
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
-             on_started=None, tracker_process: bool = True) -> dict:
+             on_started=None, tracker_process: bool = True, simulator_process: bool = True) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set or Ctrl-C; returns the final metrics.
 
     ``tracker_process``: the trackers run in child processes (default) or in a thread.
+    ``simulator_process``: the built-in simulator renders in a child process (default) or in a thread.
 
     ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
     ``on_started(url)``: called once the viewer serves (url None when headless).
@@ -138,7 +147,8 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
         loop = _build_tracking(source, on_volume=on_volume, on_state=on_state, tracker_process=tracker_process)
     else:
         loop = build_demo(scene=scene, bpm=bpm, seed=seed, predictor=predictor, imaging_delay_s=imaging_delay_s,
-                          on_volume=on_volume, on_state=on_state, tracker_process=tracker_process)
+                          on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,
+                          simulator_process=simulator_process)
     stop_event = stop_event or threading.Event()
     t0 = time.monotonic()
     try:

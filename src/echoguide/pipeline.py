@@ -760,14 +760,21 @@ class RealtimeServo(_ThreadedLoop):
     receive to pose median / p99: threads one after the other 12-14 / 22-28 ms,
     one process 9.5-12 / 18-35 ms, a process per tracker 8.6-10.5 / 17.5-23.5 ms.
     ``simulator_threads``: numba
-    threads of the acquisition thread's simulator (default all usable
+    threads of the simulator (default all usable
     CPUs but one, at least 1). ``simulator_nice``: on Linux the
-    acquisition thread (and the numba threads it starts) runs at this
+    simulator (and the numba threads it starts) runs at this
     lower priority (nice value, default 10): the simulator stands in for
     the scanner, a separate machine in real use, and must not delay the
     trackers or the control loop when they need a core. (A parallel
     simulator at low priority is worse: each parallel region waits for its
     slowest, preempted thread; on 2 cores it fell to 15 volumes/s.)
+    ``rig_factory``: the simulator renders in a child process
+    (:class:`~echoguide.scanner_process.ScannerProcess`, started by
+    :meth:`start`) that builds its own rig with ``rig_factory()`` (picklable,
+    e.g. ``functools.partial(servo_heart_rig, seed=0)``; it must build the
+    same rig as ``rig``, which :meth:`start` checks). In this process a
+    low-priority simulator holds the GIL during its Python parts, and
+    preempted there it stalls the control loop (see the scanner module).
 
     The acquisition thread renders the rig's scene at ``rate_hz`` on the wall
     clock with the instrument where the robot is, waits out the modelled
@@ -783,7 +790,7 @@ class RealtimeServo(_ThreadedLoop):
                  on_volume: Callable | None = None, on_state: Callable | None = None,
                  history_s: float = 2.0, trace_s: float = 3600.0, parallel_trackers: bool | None = None,
                  simulator_threads: int | None = None, simulator_nice: int = 10,
-                 tracker_process: bool = False) -> None:
+                 tracker_process: bool = False, rig_factory: Callable | None = None) -> None:
         cpus = _usable_cpus()
         if simulator_threads is not None and (not isinstance(simulator_threads, int) or simulator_threads < 1):
             raise ValueError(f"simulator_threads must be a positive int or None, got {simulator_threads!r}")
@@ -792,11 +799,18 @@ class RealtimeServo(_ThreadedLoop):
             raise ValueError(f"simulator_nice must be an int in [0, 19], got {simulator_nice!r}")
         self.simulator_threads = max(1, cpus - 1) if simulator_threads is None else simulator_threads
         self.simulator_nice = simulator_nice
+        if rig_factory is not None and not callable(rig_factory):
+            raise TypeError("rig_factory must be callable or None")
+        self.rig_factory = rig_factory
+        self._scanner = None  # the ScannerProcess, while started
         self.rig = rig
         self.servo = servo
         self.instrument_tracker = instrument_tracker
         self.target_tracker = target_tracker
-        self.robot = robot if robot is not None else SimulatedPhantom(wrist_mm=rig.wrist0_mm)
+        # the simulated robot's command watchdog brakes it once the control loop has been silent for
+        # 25 periods (a stalled host); the loop's own gaps reach 15-35 ms a few times a minute on 2 cores
+        self.robot = robot if robot is not None else SimulatedPhantom(
+            wrist_mm=rig.wrist0_mm, command_timeout_s=25.0 / timing.control_hz)
         self.timing = timing
         self.on_volume = on_volume
         self.on_state = on_state
@@ -818,6 +832,7 @@ class RealtimeServo(_ThreadedLoop):
         self._trace: collections.deque = collections.deque(maxlen=int(trace_s * timing.control_hz / 10))
         self.frames = 0
         self.control_overruns = 0
+        self.control_step_max_s = 0.0
         self.t0_unix_s = math.nan
 
     # -- clock
@@ -825,8 +840,25 @@ class RealtimeServo(_ThreadedLoop):
         return time.monotonic() - self._t0
 
     def start(self) -> "RealtimeServo":
-        """Start the threads (and first the tracker process, which takes a second or so)."""
-        self._start_tracker_process(self.rig.scene.simulate(0.0, 0).volume if self.tracker_process else None)
+        """Start the threads (and first the scanner and tracker processes, which take a few seconds)."""
+        try:
+            warm_up = None
+            if self.rig_factory is not None:
+                from echoguide.scanner_process import ScannerProcess, rig_fingerprint
+
+                self._scanner = ScannerProcess(self.rig_factory, nice=self.simulator_nice,
+                                               threads=self.simulator_threads).start()
+                if self._scanner.fingerprint != rig_fingerprint(self.rig):
+                    raise ValueError("rig_factory() builds another rig than the loop's "
+                                     f"({self._scanner.fingerprint} != {rig_fingerprint(self.rig)})")
+                if self.tracker_process:
+                    warm_up = self._scanner.render(0.0, 0, self.rig.wrist0_mm).volume
+            elif self.tracker_process:
+                warm_up = self.rig.scene.simulate(0.0, 0).volume
+            self._start_tracker_process(warm_up)
+        except BaseException:
+            self._close_scanner()
+            raise
         self._t0 = time.monotonic()
         self.t0_unix_s = time.time()
         self._start_threads((("acquire", self._acquire), *self._trackers, ("control", self._control)))
@@ -838,6 +870,12 @@ class RealtimeServo(_ThreadedLoop):
             slot.close()
         self._join_threads(timeout_s)
         self._close_tracker_process()
+        self._close_scanner()
+
+    def _close_scanner(self) -> None:
+        if self._scanner is not None:
+            self._scanner.close()
+            self._scanner = None
 
     def _wrist_at(self, t_s: float) -> np.ndarray:
         with self._lock:
@@ -847,8 +885,9 @@ class RealtimeServo(_ThreadedLoop):
     def _acquire(self) -> None:
         import numba  # the simulator's kernels are numba's; its thread count is per calling thread
 
-        numba.set_num_threads(min(self.simulator_threads, numba.config.NUMBA_NUM_THREADS))
-        _lower_thread_priority(self.simulator_nice)
+        if self._scanner is None:  # this thread renders
+            numba.set_num_threads(min(self.simulator_threads, numba.config.NUMBA_NUM_THREADS))
+            _lower_thread_priority(self.simulator_nice)
         period = 1.0 / self.timing.rate_hz
         n = 0
         while not self._stop.is_set():
@@ -861,8 +900,11 @@ class RealtimeServo(_ThreadedLoop):
                 continue
             with self._lock:
                 w = self.robot.true_wrist_mm if hasattr(self.robot, "true_wrist_mm") else self.robot.read().wrist_mm
-            self.rig.hold(self.rig.placement_for_wrist(w, t_acq))
-            sim = self.rig.scene.simulate(t_acq, n)
+            if self._scanner is not None:
+                sim = self._scanner.render(t_acq, n, w)
+            else:
+                self.rig.hold(self.rig.placement_for_wrist(w, t_acq))
+                sim = self.rig.scene.simulate(t_acq, n)
             ready = t_acq + self.timing.imaging_delay_s
             wait = ready - self.now()
             if wait > 0 and self._stop.wait(wait):
@@ -956,6 +998,8 @@ class RealtimeServo(_ThreadedLoop):
             t = self.now()
             step = max(1e-5, t - last)
             last = t
+            if step > self.control_step_max_s:
+                self.control_step_max_s = step
             with self._lock:
                 while i_peak < peaks.size and peaks[i_peak] <= t:  # the simulated EKG
                     self.servo.observe_r_peak(float(peaks[i_peak]))
@@ -985,12 +1029,17 @@ class RealtimeServo(_ThreadedLoop):
         ``latency_ms_median`` / ``latency_ms_p99``: from a volume's acquisition
         to a pose computed from it being available to the control loop, over
         every pose result of both trackers (the acquisition-to-receive part is
-        the modelled imaging delay, ``timing.imaging_delay_s``);
+        the modelled imaging delay, ``timing.imaging_delay_s``, or the
+        simulator's render time where that is longer: a volume is stamped
+        with the instant it depicts);
         ``receive_to_pose_ms``: the same from the volume's arrival in
         echoguide (the software's own share); ``latency_by_tracker_ms``: per
         tracker. ``tip_error_rms_mm``: over the last ``window_s``;
         ``tip_error_rms_mm_all`` / ``tip_error_max_mm_all``: over the run
         from ``settle_s`` on (registration and the first approach excluded).
+        ``control_step_max_ms``: the longest interval between two control
+        steps (a stalled loop); ``robot_watchdog_trips``: how often the
+        simulated robot's command watchdog braked it (None for another robot).
         ``tracker_compute_ms``: with ``tracker_process``, each tracker's own
         time per volume in its process (median, p99), else None.
         """
@@ -1016,6 +1065,8 @@ class RealtimeServo(_ThreadedLoop):
                 "tip_error_max_mm_all": float(settled.max()) if settled.size else None,
                 "registered": bool(self.servo.registered),
                 "control_overruns": self.control_overruns,
+                "control_step_max_ms": 1e3 * self.control_step_max_s,
+                "robot_watchdog_trips": getattr(self.robot, "watchdog_trips", None),
                 "tracker_compute_ms": self._compute_percentiles()}
 
     def traces(self) -> dict:

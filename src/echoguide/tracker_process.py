@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import multiprocessing
 import os
 import pickle
 import signal
@@ -42,6 +41,7 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
+from echoguide import _child_process as child
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
@@ -104,15 +104,9 @@ class TrackerProcess:
         """Start the children and wait until they are ready (raises :class:`TrackerProcessError`)."""
         if self._children:
             raise RuntimeError("TrackerProcess already started")
-        ctx = multiprocessing.get_context("spawn")  # never fork a process that runs threads
         try:
             for i, blob in enumerate(self._blobs):
-                conn, child = ctx.Pipe()
-                proc = ctx.Process(target=_serve, args=(child, blob, os.getpid()), daemon=True,
-                                   name=f"echoguide-trackers-{i}")
-                proc.start()
-                child.close()
-                self._children.append((proc, conn))
+                self._children.append(child.spawn(_serve, (blob,), f"echoguide-trackers-{i}"))
             for proc, conn in self._children:
                 kind, _, _ = self._receive(proc, conn, self.start_timeout_s, "start")
                 if kind != "ready":
@@ -158,18 +152,7 @@ class TrackerProcess:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop the children (politely, then by force) and free the shared block. Idempotent."""
-        for _, conn in self._children:
-            try:
-                conn.send(("stop",))
-            except (OSError, ValueError):
-                pass
-        for proc, conn in self._children:
-            proc.join(timeout_s)
-            if proc.is_alive():
-                logger.warning("tracker process did not stop in %.1f s; terminating it", timeout_s)
-                proc.terminate()
-                proc.join(timeout_s)
-            conn.close()
+        child.stop(self._children, timeout_s)
         self._children = []
         if self._shm is not None:
             self._shm.close()
@@ -194,10 +177,7 @@ class TrackerProcess:
 
     @staticmethod
     def _send(conn, msg) -> None:
-        try:
-            conn.send(msg)
-        except (OSError, ValueError) as exc:
-            raise TrackerProcessError(f"tracker process unreachable: {exc}") from exc
+        child.send(conn, msg, TrackerProcessError)
 
     def _answer(self, proc, conn, expected: str):
         kind, payload, timing = self._receive(proc, conn, self.reply_timeout_s, expected)
@@ -208,14 +188,7 @@ class TrackerProcess:
 
     @staticmethod
     def _receive(proc, conn, timeout_s: float, what: str):
-        try:
-            if not conn.poll(timeout_s):
-                raise TrackerProcessError(f"tracker process did not answer ({what}) within {timeout_s:g} s")
-            msg = conn.recv()
-        except (EOFError, OSError) as exc:
-            raise TrackerProcessError(f"tracker process died ({what}; exit code {proc.exitcode})") from exc
-        if msg[0] == "error":
-            raise TrackerProcessError(f"tracker failed in the tracker process:\n{msg[1]}")
+        msg = child.receive(proc, conn, timeout_s, what, TrackerProcessError)
         return msg[0], msg[1] if len(msg) > 1 else None, msg[2] if len(msg) > 2 else None
 
 

@@ -74,3 +74,41 @@ def test_closed_loop_bandwidth_is_7_hz_and_underdamped_as_fig_4_4():
     assert abs(r.gain_db[0]) < 0.5  # follows slow targets
     assert 6.0 <= r.bandwidth_hz() <= 8.0, r.gain_db
     assert r.peak_db > 1.0  # resonance peak: underdamped
+
+
+def test_command_watchdog_brakes_the_plant_when_commands_stop():
+    # Ground truth: 0.5 N on 0.228 kg for 50 ms gives 110 mm/s; a stalled host that leaves that
+    # force on for another 188 ms would add ~63 mm. The watchdog (20 ms) lets the commanded force
+    # act for at most 20 ms more, then brakes to rest within the 8.5 N saturation.
+    free, guarded = SimulatedPhantom(), SimulatedPhantom(command_timeout_s=0.02)
+    for robot in (free, guarded):
+        for _ in range(50):
+            robot.command_force([0.5, 0.0, 0.0])
+            robot.advance(0.001)
+    x_free, x_guarded = free.true_wrist_mm[0], guarded.true_wrist_mm[0]
+    free.advance(0.188)
+    guarded.advance(0.188)
+    assert free.true_wrist_mm[0] - x_free > 50.0
+    moved = guarded.true_wrist_mm[0] - x_guarded
+    v0 = 1000.0 * 0.5 / 0.228 * 0.05  # mm/s at the stall
+    # at most the 20 ms of commanded force (one 18.8 ms substep here) at v0 and the stop from v0 + a h
+    assert 0.0 < moved < v0 * 0.0188 + 0.5 * 2193.0 * 0.0188**2 + 2.0
+    assert np.allclose(guarded._v_mm_s, 0.0, atol=1e-9) and guarded.watchdog_trips == 1
+    # a new command re-arms the controller: the force acts again, and a later silence trips it again
+    guarded.command_force([0.5, 0.0, 0.0])
+    guarded.advance(0.001)
+    assert guarded._v_mm_s[0] > 0.0
+    guarded.advance(0.05)
+    assert guarded.watchdog_trips == 2
+
+
+def test_command_watchdog_never_trips_while_commands_arrive_in_time():
+    a, b = SimulatedPhantom(), SimulatedPhantom(command_timeout_s=0.005)
+    for k in range(300):
+        f = [np.sin(0.05 * k), 0.2, -0.1]
+        for robot in (a, b):
+            robot.command_force(f)
+            robot.advance(0.001)
+    assert b.watchdog_trips == 0 and np.array_equal(a.true_wrist_mm, b.true_wrist_mm)
+    with pytest.raises(ValueError):
+        SimulatedPhantom(command_timeout_s=0.0)

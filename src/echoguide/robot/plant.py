@@ -59,15 +59,32 @@ class SimulatedPhantom(Robot):
     encoder_mm : position quantisation of the encoders (velocity is differenced from them).
     wrist_mm : initial wrist position.
     substeps : integration sub-steps per :meth:`advance` call.
+    command_timeout_s : float, optional
+        The robot controller's command watchdog: once this long has passed
+        (plant time) since the last :meth:`command_force`, the commanded
+        force is dropped and the controller brakes the wrist to rest (a
+        velocity-opposing force, within the saturation) until the next
+        command. A stalled host (a 190 ms pause of the control loop was
+        measured once on the demo's 2-core VM) otherwise leaves the last
+        force on the arm: 29 mm of free flight in that case. Default None:
+        no watchdog (offline simulations step in exact periods).
     """
 
     def __init__(self, *, mass_kg: float = 0.228, damping_N_s_per_m: float = 0.0, max_force_N: float = 8.5,
-                 encoder_mm: float = 0.02, wrist_mm=(0.0, 0.0, 0.0), substeps: int = 10) -> None:
+                 encoder_mm: float = 0.02, wrist_mm=(0.0, 0.0, 0.0), substeps: int = 10,
+                 command_timeout_s: float | None = None) -> None:
         for name, v in (("mass_kg", mass_kg), ("max_force_N", max_force_N)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
         if damping_N_s_per_m < 0 or encoder_mm < 0:
             raise ValueError("damping_N_s_per_m and encoder_mm must be >= 0")
+        if command_timeout_s is not None and not (math.isfinite(command_timeout_s) and command_timeout_s > 0):
+            raise ValueError(f"command_timeout_s must be positive or None, got {command_timeout_s}")
+        self.command_timeout_s = None if command_timeout_s is None else float(command_timeout_s)
+        self.watchdog_trips = 0
+        """How many times the command watchdog took over (counted once per silent interval)."""
+        self._t_command_s = 0.0
+        self._tripped = False
         self.mass_kg = float(mass_kg)
         self.damping = float(damping_N_s_per_m)
         self.max_force_N = float(max_force_N)
@@ -99,21 +116,40 @@ class SimulatedPhantom(Robot):
         if not np.all(np.isfinite(f)):
             raise ValueError("force_N must be finite")
         self._force = np.clip(f, -self.max_force_N, self.max_force_N)
+        self._t_command_s = self._t_s
+        self._tripped = False
 
     def advance(self, dt_s: float) -> None:
-        """Integrate the plant over ``dt_s`` (semi-implicit Euler in ``substeps`` steps)."""
+        """Integrate the plant over ``dt_s`` (semi-implicit Euler in ``substeps`` steps).
+
+        With a ``command_timeout_s``, the part of the interval after the
+        watchdog's deadline is integrated under the braking force instead.
+        """
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be positive, got {dt_s}")
         h = dt_s / self.substeps
+        n_commanded = self.substeps
+        if self.command_timeout_s is not None:
+            left = self._t_command_s + self.command_timeout_s - self._t_s
+            if left < dt_s:
+                n_commanded = max(0, min(self.substeps, int(left / h)))
+                if not self._tripped:
+                    self.watchdog_trips += 1
+                    self._tripped = True
         # F [N] = m [kg] a [m/s^2]; positions in mm: a_mm = 1000 F / m - (b / m) v_mm. Per axis on
         # Python floats: this runs at 1 kHz in the control thread, where numpy's per-call overhead on
         # 3-vectors (10 substeps) took 36 us of the 55 us tick, and held the GIL against the trackers.
         g, k = 1000.0 / self.mass_kg, self.damping / self.mass_kg
+        f_max = self.max_force_N
         x, v = self._x_mm.tolist(), self._v_mm_s.tolist()
         for axis, f in enumerate(self._force.tolist()):
             xa, va = x[axis], v[axis]
-            for _ in range(self.substeps):
+            for _ in range(n_commanded):
                 va += h * (g * f - k * va)
+                xa += h * va
+            for _ in range(self.substeps - n_commanded):  # watchdog: brake, without reversing
+                brake = -min(f_max, abs(va) / (h * g)) * math.copysign(1.0, va)
+                va += h * (g * brake - k * va)
                 xa += h * va
             x[axis], v[axis] = xa, va
         self._x_mm = np.array(x)

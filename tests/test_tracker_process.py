@@ -9,7 +9,7 @@ from multiprocessing import shared_memory
 import numpy as np
 import pytest
 
-from echoguide.tracker_process import TrackerProcess, TrackerProcessError
+from echoguide.tracker_process import TrackerProcess, TrackerProcessError, _current_cpu
 from echoguide.volume import Volume
 
 
@@ -68,6 +68,28 @@ def test_parallel_children_track_the_same_volume_at_once():
             assert got["instrument"]["exclude"] is None
         assert set(proc.last_compute_s) == {"instrument", "target"}
     assert not proc.running
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux CPU affinity and 2 CPUs")
+def test_parallel_children_are_pinned_to_disjoint_cpu_halves_and_woken_other_half_first():
+    cpus = sorted(os.sched_getaffinity(0))
+    with TrackerProcess(_Echo(), _Echo(), parallel=True, warm_up=_volume()) as proc:
+        a, b = proc.cpu_sets
+        assert a | b == set(cpus) and not a & b and len(a) == len(cpus) // 2
+        assert [os.sched_getaffinity(pid) for pid in proc.pids] == [set(a), set(b)]
+        here = _current_cpu()
+        order = proc._in_wake_order()
+        assert sorted(order, key=id) == sorted(proc._children, key=id)
+        if here is not None:  # the child that would run on this CPU is woken last
+            assert here in proc.cpu_sets[proc._children.index(order[-1])]
+        got = dict(proc.track(_volume(value=3)))
+        assert got["instrument"]["sum"] == got["target"]["sum"] == 360
+    with TrackerProcess(_Echo(), _Echo(), parallel=True, pin=False) as proc:
+        assert proc.cpu_sets == [] and proc._in_wake_order() == proc._children
+        assert all(os.sched_getaffinity(pid) == set(cpus) for pid in proc.pids)
+    with TrackerProcess(_Echo(), _Echo()) as proc:  # one child: nothing to pin
+        assert proc.cpu_sets == []
 
 
 def test_a_tracker_exception_is_raised_in_the_parent():

@@ -28,6 +28,7 @@ connection closes, or when its parent is gone.
 
 from __future__ import annotations
 
+import functools
 import gc
 import logging
 import os
@@ -66,6 +67,15 @@ class TrackerProcess:
         tracker with that pose excluded. True: one child per tracker, both on
         the same volume at once; the target then excludes the ``exclude`` pose
         passed to :meth:`track` (the newest instrument pose the caller has).
+    pin : bool or None
+        With ``parallel`` on Linux, keep each child's main thread on its own
+        half of the usable CPUs, and wake the child of the other half first.
+        A pipe write wakes its reader on the writer's CPU; with a busy
+        second CPU (the simulator there) both children then queued on the
+        parent's CPU and ran one after the other. Measured with two 5 ms
+        stand-in trackers beside a nice-10 load on 2 cores: both poses 12.4
+        ms after the send (median) unpinned, 8.9-9.9 ms pinned. Default
+        (None): pin when there are at least 2 usable CPUs.
     warm_up : Volume, optional
         Tracked once in each child before :meth:`start` returns, then the
         trackers are reset: numba kernels are loaded before the clock starts.
@@ -75,7 +85,7 @@ class TrackerProcess:
         Bound on each answer; a whole-volume re-detection takes ~0.1-0.3 s.
     """
 
-    def __init__(self, instrument_tracker, target_tracker, *, parallel: bool = False,
+    def __init__(self, instrument_tracker, target_tracker, *, parallel: bool = False, pin: bool | None = None,
                  warm_up: Volume | None = None, start_timeout_s: float = 120.0, reply_timeout_s: float = 10.0) -> None:
         if not (start_timeout_s > 0 and reply_timeout_s > 0):
             raise ValueError("start_timeout_s and reply_timeout_s must be positive")
@@ -85,6 +95,9 @@ class TrackerProcess:
                            pickle.dumps((None, target_tracker, warm_up))]
         else:
             self._blobs = [pickle.dumps((instrument_tracker, target_tracker, warm_up))]
+        self.pin = pin
+        self.cpu_sets: list[frozenset] = []
+        """The children's CPU sets once pinned (empty: not pinned)."""
         self.start_timeout_s = float(start_timeout_s)
         self.reply_timeout_s = float(reply_timeout_s)
         self._children: list[tuple] = []  # (process, connection)
@@ -111,6 +124,7 @@ class TrackerProcess:
                 kind, _, _ = self._receive(proc, conn, self.start_timeout_s, "start")
                 if kind != "ready":
                     raise TrackerProcessError(f"tracker process sent {kind!r} instead of 'ready'")
+            self._pin_children()
         except BaseException:
             self.close()
             raise
@@ -132,7 +146,7 @@ class TrackerProcess:
         np.ndarray(data.shape, data.dtype, buffer=self._shm.buf)[...] = data
         msg = ("track", data.shape, data.dtype.str, np.asarray(volume.us_from_ijk, dtype=float),
                float(volume.timestamp_s), int(volume.frame_index), exclude if self.parallel else None)
-        for proc, conn in self._children:
+        for _, conn in self._in_wake_order():
             self._send(conn, msg)
         if not self.parallel:
             (proc, conn), = self._children
@@ -166,6 +180,31 @@ class TrackerProcess:
         self.close()
 
     # -- internals
+    def _pin_children(self) -> None:
+        """Pin each parallel child's main thread (its numba threads, started at warm-up, stay free)."""
+        if not self.parallel or self.pin is False or not hasattr(os, "sched_setaffinity"):
+            return
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) < 2:
+            return
+        half = len(cpus) // 2
+        sets = [frozenset(cpus[:half]), frozenset(cpus[half:])]
+        try:
+            for (proc, _), cpu_set in zip(self._children, sets):
+                os.sched_setaffinity(proc.pid, cpu_set)
+        except OSError as exc:  # e.g. a container that forbids it: leave them to the scheduler
+            logger.warning("could not pin the tracker processes: %s", exc)
+            return
+        self.cpu_sets = sets
+
+    def _in_wake_order(self) -> list[tuple]:
+        """The children, the one pinned away from the calling thread's CPU first (see ``pin``)."""
+        cpu = _current_cpu() if self.cpu_sets else None
+        if cpu is None:
+            return self._children
+        return [c for c, s in zip(self._children, self.cpu_sets) if cpu not in s] + \
+               [c for c, s in zip(self._children, self.cpu_sets) if cpu in s]
+
     def _replace_block(self, size: int) -> None:
         old = self._shm
         self._shm = shared_memory.SharedMemory(create=True, size=size)
@@ -190,6 +229,22 @@ class TrackerProcess:
     def _receive(proc, conn, timeout_s: float, what: str):
         msg = child.receive(proc, conn, timeout_s, what, TrackerProcessError)
         return msg[0], msg[1] if len(msg) > 1 else None, msg[2] if len(msg) > 2 else None
+
+
+@functools.lru_cache(maxsize=1)
+def _libc():
+    import ctypes
+
+    return ctypes.CDLL(None)
+
+
+def _current_cpu() -> int | None:
+    """The CPU the calling thread runs on (glibc's ``sched_getcpu``), or None where unavailable."""
+    try:
+        cpu = int(_libc().sched_getcpu())
+    except (OSError, AttributeError):
+        return None
+    return cpu if cpu >= 0 else None
 
 
 def _serve(conn, blob: bytes, parent_pid: int) -> None:

@@ -129,6 +129,7 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
                        target_tracker=TargetTracker(), on_state=on_state, parallel_trackers=parallel,
                        simulator_threads=1, tracker_process=mode.startswith("tracker-"),
                        rig_factory=factory if mode == "tracker-and-scanner-process" else None)
+    interval = sys.getswitchinterval()
     with rt:
         child = rt._process.pids[0] if rt.tracker_process else None
         scanner = rt._scanner._child[0].pid if rt._scanner is not None else None
@@ -142,6 +143,9 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
             low = os.getpriority(os.PRIO_PROCESS, scanner if scanner else threads["echoguide-acquire"].native_id)
             assert low == min(19, base + 10)
             assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-control"].native_id) == base
+            policy = os.sched_getscheduler(threads["echoguide-control"].native_id)
+            assert (policy == os.SCHED_FIFO) == rt.control_real_time  # granted where permitted (root here)
+            assert sys.getswitchinterval() == pytest.approx(0.0005)
             if scanner:  # the acquisition thread only waits for the scanner's volumes
                 assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-acquire"].native_id) == base
     assert rt.failed is None
@@ -150,6 +154,7 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
     assert ("echoguide-track" in names) != parallel
     assert not any(th.is_alive() for th in threading.enumerate() if th.name.startswith("echoguide-"))
     assert gc.get_freeze_count() == 0
+    assert sys.getswitchinterval() == interval  # restored
     if child is not None:  # stop() ended the tracker process too
         assert rt._process is None and not _pid_alive(child)
     if scanner is not None:
@@ -160,6 +165,7 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
     assert math.isfinite(m["tip_error_rms_mm"])
     assert set(m["found_fraction"]) == {"instrument", "target"} and m["found_fraction"]["target"] > 0.5
     assert m["robot_watchdog_trips"] >= 0 and m["control_step_max_ms"] >= 1.0
+    assert m["control_real_time"] is rt.control_real_time
     if rt.tracker_process:  # each tracker's own time in its process
         assert all(m["tracker_compute_ms"][k]["median"] > 0 for k in ("instrument", "target"))
     else:
@@ -192,6 +198,9 @@ def test_realtime_servo_rejects_bad_thread_counts():
     for bad in (0, -1, 1.5):
         with pytest.raises(ValueError, match="simulator_threads"):
             RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, simulator_threads=bad)
+    for bad in (-1, 100, 2.0):
+        with pytest.raises(ValueError, match="control_priority"):
+            RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, control_priority=bad)
     for bad in (-1, 20, 2.0):
         with pytest.raises(ValueError, match="simulator_nice"):
             RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, simulator_nice=bad)

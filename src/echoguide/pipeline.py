@@ -720,6 +720,23 @@ def _lower_thread_priority(nice: int) -> None:
         logger.warning("could not lower the simulator thread's priority: %s", exc)
 
 
+def _real_time_priority(priority: int) -> bool:
+    """Ask Linux to run the calling thread under ``SCHED_FIFO`` at ``priority``; whether it was granted.
+
+    Needs root, ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least
+    ``priority`` (e.g. ``ulimit -r``); elsewhere the thread keeps its normal
+    policy. A real-time thread runs the moment it wakes, ahead of every
+    normal one.
+    """
+    if not sys.platform.startswith("linux") or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:  # PermissionError without the privilege; EINVAL in some sandboxes
+        return False
+    return True
+
+
 def _usable_cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -734,6 +751,9 @@ def _found_fractions(results) -> dict:
         found = [r[4] for r in results if r[0] == name]
         out[name] = float(np.mean(found)) if found else None
     return out
+
+
+_SWITCH_INTERVAL_S = 0.0005  # GIL switch interval while a real-time loop runs (see RealtimeServo)
 
 
 class RealtimeServo(_ThreadedLoop):
@@ -768,6 +788,16 @@ class RealtimeServo(_ThreadedLoop):
     trackers or the control loop when they need a core. (A parallel
     simulator at low priority is worse: each parallel region waits for its
     slowest, preempted thread; on 2 cores it fell to 15 volumes/s.)
+    ``control_priority``: on Linux the control thread asks for the
+    real-time ``SCHED_FIFO`` policy at this priority (1-99; 0: never) and
+    keeps the normal one where that is not permitted (``metrics()`` reports
+    ``control_real_time``). On the demo's 2-core VM a normal-priority
+    control thread was once left runnable but not running for 50-190 ms
+    (caught in the act with the simulator, the trackers and the dispatch
+    thread all runnable), and the robot ran open loop meanwhile. While the
+    loop runs, the process' GIL switch interval is 0.5 ms (restored by
+    :meth:`stop`): a thread that waits for the GIL otherwise waits up to
+    5 ms, and the 1 kHz steps lost 5-10 ms to it several times a run.
     ``rig_factory``: the simulator renders in a child process
     (:class:`~echoguide.scanner_process.ScannerProcess`, started by
     :meth:`start`) that builds its own rig with ``rig_factory()`` (picklable,
@@ -790,7 +820,8 @@ class RealtimeServo(_ThreadedLoop):
                  on_volume: Callable | None = None, on_state: Callable | None = None,
                  history_s: float = 2.0, trace_s: float = 3600.0, parallel_trackers: bool | None = None,
                  simulator_threads: int | None = None, simulator_nice: int = 10,
-                 tracker_process: bool = False, rig_factory: Callable | None = None) -> None:
+                 tracker_process: bool = False, rig_factory: Callable | None = None,
+                 control_priority: int = 10) -> None:
         cpus = _usable_cpus()
         if simulator_threads is not None and (not isinstance(simulator_threads, int) or simulator_threads < 1):
             raise ValueError(f"simulator_threads must be a positive int or None, got {simulator_threads!r}")
@@ -802,6 +833,11 @@ class RealtimeServo(_ThreadedLoop):
         if rig_factory is not None and not callable(rig_factory):
             raise TypeError("rig_factory must be callable or None")
         self.rig_factory = rig_factory
+        if not isinstance(control_priority, int) or not 0 <= control_priority <= 99:
+            raise ValueError(f"control_priority must be an int in [0, 99], got {control_priority!r}")
+        self.control_priority = control_priority
+        self.control_real_time = False  # whether the control thread got SCHED_FIFO
+        self._switch_interval_s = None  # the process' GIL switch interval before start()
         self._scanner = None  # the ScannerProcess, while started
         self.rig = rig
         self.servo = servo
@@ -861,6 +897,8 @@ class RealtimeServo(_ThreadedLoop):
             raise
         self._t0 = time.monotonic()
         self.t0_unix_s = time.time()
+        self._switch_interval_s = sys.getswitchinterval()
+        sys.setswitchinterval(_SWITCH_INTERVAL_S)
         self._start_threads((("acquire", self._acquire), *self._trackers, ("control", self._control)))
         return self
 
@@ -869,6 +907,9 @@ class RealtimeServo(_ThreadedLoop):
         for slot in self._volumes.values():
             slot.close()
         self._join_threads(timeout_s)
+        if self._switch_interval_s is not None:
+            sys.setswitchinterval(self._switch_interval_s)
+            self._switch_interval_s = None
         self._close_tracker_process()
         self._close_scanner()
 
@@ -980,6 +1021,8 @@ class RealtimeServo(_ThreadedLoop):
         self.on_state(state)
 
     def _control(self) -> None:
+        if self.control_priority > 0:
+            self.control_real_time = _real_time_priority(self.control_priority)
         dt = 1.0 / self.timing.control_hz
         next_t = self.now()
         last = next_t
@@ -993,6 +1036,8 @@ class RealtimeServo(_ThreadedLoop):
                 time.sleep(wait)
             else:
                 self.control_overruns += 1
+                if self.control_real_time:  # a real-time thread that never sleeps would starve its CPU
+                    time.sleep(1e-5)
                 if wait < -0.05:  # far behind (process stalled): resynchronise
                     next_t = self.now()
             t = self.now()
@@ -1038,7 +1083,8 @@ class RealtimeServo(_ThreadedLoop):
         ``tip_error_rms_mm_all`` / ``tip_error_max_mm_all``: over the run
         from ``settle_s`` on (registration and the first approach excluded).
         ``control_step_max_ms``: the longest interval between two control
-        steps (a stalled loop); ``robot_watchdog_trips``: how often the
+        steps (a stalled loop); ``control_real_time``: whether the control
+        thread runs under ``SCHED_FIFO`` (see ``control_priority``); ``robot_watchdog_trips``: how often the
         simulated robot's command watchdog braked it (None for another robot).
         ``tracker_compute_ms``: with ``tracker_process``, each tracker's own
         time per volume in its process (median, p99), else None.
@@ -1066,6 +1112,7 @@ class RealtimeServo(_ThreadedLoop):
                 "registered": bool(self.servo.registered),
                 "control_overruns": self.control_overruns,
                 "control_step_max_ms": 1e3 * self.control_step_max_s,
+                "control_real_time": self.control_real_time,
                 "robot_watchdog_trips": getattr(self.robot, "watchdog_trips", None),
                 "tracker_compute_ms": self._compute_percentiles()}
 

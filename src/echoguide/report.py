@@ -44,6 +44,7 @@ _ROWS = (
     ("control_overruns", "1 kHz control steps that started late", "", 0),
     ("control_step_max_ms", "longest interval between control steps", "ms", 1),
     ("robot_watchdog_trips", "robot command watchdog trips (control loop silent 25 ms)", "", 0),
+    ("control_real_time", "control thread under SCHED_FIFO", "", 0),
 )
 
 

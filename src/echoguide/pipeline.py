@@ -778,7 +778,10 @@ class RealtimeServo(_ThreadedLoop):
     (parallel threads fight over the GIL: see
     :meth:`_ThreadedLoop._tracking_workers`). Measured on 2 cores, demo,
     receive to pose median / p99: threads one after the other 12-14 / 22-28 ms,
-    one process 9.5-12 / 18-35 ms, a process per tracker 8.6-10.5 / 17.5-23.5 ms.
+    one process 9.5-12 / 18-35 ms, a process per tracker 8.6-10.5 / 17.5-23.5 ms
+    (simulator in the acquisition thread); with the simulator in its own
+    process and pinned tracker processes 9.5-12.6 / 16.5-34 ms, the spread
+    set by how busy the VM's host was.
     ``simulator_threads``: numba
     threads of the simulator (default all usable
     CPUs but one, at least 1). ``simulator_nice``: on Linux the
@@ -791,13 +794,16 @@ class RealtimeServo(_ThreadedLoop):
     ``control_priority``: on Linux the control thread asks for the
     real-time ``SCHED_FIFO`` policy at this priority (1-99; 0: never) and
     keeps the normal one where that is not permitted (``metrics()`` reports
-    ``control_real_time``). On the demo's 2-core VM a normal-priority
-    control thread was once left runnable but not running for 50-190 ms
-    (caught in the act with the simulator, the trackers and the dispatch
-    thread all runnable), and the robot ran open loop meanwhile. While the
-    loop runs, the process' GIL switch interval is 0.5 ms (restored by
-    :meth:`stop`): a thread that waits for the GIL otherwise waits up to
-    5 ms, and the 1 kHz steps lost 5-10 ms to it several times a run.
+    ``control_real_time``). Measured in the demo on a 2-core VM (20 s runs):
+    late steps fell from 1,700-2,100 to 350-700 and the 30-37 ms gaps went
+    away; the receive-to-pose latency did not change measurably. Rare
+    stalls of 50-190 ms (one run in five or so, the robot's command
+    watchdog then brakes it) happened with either policy: a normal thread
+    was once seen runnable but not running for 60 ms, and a real-time one
+    still stalled, so their cause is not the scheduler alone and is not
+    known. While the loop runs, the process' GIL switch interval is 0.5 ms
+    (restored by :meth:`stop`): a thread that waits for the GIL otherwise
+    waits up to 5 ms.
     ``rig_factory``: the simulator renders in a child process
     (:class:`~echoguide.scanner_process.ScannerProcess`, started by
     :meth:`start`) that builds its own rig with ``rig_factory()`` (picklable,

@@ -11,6 +11,9 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
+import traceback
+from multiprocessing import shared_memory
 
 logger = logging.getLogger(__name__)
 
@@ -59,3 +62,49 @@ def stop(children, timeout_s: float) -> None:
             proc.terminate()
             proc.join(timeout_s)
         conn.close()
+
+
+def serve(conn, parent_pid: int, start, handle) -> None:
+    """A child's message loop, until ``("stop",)``, a closed connection or a dead parent.
+
+    ``start()`` runs first (load, warm up) and returns the ``"ready"`` message
+    to send. Every message but ``("stop",)`` and ``("shm", name, ...)`` (attach
+    the parent's shared-memory block) goes to ``handle(msg, shm)``, which sends
+    its own answers. An exception in either is sent back as ``("error",
+    traceback)``; one in ``handle`` leaves the loop running.
+    """
+    # Ctrl-C in a terminal reaches the whole process group: the parent stops us (with "stop"), so a
+    # child must not die first and have its loop report a dead child while shutting down
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    shm = None
+    try:
+        conn.send(start())
+        while True:
+            if not conn.poll(1.0):
+                if os.getppid() != parent_pid:  # orphaned: the parent died without closing us
+                    return
+                continue
+            msg = conn.recv()
+            if msg[0] == "stop":
+                return
+            if msg[0] == "shm":
+                if shm is not None:
+                    shm.close()
+                # the parent owns and unlinks the block (a spawned child shares the parent's
+                # resource tracker, so attaching here registers nothing new)
+                shm = shared_memory.SharedMemory(name=msg[1])
+                continue
+            try:
+                handle(msg, shm)
+            except Exception:
+                conn.send(("error", traceback.format_exc()))
+    except (EOFError, OSError, KeyboardInterrupt):
+        return
+    except Exception:
+        try:
+            conn.send(("error", traceback.format_exc()))
+        except OSError:
+            pass
+    finally:
+        if shm is not None:
+            shm.close()

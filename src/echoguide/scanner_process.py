@@ -31,9 +31,7 @@ from __future__ import annotations
 
 import gc
 import os
-import signal
 import time
-import traceback
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -161,9 +159,10 @@ class ScannerProcess:
 
 def _serve(conn, rig_factory, nice: int, threads: int, parent_pid: int) -> None:
     """The child's loop (see the module docstring)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us on Ctrl-C
-    shm = None
-    try:
+    rig = first = None
+
+    def start():
+        nonlocal rig, first
         if nice > 0:
             try:
                 os.nice(nice)  # the whole process, and the numba threads it starts
@@ -176,38 +175,18 @@ def _serve(conn, rig_factory, nice: int, threads: int, parent_pid: int) -> None:
         first = rig.scene.simulate(0.0, 0).volume  # loads the kernels
         gc.collect()
         gc.freeze()
-        conn.send(("ready", first.voxels.shape, first.voxels.dtype.str, rig_fingerprint(rig)))
-        while True:
-            if not conn.poll(1.0):
-                if os.getppid() != parent_pid:  # orphaned
-                    return
-                continue
-            msg = conn.recv()
-            if msg[0] == "stop":
-                return
-            if msg[0] == "shm":
-                shm = shared_memory.SharedMemory(name=msg[1])  # the parent owns and unlinks it
-                continue
-            _, t_s, frame_index, wrist_mm = msg
-            try:
-                w0 = time.perf_counter()
-                rig.hold(rig.placement_for_wrist(wrist_mm, t_s))
-                sim = rig.scene.simulate(t_s, frame_index)
-                vox = sim.volume.voxels
-                if vox.shape != first.voxels.shape or vox.dtype != first.voxels.dtype:
-                    raise ValueError(f"volume {vox.shape} {vox.dtype} does not fit the block "
-                                     f"({first.voxels.shape} {first.voxels.dtype})")
-                np.ndarray(vox.shape, vox.dtype, buffer=shm.buf)[...] = vox
-                conn.send(("volume", np.asarray(sim.volume.us_from_ijk), sim.truth, time.perf_counter() - w0))
-            except Exception:
-                conn.send(("error", traceback.format_exc()))
-    except (EOFError, OSError, KeyboardInterrupt):
-        return
-    except Exception:
-        try:
-            conn.send(("error", traceback.format_exc()))
-        except OSError:
-            pass
-    finally:
-        if shm is not None:
-            shm.close()
+        return ("ready", first.voxels.shape, first.voxels.dtype.str, rig_fingerprint(rig))
+
+    def handle(msg, shm):
+        _, t_s, frame_index, wrist_mm = msg
+        w0 = time.perf_counter()
+        rig.hold(rig.placement_for_wrist(wrist_mm, t_s))
+        sim = rig.scene.simulate(t_s, frame_index)
+        vox = sim.volume.voxels
+        if vox.shape != first.voxels.shape or vox.dtype != first.voxels.dtype:
+            raise ValueError(f"volume {vox.shape} {vox.dtype} does not fit the block "
+                             f"({first.voxels.shape} {first.voxels.dtype})")
+        np.ndarray(vox.shape, vox.dtype, buffer=shm.buf)[...] = vox
+        conn.send(("volume", np.asarray(sim.volume.us_from_ijk), sim.truth, time.perf_counter() - w0))
+
+    child.serve(conn, parent_pid, start, handle)

@@ -33,9 +33,7 @@ import gc
 import logging
 import os
 import pickle
-import signal
 import time
-import traceback
 from collections.abc import Iterator
 from multiprocessing import connection as mp_connection
 from multiprocessing import shared_memory
@@ -249,11 +247,10 @@ def _current_cpu() -> int | None:
 
 def _serve(conn, blob: bytes, parent_pid: int) -> None:
     """The child's loop (see the module docstring)."""
-    # Ctrl-C in a terminal reaches the whole process group: the parent stops us (with "stop"), so a
-    # child must not die first and have its loop report a dead tracker while shutting down
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    shm = None
-    try:
+    itrack = ttrack = None
+
+    def start():
+        nonlocal itrack, ttrack
         itrack, ttrack, warm_up = pickle.loads(blob)
         if warm_up is not None:
             pose = itrack.update(warm_up) if itrack is not None else None
@@ -264,43 +261,19 @@ def _serve(conn, blob: bytes, parent_pid: int) -> None:
                     tracker.reset()
         gc.collect()
         gc.freeze()  # a full collection would scan numba's objects, ~80 ms in the middle of a volume
-        conn.send(("ready", os.getpid()))
-        while True:
-            if not conn.poll(1.0):
-                if os.getppid() != parent_pid:  # orphaned: the parent died without closing us
-                    return
-                continue
-            msg = conn.recv()
-            if msg[0] == "stop":
-                return
-            if msg[0] == "shm":
-                if shm is not None:
-                    shm.close()
-                # the parent owns and unlinks the block (a spawned child shares the parent's
-                # resource tracker, so attaching here registers nothing new)
-                shm = shared_memory.SharedMemory(name=msg[1])
-                continue
-            _, shape, dtype, us_from_ijk, t_s, frame_index, exclude = msg
-            try:
-                voxels = np.ndarray(shape, np.dtype(dtype), buffer=shm.buf).copy()
-                volume = Volume(voxels, us_from_ijk, timestamp_s=t_s, frame_index=frame_index)
-                if itrack is not None:
-                    w0, c0 = time.perf_counter(), time.thread_time()
-                    exclude = itrack.update(volume)
-                    conn.send(("instrument", exclude, (time.perf_counter() - w0, time.thread_time() - c0)))
-                if ttrack is not None:
-                    w0, c0 = time.perf_counter(), time.thread_time()
-                    target = ttrack.update(volume, exclude=exclude)
-                    conn.send(("target", target, (time.perf_counter() - w0, time.thread_time() - c0)))
-            except Exception:
-                conn.send(("error", traceback.format_exc()))
-    except (EOFError, OSError, KeyboardInterrupt):
-        return
-    except Exception:
-        try:
-            conn.send(("error", traceback.format_exc()))
-        except OSError:
-            pass
-    finally:
-        if shm is not None:
-            shm.close()
+        return ("ready", os.getpid())
+
+    def handle(msg, shm):
+        _, shape, dtype, us_from_ijk, t_s, frame_index, exclude = msg
+        voxels = np.ndarray(shape, np.dtype(dtype), buffer=shm.buf).copy()
+        volume = Volume(voxels, us_from_ijk, timestamp_s=t_s, frame_index=frame_index)
+        if itrack is not None:
+            w0, c0 = time.perf_counter(), time.thread_time()
+            exclude = itrack.update(volume)
+            conn.send(("instrument", exclude, (time.perf_counter() - w0, time.thread_time() - c0)))
+        if ttrack is not None:
+            w0, c0 = time.perf_counter(), time.thread_time()
+            target = ttrack.update(volume, exclude=exclude)
+            conn.send(("target", target, (time.perf_counter() - w0, time.thread_time() - c0)))
+
+    child.serve(conn, parent_pid, start, handle)

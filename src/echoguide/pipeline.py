@@ -809,8 +809,8 @@ class RealtimeServo(_ThreadedLoop):
     :meth:`start`) that builds its own rig with ``rig_factory()`` (picklable,
     e.g. ``functools.partial(servo_heart_rig, seed=0)``; it must build the
     same rig as ``rig``, which :meth:`start` checks). In this process a
-    low-priority simulator holds the GIL during its Python parts, and
-    preempted there it stalls the control loop (see the scanner module).
+    low-priority simulator holds the GIL during its Python parts (see the
+    scanner module for what moving it out measurably changed).
 
     The acquisition thread renders the rig's scene at ``rate_hz`` on the wall
     clock with the instrument where the robot is, waits out the modelled

@@ -3,13 +3,14 @@
 Why a process. The simulator stands in for the ultrasound scanner, a
 separate machine in real use, and runs at a low CPU priority so that it
 never delays the trackers or the control loop. In the real-time loop's own
-process that is a priority inversion: its Python glue (about 5 ms of each
-30 ms volume) holds the GIL, and a low-priority thread preempted while
-holding it stalls every thread of the process. Measured on the demo's
-2-core VM, in about one 20 s run in ten, the 1 kHz control loop waited
-74-190 ms at once (the robot then ran open loop: 15-29 mm tip excursions),
-and single control steps lost 5-10 ms to it several times a run. In a
-child process the scanner's priority and GIL are its own.
+process its Python glue (about 5 ms of each 30 ms volume) holds the GIL,
+which the 1 kHz control loop and the tracker hand-off then wait for, and a
+low-priority thread preempted while holding it holds up every thread of the
+process. Measured in the demo on a 2-core VM (two A/B pairs of 20 s runs):
+late control steps 3,400-3,500 with the simulator in a thread, 2,500 with
+it here; the receive-to-pose latency did not change measurably, and the
+rare 50-190 ms control stalls seen in either layout remained (their cause
+is not known; see :class:`~echoguide.pipeline.RealtimeServo`).
 
 Protocol (one :class:`multiprocessing.connection.Connection`, spawn
 context). The child builds its own rig with ``rig_factory()`` (the same

@@ -66,7 +66,7 @@ class SimulatedPhantom(Robot):
         velocity-opposing force, within the saturation) until the next
         command. A stalled host (a 190 ms pause of the control loop was
         measured once on the demo's 2-core VM) otherwise leaves the last
-        force on the arm: 29 mm of free flight in that case. Default None:
+        force on the arm: a 28.7 mm tip excursion in that case. Default None:
         no watchdog (offline simulations step in exact periods).
     """
 

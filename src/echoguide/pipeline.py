@@ -780,7 +780,7 @@ class RealtimeServo(_ThreadedLoop):
     receive to pose median / p99: threads one after the other 12-14 / 22-28 ms,
     one process 9.5-12 / 18-35 ms, a process per tracker 8.6-10.5 / 17.5-23.5 ms
     (simulator in the acquisition thread); with the simulator in its own
-    process and pinned tracker processes 9.5-12.6 / 16.5-34 ms, the spread
+    process and pinned tracker processes 9.5-14.4 / 16.5-34 ms, the spread
     set by how busy the VM's host was.
     ``simulator_threads``: numba
     threads of the simulator (default all usable

@@ -71,9 +71,11 @@ class TrackerProcess:
         A pipe write wakes its reader on the writer's CPU; with a busy
         second CPU (the simulator there) both children then queued on the
         parent's CPU and ran one after the other. Measured with two 5 ms
-        stand-in trackers beside a nice-10 load on 2 cores: both poses 12.4
-        ms after the send (median) unpinned, 8.9-9.9 ms pinned. Default
-        (None): pin when there are at least 2 usable CPUs.
+        stand-in trackers beside a nice-10 load on 2 cores
+        (``bench/tracker_wakeup.py``): both poses 12.2 ms after the send
+        (median) unpinned, 9.7 ms pinned. In the demo the child that shares
+        its CPU with the simulator is then the slower one. Default (None):
+        pin when there are at least 2 usable CPUs.
     warm_up : Volume, optional
         Tracked once in each child before :meth:`start` returns, then the
         trackers are reset: numba kernels are loaded before the clock starts.

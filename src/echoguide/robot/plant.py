@@ -64,7 +64,7 @@ class SimulatedPhantom(Robot):
         (plant time) since the last :meth:`command_force`, the commanded
         force is dropped and the controller brakes the wrist to rest (a
         velocity-opposing force, within the saturation) until the next
-        command. A stalled host (a 190 ms pause of the control loop was
+        command. A stalled host (a 188 ms pause of the control loop was
         measured once on the demo's 2-core VM) otherwise leaves the last
         force on the arm: a 28.7 mm tip excursion in that case. Default None:
         no watchdog (offline simulations step in exact periods).

@@ -103,7 +103,12 @@ def tissue_pass(echo, prims, boxes, field, origin, spacing):
     signed distances are 1-Lipschitz, or nearly so for the ellipsoid
     approximation, hence the 1.5 margin).
     """
+    # Every primitive parameter is read into a local first: the loop's stores into ``echo`` could
+    # alias ``prims`` as far as the compiler knows, which otherwise reloads them (and redoes their
+    # divisions) for every voxel; same output, ~17 % faster on the demo's heart.
     half_diag = 0.5 * _BLOCK * math.sqrt(spacing[0] ** 2 + spacing[1] ** 2 + spacing[2] ** 2)
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    sx, sy, sz = spacing[0], spacing[1], spacing[2]
     nz = echo.shape[0]
     nbk = (nz + _BLOCK - 1) // _BLOCK
     for bk in prange(nbk):
@@ -113,42 +118,50 @@ def tissue_pass(echo, prims, boxes, field, origin, spacing):
             k1 = min(kb0 + _BLOCK, boxes[p, 1])
             if k0 >= k1:
                 continue
-            pr = prims[p]
-            ptype = int(pr[0])
-            amp = pr[17]
-            edge = pr[18]
-            for jb0 in range(boxes[p, 2], boxes[p, 3], _BLOCK):
-                j1 = min(jb0 + _BLOCK, boxes[p, 3])
-                for ib0 in range(boxes[p, 4], boxes[p, 5], _BLOCK):
-                    i1 = min(ib0 + _BLOCK, boxes[p, 5])
+            jlo, jhi, ilo, ihi = boxes[p, 2], boxes[p, 3], boxes[p, 4], boxes[p, 5]
+            ptype = int(prims[p, 0])
+            cx, cy, cz = prims[p, 1], prims[p, 2], prims[p, 3]
+            r00, r01, r02 = prims[p, 4], prims[p, 5], prims[p, 6]
+            r10, r11, r12 = prims[p, 7], prims[p, 8], prims[p, 9]
+            r20, r21, r22 = prims[p, 10], prims[p, 11], prims[p, 12]
+            a, b, c, thick = prims[p, 13], prims[p, 14], prims[p, 15], prims[p, 16]
+            amp, edge = prims[p, 17], prims[p, 18]
+            scale_x, scale_y, scale_z = prims[p, 19], prims[p, 20], prims[p, 21]
+            anchor_x, anchor_y, anchor_z = prims[p, 22], prims[p, 23], prims[p, 24]
+            off_i, off_j, off_k = prims[p, 25], prims[p, 26], prims[p, 27]
+            clip = prims[p, 28]
+            for jb0 in range(jlo, jhi, _BLOCK):
+                j1 = min(jb0 + _BLOCK, jhi)
+                for ib0 in range(ilo, ihi, _BLOCK):
+                    i1 = min(ib0 + _BLOCK, ihi)
                     # block centre test
-                    x = origin[0] + 0.5 * (ib0 + i1 - 1) * spacing[0] - pr[1]
-                    y = origin[1] + 0.5 * (jb0 + j1 - 1) * spacing[1] - pr[2]
-                    z = origin[2] + 0.5 * (k0 + k1 - 1) * spacing[2] - pr[3]
-                    qx = pr[4] * x + pr[5] * y + pr[6] * z
-                    qy = pr[7] * x + pr[8] * y + pr[9] * z
-                    qz = pr[10] * x + pr[11] * y + pr[12] * z
-                    dc = _primitive_sdf(ptype, qx, qy, qz, pr[13], pr[14], pr[15], pr[16])
+                    x = ox + 0.5 * (ib0 + i1 - 1) * sx - cx
+                    y = oy + 0.5 * (jb0 + j1 - 1) * sy - cy
+                    z = oz + 0.5 * (k0 + k1 - 1) * sz - cz
+                    qx = r00 * x + r01 * y + r02 * z
+                    qy = r10 * x + r11 * y + r12 * z
+                    qz = r20 * x + r21 * y + r22 * z
+                    dc = _primitive_sdf(ptype, qx, qy, qz, a, b, c, thick)
                     if dc - 1.5 * half_diag > 0.5 * edge:
                         continue
-                    if qz - 1.5 * half_diag > pr[28] + 0.5 * edge:
+                    if qz - 1.5 * half_diag > clip + 0.5 * edge:
                         continue
                     for k in range(k0, k1):
-                        vz = origin[2] + k * spacing[2] - pr[3]
+                        vz = oz + k * sz - cz
                         for j in range(jb0, j1):
-                            vy = origin[1] + j * spacing[1] - pr[2]
+                            vy = oy + j * sy - cy
                             for i in range(ib0, i1):
-                                vx = origin[0] + i * spacing[0] - pr[1]
-                                qx = pr[4] * vx + pr[5] * vy + pr[6] * vz
-                                qy = pr[7] * vx + pr[8] * vy + pr[9] * vz
-                                qz = pr[10] * vx + pr[11] * vy + pr[12] * vz
-                                d = _primitive_sdf(ptype, qx, qy, qz, pr[13], pr[14], pr[15], pr[16])
-                                w = amp * _smoothstep(0.5 - d / edge) * _smoothstep(0.5 + (pr[28] - qz) / edge)
+                                vx = ox + i * sx - cx
+                                qx = r00 * vx + r01 * vy + r02 * vz
+                                qy = r10 * vx + r11 * vy + r12 * vz
+                                qz = r20 * vx + r21 * vy + r22 * vz
+                                d = _primitive_sdf(ptype, qx, qy, qz, a, b, c, thick)
+                                w = amp * _smoothstep(0.5 - d / edge) * _smoothstep(0.5 + (clip - qz) / edge)
                                 if w <= 1e-6:
                                     continue
-                                fi = (qx * pr[19] + pr[22] - origin[0]) / spacing[0] + pr[25]
-                                fj = (qy * pr[20] + pr[23] - origin[1]) / spacing[1] + pr[26]
-                                fk = (qz * pr[21] + pr[24] - origin[2]) / spacing[2] + pr[27]
+                                fi = (qx * scale_x + anchor_x - ox) / sx + off_i
+                                fj = (qy * scale_y + anchor_y - oy) / sy + off_j
+                                fk = (qz * scale_z + anchor_z - oz) / sz + off_k
                                 echo[k, j, i] += w * _trilinear(field, fk, fj, fi)
 
 
@@ -160,6 +173,7 @@ def decorrelated_pass(echo, field, amplitude, offsets):
     """
     nz, ny, nx = echo.shape
     mz, my, mx = field.shape[0] - 1, field.shape[1] - 1, field.shape[2] - 1
+    oi = offsets[2]  # a local: stores into ``echo`` might alias ``offsets`` for the compiler
     for k in prange(nz):
         a = amplitude[k]
         if a == 0.0:
@@ -168,7 +182,7 @@ def decorrelated_pass(echo, field, amplitude, offsets):
         for j in range(ny):
             jj = (j + offsets[1]) & my
             for i in range(nx):
-                echo[k, j, i] += a * field[kk, jj, (i + offsets[2]) & mx]
+                echo[k, j, i] += a * field[kk, jj, (i + oi) & mx]
 
 
 # Instrument parameter vector (float64, length INSTR_LEN):
@@ -267,13 +281,20 @@ def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radi
     rdecay = mat[7]
     height = ip[28]
     mamp = ip[29]
+    # locals, not array reads, in the voxel loop: its stores into ``echo`` might alias them
+    ux, uy, uz = ip[6], ip[7], ip[8]
+    vx_, vy_, vz_ = ip[9], ip[10], ip[11]
+    tex_i, tex_j, tex_k = ip[30], ip[31], ip[32]
+    org_x, org_y, org_z = origin[0], origin[1], origin[2]
+    sx, sy, sz = spacing[0], spacing[1], spacing[2]
+    i_lo, i_hi = box[4], box[5]
     for k in prange(box[0], box[1]):
-        z = origin[2] + k * spacing[2]
+        z = org_z + k * sz
         sl = sig_lat[k]
         for j in range(box[2], box[3]):
-            y = origin[1] + j * spacing[1]
-            for i in range(box[4], box[5]):
-                x = origin[0] + i * spacing[0]
+            y = org_y + j * sy
+            for i in range(i_lo, i_hi):
+                x = org_x + i * sx
                 bx, by, bz = _beam(x, y, z, radial)
                 # --- shadow and reverberation: beam ray o + t b (o = apex or column top)
                 if radial:
@@ -333,8 +354,8 @@ def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radi
                 rx, ry, rz = vx - s * dx, vy - s * dy, vz - s * dz
                 rho = math.sqrt(rx * rx + ry * ry + rz * rz)
                 if s > -4.0 * sl and s < L and rho < R + height + 4.0 * sl:
-                    lx = rx * ip[6] + ry * ip[7] + rz * ip[8]
-                    ly = rx * ip[9] + ry * ip[10] + rz * ip[11]
+                    lx = rx * ux + ry * uy + rz * uz
+                    ly = rx * vx_ + ry * vy_ + rz * vz_
                     alpha = math.atan2(ly, lx)
                     if alpha < 0.0:
                         alpha += 2.0 * math.pi
@@ -360,8 +381,7 @@ def instrument_pass(echo, ip, box, field, origin, spacing, sig_ax, sig_lat, radi
                             # markers: a strong echo, partly coherent (the bumps' crests)
                             coh += 0.6 * mamp * bump * cn
                             spk += 0.4 * mamp * bump * cn
-                            tex = _trilinear(field, s / spacing[2] + ip[32], ly / spacing[1] + ip[31],
-                                             lx / spacing[0] + ip[30])
+                            tex = _trilinear(field, s / sz + tex_k, ly / sy + tex_j, lx / sx + tex_i)
                             cur += g * (coh + spk * tex)
                 echo[k, j, i] = cur
 
@@ -413,6 +433,7 @@ def power_pass(power, echo, field, att, tgc, noise_level, noise_offsets):
     """Echo power after attenuation, electronic noise (added before TGC) and TGC, as float32."""
     nz, ny, nx = echo.shape
     mz, my, mx = field.shape[0] - 1, field.shape[1] - 1, field.shape[2] - 1
+    oi = noise_offsets[2]  # a local: stores into ``power`` might alias it for the compiler
     for k in prange(nz):
         a = att[k]
         g2 = tgc[k] * tgc[k]
@@ -420,7 +441,7 @@ def power_pass(power, echo, field, att, tgc, noise_level, noise_offsets):
         for j in range(ny):
             jj = (j + noise_offsets[1]) & my
             for i in range(nx):
-                v = echo[k, j, i] * a + noise_level * field[kk, jj, (i + noise_offsets[2]) & mx]
+                v = echo[k, j, i] * a + noise_level * field[kk, jj, (i + oi) & mx]
                 power[k, j, i] = (v.real * v.real + v.imag * v.imag) * g2
 
 

@@ -148,6 +148,18 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
             assert sys.getswitchinterval() == pytest.approx(0.0005)
             if scanner:  # the acquisition thread only waits for the scanner's volumes
                 assert os.getpriority(os.PRIO_PROCESS, threads["echoguide-acquire"].native_id) == base
+            # with tracker processes, the volume's path to its poses is real-time below the control loop
+            feeders = [th for n, th in threads.items() if n.startswith("echoguide-track")]
+            if rt.tracker_process and rt.control_real_time:
+                assert rt.tracking_real_time
+                for tid in [th.native_id for th in feeders] + list(rt._process.pids):
+                    assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+                    assert os.sched_getparam(tid).sched_priority == rt.tracking_priority < rt.control_priority
+                assert (os.sched_getscheduler(threads["echoguide-acquire"].native_id) == os.SCHED_FIFO) \
+                    == bool(scanner)
+            else:
+                assert not rt.tracking_real_time
+                assert all(os.sched_getscheduler(th.native_id) == os.SCHED_OTHER for th in feeders)
     assert rt.failed is None
     assert {"echoguide-acquire", "echoguide-control"} <= names
     assert ({"echoguide-track-instrument", "echoguide-track-target"} <= names) == parallel
@@ -166,6 +178,7 @@ def test_realtime_servo_runs_and_stops_cleanly(mode):
     assert set(m["found_fraction"]) == {"instrument", "target"} and m["found_fraction"]["target"] > 0.5
     assert m["robot_watchdog_trips"] >= 0 and m["control_step_max_ms"] >= 1.0
     assert m["control_real_time"] is rt.control_real_time
+    assert m["tracking_real_time"] is rt.tracking_real_time
     if rt.tracker_process:  # each tracker's own time in its process
         assert all(m["tracker_compute_ms"][k]["median"] > 0 for k in ("instrument", "target"))
     else:
@@ -201,6 +214,10 @@ def test_realtime_servo_rejects_bad_thread_counts():
     for bad in (-1, 100, 2.0):
         with pytest.raises(ValueError, match="control_priority"):
             RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, control_priority=bad)
+    for bad, control in ((-1, 10), (10, 10), (11, 10), (1, 0), (2.0, 10)):  # below the control loop's
+        with pytest.raises(ValueError, match="tracking_priority"):
+            RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, tracking_priority=bad,
+                          control_priority=control)
     for bad in (-1, 20, 2.0):
         with pytest.raises(ValueError, match="simulator_nice"):
             RealtimeServo(rig, servo=servo, instrument_tracker=None, target_tracker=None, simulator_nice=bad)

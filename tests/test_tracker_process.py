@@ -92,6 +92,24 @@ def test_parallel_children_are_pinned_to_disjoint_cpu_halves_and_woken_other_hal
         assert proc.cpu_sets == []
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no POSIX scheduling interface")
+def test_children_run_real_time_where_permitted():
+    with TrackerProcess(_Echo(), _Echo(), parallel=True, priority=3, warm_up=_volume()) as proc:
+        policies = [os.sched_getscheduler(pid) for pid in proc.pids]
+        # granted where permitted (root, CAP_SYS_NICE or RLIMIT_RTPRIO); otherwise all stay normal
+        assert policies == [os.SCHED_FIFO] * 2 if proc.real_time else os.SCHED_FIFO not in policies
+        if proc.real_time:
+            assert [os.sched_getparam(pid).sched_priority for pid in proc.pids] == [3, 3]
+        got = dict(proc.track(_volume(value=2)))
+        assert got["instrument"]["sum"] == got["target"]["sum"] == 240
+    assert not proc.real_time
+    with TrackerProcess(_Echo(), _Echo()) as proc:  # default: the normal policy
+        assert not proc.real_time and os.sched_getscheduler(proc.pids[0]) == os.SCHED_OTHER
+    for bad in (-1, 100, 1.0):
+        with pytest.raises(ValueError, match="priority"):
+            TrackerProcess(_Echo(), _Echo(), priority=bad)
+
+
 def test_a_tracker_exception_is_raised_in_the_parent():
     with TrackerProcess(_Echo("raise"), _Echo()) as proc:
         list(proc.track(_volume()))

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from echoguide import _scheduling as scheduling
 from echoguide import geometry
 from echoguide.robot.kinematics import PortKinematics
 from echoguide.robot.plant import Robot, SimulatedPhantom
@@ -576,8 +577,12 @@ def servo_metrics(run: ServoRun, *, start_s: float, end_s: float | None = None,
 class _ThreadedLoop:
     """Named worker threads that stop together: the first one to fail stops the rest (``failed``)."""
 
-    def _init_threads(self, tracker_process: bool = False) -> None:
+    def _init_threads(self, tracker_process: bool = False, tracking_priority: int = 0) -> None:
         self.tracker_process = bool(tracker_process)
+        if not isinstance(tracking_priority, int) or not 0 <= tracking_priority <= 99:
+            raise ValueError(f"tracking_priority must be an int in [0, 99], got {tracking_priority!r}")
+        self.tracking_priority = tracking_priority
+        self.tracking_real_time = False  # whether the tracker processes and their feeding thread got SCHED_FIFO
         self._process = None  # the TrackerProcess, while started
         self._compute_ms = {"instrument": collections.deque(maxlen=10_000), "target": collections.deque(maxlen=10_000)}
         self._compute_lock = threading.Lock()  # a deque cannot be copied while another thread appends
@@ -622,6 +627,9 @@ class _ThreadedLoop:
         """
         def drain(slot, step):
             def run():
+                if self._process is not None and self.tracking_priority > 0:
+                    self.tracking_real_time = self._process.real_time and scheduling.real_time(
+                        self.tracking_priority)
                 while not self._stop.is_set():
                     item = slot.get(0.2)
                     if item is not None:
@@ -644,7 +652,8 @@ class _ThreadedLoop:
             from echoguide.tracker_process import TrackerProcess
 
             self._process = TrackerProcess(self.instrument_tracker, self.target_tracker,
-                                           parallel=self.parallel_trackers, warm_up=warm_up).start()
+                                           parallel=self.parallel_trackers, warm_up=warm_up,
+                                           priority=self.tracking_priority).start()
 
     def _close_tracker_process(self) -> None:
         if self._process is not None:
@@ -705,38 +714,6 @@ def _percentiles(values_ms) -> dict:
     return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
 
 
-def _lower_thread_priority(nice: int) -> None:
-    """Lower the calling thread's CPU priority by ``nice`` (Linux only: elsewhere a no-op).
-
-    Linux applies ``setpriority`` to a thread id alone; threads the caller
-    starts afterwards inherit it. Lowering needs no privilege.
-    """
-    if nice <= 0 or not sys.platform.startswith("linux"):
-        return
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
-    except OSError as exc:  # e.g. a sandbox that forbids it: run at normal priority
-        logger.warning("could not lower the simulator thread's priority: %s", exc)
-
-
-def _real_time_priority(priority: int) -> bool:
-    """Ask Linux to run the calling thread under ``SCHED_FIFO`` at ``priority``; whether it was granted.
-
-    Needs root, ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least
-    ``priority`` (e.g. ``ulimit -r``); elsewhere the thread keeps its normal
-    policy. A real-time thread runs the moment it wakes, ahead of every
-    normal one.
-    """
-    if not sys.platform.startswith("linux") or not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(priority))
-    except OSError:  # PermissionError without the privilege; EINVAL in some sandboxes
-        return False
-    return True
-
-
 def _usable_cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -783,14 +760,28 @@ class RealtimeServo(_ThreadedLoop):
     process and pinned tracker processes 9.5-14.4 / 16.5-34 ms, the spread
     set by how busy the VM's host was.
     ``simulator_threads``: numba
-    threads of the simulator (default all usable
-    CPUs but one, at least 1). ``simulator_nice``: on Linux the
+    threads of the simulator (default: with ``rig_factory``, all usable
+    CPUs; in the acquisition thread, all but one, at least 1). ``simulator_nice``: on Linux the
     simulator (and the numba threads it starts) runs at this
     lower priority (nice value, default 10): the simulator stands in for
     the scanner, a separate machine in real use, and must not delay the
-    trackers or the control loop when they need a core. (A parallel
-    simulator at low priority is worse: each parallel region waits for its
-    slowest, preempted thread; on 2 cores it fell to 15 volumes/s.)
+    trackers or the control loop when they need a core. (In the
+    acquisition thread a parallel simulator at low priority was worse: each
+    parallel region waits for its slowest, preempted thread; on 2 cores it
+    fell to 15 volumes/s. In its own process, with the trackers and their
+    feeding thread real-time, two threads on 2 cores delivered 486-495
+    volumes in 20 s against 358-402 with one, and receive-to-pose p99 fell
+    from 16.5-32.5 ms to 12.7-17.7 ms.)
+    ``tracking_priority``: with ``tracker_process`` on Linux, the tracker
+    processes' main threads, the thread feeding them and (with
+    ``rig_factory``) the acquisition thread, which then only waits and hands
+    volumes on, ask for ``SCHED_FIFO`` at this priority (0: never; it must
+    be below ``control_priority``, so the control loop still preempts them;
+    ``metrics()`` reports ``tracking_real_time``). A volume's path from
+    arrival to pose then never queues behind the simulator or any normal
+    thread. Measured in the demo on a 2-core VM (20 s runs, two simulator
+    threads): receive-to-pose p99 12.7 / 14.9 / 15.4 / 17.7 ms against
+    21.7 / 23.5 ms without.
     ``control_priority``: on Linux the control thread asks for the
     real-time ``SCHED_FIFO`` policy at this priority (1-99; 0: never) and
     keeps the normal one where that is not permitted (``metrics()`` reports
@@ -827,14 +818,16 @@ class RealtimeServo(_ThreadedLoop):
                  history_s: float = 2.0, trace_s: float = 3600.0, parallel_trackers: bool | None = None,
                  simulator_threads: int | None = None, simulator_nice: int = 10,
                  tracker_process: bool = False, rig_factory: Callable | None = None,
-                 control_priority: int = 10) -> None:
+                 control_priority: int = 10, tracking_priority: int = 5) -> None:
         cpus = _usable_cpus()
         if simulator_threads is not None and (not isinstance(simulator_threads, int) or simulator_threads < 1):
             raise ValueError(f"simulator_threads must be a positive int or None, got {simulator_threads!r}")
         self.parallel_trackers = _default_parallel(parallel_trackers, tracker_process, cpus)
         if not isinstance(simulator_nice, int) or not 0 <= simulator_nice <= 19:
             raise ValueError(f"simulator_nice must be an int in [0, 19], got {simulator_nice!r}")
-        self.simulator_threads = max(1, cpus - 1) if simulator_threads is None else simulator_threads
+        if simulator_threads is None:
+            simulator_threads = cpus if rig_factory is not None else max(1, cpus - 1)
+        self.simulator_threads = simulator_threads
         self.simulator_nice = simulator_nice
         if rig_factory is not None and not callable(rig_factory):
             raise TypeError("rig_factory must be callable or None")
@@ -857,7 +850,10 @@ class RealtimeServo(_ThreadedLoop):
         self.on_volume = on_volume
         self.on_state = on_state
         self._lock = threading.Lock()  # servo + robot
-        self._init_threads(tracker_process)
+        if not isinstance(tracking_priority, int) or not 0 <= tracking_priority < max(control_priority, 1):
+            raise ValueError("tracking_priority must be an int in [0, control_priority) "
+                             f"(got {tracking_priority!r}, control_priority {control_priority})")
+        self._init_threads(tracker_process, tracking_priority)
         self._volumes, self._trackers = self._tracking_workers(self.parallel_trackers, self._instrument_step,
                                                                self._target_step)
         self._instrument = None
@@ -934,7 +930,9 @@ class RealtimeServo(_ThreadedLoop):
 
         if self._scanner is None:  # this thread renders
             numba.set_num_threads(min(self.simulator_threads, numba.config.NUMBA_NUM_THREADS))
-            _lower_thread_priority(self.simulator_nice)
+            scheduling.lower_priority(self.simulator_nice)
+        elif self.tracker_process and self.tracking_priority > 0:  # this thread only waits and hands on
+            scheduling.real_time(self.tracking_priority)
         period = 1.0 / self.timing.rate_hz
         n = 0
         while not self._stop.is_set():
@@ -1028,7 +1026,7 @@ class RealtimeServo(_ThreadedLoop):
 
     def _control(self) -> None:
         if self.control_priority > 0:
-            self.control_real_time = _real_time_priority(self.control_priority)
+            self.control_real_time = scheduling.real_time(self.control_priority)
         dt = 1.0 / self.timing.control_hz
         next_t = self.now()
         last = next_t
@@ -1090,7 +1088,8 @@ class RealtimeServo(_ThreadedLoop):
         from ``settle_s`` on (registration and the first approach excluded).
         ``control_step_max_ms``: the longest interval between two control
         steps (a stalled loop); ``control_real_time``: whether the control
-        thread runs under ``SCHED_FIFO`` (see ``control_priority``); ``robot_watchdog_trips``: how often the
+        thread runs under ``SCHED_FIFO`` (see ``control_priority``); ``tracking_real_time``: whether
+        the tracker processes and the thread feeding them do (``tracking_priority``); ``robot_watchdog_trips``: how often the
         simulated robot's command watchdog braked it (None for another robot).
         ``tracker_compute_ms``: with ``tracker_process``, each tracker's own
         time per volume in its process (median, p99), else None.
@@ -1119,6 +1118,7 @@ class RealtimeServo(_ThreadedLoop):
                 "control_overruns": self.control_overruns,
                 "control_step_max_ms": 1e3 * self.control_step_max_s,
                 "control_real_time": self.control_real_time,
+                "tracking_real_time": self.tracking_real_time,
                 "robot_watchdog_trips": getattr(self.robot, "watchdog_trips", None),
                 "tracker_compute_ms": self._compute_percentiles()}
 

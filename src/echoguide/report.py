@@ -45,6 +45,7 @@ _ROWS = (
     ("control_step_max_ms", "longest interval between control steps", "ms", 1),
     ("robot_watchdog_trips", "robot command watchdog trips (control loop silent 25 ms)", "", 0),
     ("control_real_time", "control thread under SCHED_FIFO", "", 0),
+    ("tracking_real_time", "trackers and the thread feeding them under SCHED_FIFO", "", 0),
 )
 
 

@@ -41,6 +41,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from echoguide import _child_process as child
+from echoguide import _scheduling as scheduling
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
@@ -76,6 +77,15 @@ class TrackerProcess:
         (median) unpinned, 9.7 ms pinned. In the demo the child that shares
         its CPU with the simulator is then the slower one. Default (None):
         pin when there are at least 2 usable CPUs.
+    priority : int
+        On Linux, 1-99: run each child's main thread under the real-time
+        ``SCHED_FIFO`` policy at this priority (:attr:`real_time` says whether
+        Linux granted it); 0 (default): the normal policy. Numba's worker
+        threads, started by ``warm_up``, keep the normal policy (without a
+        warm-up they start under the real-time one, at the first parallel
+        kernel). A real-time child runs the moment a volume arrives, ahead of
+        every normal thread (the simulator's included), so it never waits
+        for a CPU behind them; it must stay below the control loop's priority.
     warm_up : Volume, optional
         Tracked once in each child before :meth:`start` returns, then the
         trackers are reset: numba kernels are loaded before the clock starts.
@@ -86,9 +96,15 @@ class TrackerProcess:
     """
 
     def __init__(self, instrument_tracker, target_tracker, *, parallel: bool = False, pin: bool | None = None,
-                 warm_up: Volume | None = None, start_timeout_s: float = 120.0, reply_timeout_s: float = 10.0) -> None:
+                 priority: int = 0, warm_up: Volume | None = None, start_timeout_s: float = 120.0,
+                 reply_timeout_s: float = 10.0) -> None:
         if not (start_timeout_s > 0 and reply_timeout_s > 0):
             raise ValueError("start_timeout_s and reply_timeout_s must be positive")
+        if not isinstance(priority, int) or not 0 <= priority <= 99:
+            raise ValueError(f"priority must be an int in [0, 99], got {priority!r}")
+        self.priority = priority
+        self.real_time = False
+        """Whether every child's main thread runs under ``SCHED_FIFO`` (see ``priority``)."""
         self.parallel = bool(parallel)
         if self.parallel:
             self._blobs = [pickle.dumps((instrument_tracker, None, warm_up)),
@@ -125,6 +141,8 @@ class TrackerProcess:
                 if kind != "ready":
                     raise TrackerProcessError(f"tracker process sent {kind!r} instead of 'ready'")
             self._pin_children()
+            if self.priority > 0:
+                self.real_time = all(scheduling.real_time(self.priority, proc.pid) for proc, _ in self._children)
         except BaseException:
             self.close()
             raise
@@ -168,6 +186,7 @@ class TrackerProcess:
         """Stop the children (politely, then by force) and free the shared block. Idempotent."""
         child.stop(self._children, timeout_s)
         self._children = []
+        self.real_time = False
         if self._shm is not None:
             self._shm.close()
             self._shm.unlink()

@@ -113,7 +113,12 @@ def _plot_latency(traces: Mapping) -> bytes | None:
         if lost.any():
             ax2.plot(res[lost, 0], np.zeros(int(lost.sum())), "x", ms=4, color=colour,
                      label=f"{name} lost ({int(lost.sum())})")
-    ax1.set_xlabel(f"acquisition to pose (ms; the last bin holds everything above {top:.0f})")
+    rec = 1e3 * (res[found, 2] - res[found, 1])
+    if rec.size:  # echoguide's own share: from the volume's arrival (after the scanner's delay)
+        ax1.hist(np.minimum(rec, top), bins=np.linspace(0.0, top, 41), histtype="step", color="k",
+                 label=f"both, received to pose: median {np.median(rec):.1f}, p99 {np.percentile(rec, 99):.1f} ms")
+    ax1.set_xlabel(f"acquisition (colours) or arrival (black) to pose (ms; the last bin holds everything above "
+                   f"{top:.0f})")
     ax1.set_ylabel("pose results")
     ax1.legend(fontsize=8)
     ax1.set_title("Latency and tracking")

@@ -791,8 +791,13 @@ class RealtimeServo(_ThreadedLoop):
     stalls of 50-190 ms (one run in five or so, the robot's command
     watchdog then brakes it) happened with either policy: a normal thread
     was once seen runnable but not running for 60 ms, and a real-time one
-    still stalled, so their cause is not the scheduler alone and is not
-    known. While the loop runs, the process' GIL switch interval is 0.5 ms
+    still stalled, so their cause is not the scheduler alone. In the two
+    real-time stalls caught by a monitor outside the process the control
+    thread was running throughout: its CPU time grew with the wall clock,
+    it made no context switch, and the VM reported no steal time; one sat
+    33 ms inside :meth:`SimulatedPhantom.read` (a few numpy operations). The
+    time is lost outside echoguide's code, in the kernel or the VM's host
+    (which, the monitor cannot tell). While the loop runs, the process' GIL switch interval is 0.5 ms
     (restored by :meth:`stop`): a thread that waits for the GIL otherwise
     waits up to 5 ms.
     ``rig_factory``: the simulator renders in a child process

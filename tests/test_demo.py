@@ -30,6 +30,22 @@ def test_headless_tank_demo_reports(tmp_path):
     json.dumps(m, allow_nan=False)
 
 
+def test_live_line_and_real_time_hint():
+    from echoguide.demo import _line, _real_time_hint
+
+    m = {"frames": 120, "volume_rate_hz": 24.8, "latency_ms_median": 38.6, "latency_ms_p99": 45.2,
+         "receive_to_pose_ms": {"median": 8.44, "p99": 12.96}, "tip_error_rms_mm": 1.561,
+         "dropped_volumes": {"trackers": 2}, "control_real_time": True}
+    line = _line(m, 4.96)
+    assert "volumes   120 (24.8/s)" in line and "acquisition->pose 39 ms median, 45 p99" in line
+    assert "received->pose 8.4 / 13.0 ms" in line and "1.56 mm RMS" in line and line.endswith("skipped 2")
+    assert "received->pose — / — ms" in _line({**m, "receive_to_pose_ms": {"median": None, "p99": None}}, 1.0)
+    assert _real_time_hint(m) is None  # granted
+    assert _real_time_hint({**m, "control_real_time": None}) is None  # not asked (an OpenIGTLink source)
+    hint = _real_time_hint({**m, "control_real_time": False})
+    assert "SCHED_FIFO" in hint and "CAP_SYS_NICE" in hint and "ulimit -r" in hint
+
+
 def test_demo_cli_rejects_bad_options(capsys):
     assert main(["demo", "--headless", "--source", "http://x"]) == 2
     assert "igtl://" in capsys.readouterr().err

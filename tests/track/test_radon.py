@@ -59,6 +59,22 @@ def test_sampler_backends_agree_in_mm(random_volume):
     np.testing.assert_allclose(a, b, rtol=1e-6)
 
 
+def test_sample_offsets_agrees_with_sampling_the_points(random_volume):
+    """Bases x offsets, in mm, partly outside the volume: the fused kernel against the numpy reference
+    on the built points (which the numpy backend's sample_offsets itself uses)."""
+    rng = np.random.default_rng(4)
+    base = rng.uniform(-3, 3, size=(13, 3)) + np.array([0, 0, 4.0])
+    off = rng.normal(size=(29, 3)) * 2.5
+    pts = (base[:, None] + off[None]).reshape(-1, 3)
+    want = RadonSampler(random_volume, backend="numpy").sample(pts).reshape(13, 29)
+    got = RadonSampler(random_volume, backend="numba").sample_offsets(base, off)
+    assert got.shape == (13, 29) and (want == 0).any() and (want > 0).mean() > 0.5  # inside and out
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(RadonSampler(random_volume, backend="numpy").sample_offsets(base, off), want)
+    one = RadonSampler(random_volume).sample_offsets(base[0], off[:1])  # a single base and offset
+    np.testing.assert_allclose(one, want[:1, :1], rtol=1e-9, atol=1e-9)
+
+
 def test_line_integral_of_a_linear_ramp_is_analytic():
     """I(x, y, z) = 2 + 3 z (mm) sampled on a grid: trilinear interpolation is exact for it,
     and the integral over a segment is L * I(centre) whatever its direction."""

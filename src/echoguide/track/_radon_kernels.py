@@ -105,6 +105,24 @@ def sample_points_serial(vol, points):
     return out
 
 
+@numba.njit(**_OPTS)
+def sample_offsets_serial(vol, base, offsets):
+    """Trilinear samples at ``base[p] + offsets[q]`` (index coordinates); out (n, m).
+
+    ``base`` (n, 3), ``offsets`` (m, 3). The points are made here instead of
+    in an (n * m, 3) array: a ridge fit's 17,000-point grid cost 0.45 ms to
+    build and 0.18 ms to map to index space in numpy, more than its 0.33 ms
+    of sampling.
+    """
+    n, m = base.shape[0], offsets.shape[0]
+    out = np.empty((n, m), dtype=np.float64)
+    for p in range(n):
+        x, y, z = base[p, 0], base[p, 1], base[p, 2]
+        for q in range(m):
+            out[p, q] = _sample(vol, x + offsets[q, 0], y + offsets[q, 1], z + offsets[q, 2])
+    return out
+
+
 @numba.njit(parallel=True, **_OPTS)
 def segment_means_grid(vol, centers, steps, n):
     """Mean along segments centred on each of P ``centers`` for each of D ``steps``: out (P, D)."""

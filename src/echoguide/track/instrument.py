@@ -547,8 +547,7 @@ class InstrumentTracker:
         pa, pb, bank = m._gate  # the probe-facing pixels compared with the template bank
         s = np.arange(-0.5, 0.5 + 1e-9, 1.0 / 30) * (m.segment_length_mm if length_mm is None else length_mm)
         plane = pa[:, None] * u[None] + pb[:, None] * w[None]
-        pts = center[None, None] + s[:, None, None] * d[None, None] + plane[None]
-        img = np.median(sampler.sample(pts.reshape(-1, 3)).reshape(len(s), -1), axis=0)
+        img = np.median(sampler.sample_offsets(center[None] + s[:, None] * d[None], plane), axis=0)
         img = img - img.mean()
         den = float(np.sqrt(img @ img))
         return float(np.max(bank @ img)) / den if den > 0 else 0.0
@@ -583,10 +582,12 @@ class InstrumentTracker:
         a1 = min(max(int(inside_idx[-1]), c0 + half) + k, len(s) - 1) + 1
         q = np.zeros(len(s))
         side = np.zeros((4, len(s)))
-        run = pts[a0:a1]
-        q[a0:a1] = np.convolve(sampler.sample(run), box, mode="same")
-        for r, e in enumerate((e1, -e1, e2, -e2)):
-            side[r, a0:a1] = np.convolve(sampler.sample(run + off * e[None]), box, mode="same")
+        # the line and its four parallels (off mm to either side along e1 and e2), one call
+        lines = sampler.sample_offsets(center[None] + off * np.stack([np.zeros(3), e1, -e1, e2, -e2]),
+                                       s[a0:a1, None] * d[None])
+        q[a0:a1] = np.convolve(lines[0], box, mode="same")
+        for r in range(4):
+            side[r, a0:a1] = np.convolve(lines[r + 1], box, mode="same")
         qs = q - side.max(axis=0)
         level = float(np.median(qs[max(c0 - half, 0): c0 + half + 1]))
         if not (level > 0 and q[c0] > bg.median):
@@ -634,8 +635,7 @@ class InstrumentTracker:
         back = self.model.marker_search_back_mm
         s = np.arange(-4.0 - back, layout.helix_start_mm + layout.helix_pitch_mm + 4.0, px)
         h = np.arange(-1.0, layout.height_mm + 1.0 + 1e-9, 0.25)
-        pts = surface_tip[None, None] + s[None, :, None] * d[None, None] + h[:, None, None] * u[None, None]
-        img = sampler.sample(pts.reshape(-1, 3)).reshape(len(h), len(s))
+        img = sampler.sample_offsets(surface_tip[None] + h[:, None] * u[None], s[:, None] * d[None])  # (h, s)
         tmpl = mk.marker_template(layout, px, h)
         score = mk.match_profile(img, tmpl)
         offset0 = s[0] + 0.5 * (tmpl.shape[1] - 1) * px  # s of the template centre at column 0

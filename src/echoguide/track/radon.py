@@ -148,6 +148,21 @@ class RadonSampler:
             return kernel(self.voxels, ijk)
         return sample_numpy(self.voxels, ijk)
 
+    def sample_offsets(self, base_mm, offsets_mm) -> np.ndarray:
+        """Trilinear intensity at every ``base_mm[p] + offsets_mm[q]``: (n, 3) and (m, 3) mm; out (n, m).
+
+        The same samples as :meth:`sample` on those n * m points (to rounding:
+        the numba backend maps the bases and offsets to index space, not each
+        point), without building them: e.g. cross-sections (offsets on a grid
+        across a line) at points along it.
+        """
+        base = np.reshape(np.asarray(base_mm, dtype=np.float64), (-1, 3))
+        off = np.reshape(np.asarray(offsets_mm, dtype=np.float64), (-1, 3))
+        if self.backend == "numba":
+            return _k.sample_offsets_serial(self.voxels, np.ascontiguousarray(self.to_ijk(base)),
+                                            np.ascontiguousarray(self.vectors_to_ijk(off)))
+        return self.sample((base[:, None] + off[None]).reshape(-1, 3)).reshape(len(base), len(off))
+
     def segment_means(self, centers_mm, directions, length_mm: float, step_mm: float = 0.5) -> np.ndarray:
         """Mean intensity along N segments (centres (N, 3) mm, unit directions (N, 3)); out (N,)."""
         c = np.reshape(np.asarray(centers_mm, dtype=np.float64), (-1, 3))

@@ -400,13 +400,12 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
         return None
     a = np.arange(-1.4, 1.4 + 1e-9, 0.2)
     b = np.arange(-half_width_mm, half_width_mm + 1e-9, 0.25)
-    aa, bb = np.meshgrid(a, b, indexing="ij")
     for _ in range(iterations):
         u, w = perturbation_basis(d)
         s = np.arange(s_from_mm, s_to_mm + 1e-9, step_mm)
         base = c[None] + s[:, None] * d[None]
-        pts = base[:, None, :] + aa.ravel()[None, :, None] * u + bb.ravel()[None, :, None] * w
-        img = sampler.sample(pts.reshape(-1, 3)).reshape(len(s), len(a), len(b))
+        grid = a[:, None, None] * u + b[None, :, None] * w  # (len(a), len(b), 3) across the line
+        img = sampler.sample_offsets(base, grid.reshape(-1, 3)).reshape(len(s), len(a), len(b))
         if sampler.backend == "numba":
             ac, bc, peak, ok = _sk.ridge_centres(img, a, b, -1.0 if leading_peak is None else float(leading_peak))
         else:

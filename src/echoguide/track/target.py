@@ -364,7 +364,7 @@ class TargetTracker:
         e1, e2 = perturbation_basis(line.direction)
         o1, o2 = self.model.contrast_offset_mm + 0.5, self.model.contrast_offset_across_mm + 0.5
         offs = np.stack([np.zeros(3), o1 * e1, -o1 * e1, o2 * e2, -o2 * e2])  # the line, then its 4 sides
-        vals = sampler.sample((pts[None] + offs[:, None]).reshape(-1, 3)).reshape(5, len(s))
+        vals = sampler.sample_offsets(line.center_mm[None] + offs, s[:, None] * line.direction[None])  # (5, s)
         q, side = vals[0], vals[1:].max(axis=0)
         ridge = np.convolve(q - side, np.ones(5) / 5, mode="same")  # 2.5 mm box: noise must not bridge gaps
         c0 = len(s) // 2

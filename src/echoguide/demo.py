@@ -184,9 +184,11 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
             if hub is not None:
                 hub.publish_metrics(m)
             if print_metrics:
-                hint, hinted = (None, True) if hinted else (_real_time_hint(m), True)
-                if hint:
-                    print(hint, flush=True)
+                if not hinted:  # once, with the first line (the control thread has asked by then)
+                    hinted = True
+                    hint = _real_time_hint(m)
+                    if hint:
+                        print(hint, flush=True)
                 print(_line(m, now - t0), flush=True)
             if loop.failed is not None:
                 raise RuntimeError(f"pipeline thread failed: {loop.failed!r}")

@@ -48,6 +48,13 @@ def receive(proc, conn, timeout_s: float, what: str, error: type[Exception]) -> 
     return msg
 
 
+def free_block(shm: shared_memory.SharedMemory | None) -> None:
+    """Close and unlink a shared-memory block the parent created (None: nothing to free)."""
+    if shm is not None:
+        shm.close()
+        shm.unlink()
+
+
 def stop(children, timeout_s: float) -> None:
     """Ask each (process, connection) to stop, then terminate what does not; close the connections."""
     for _, conn in children:

@@ -579,9 +579,7 @@ class _ThreadedLoop:
 
     def _init_threads(self, tracker_process: bool = False, tracking_priority: int = 0) -> None:
         self.tracker_process = bool(tracker_process)
-        if not isinstance(tracking_priority, int) or not 0 <= tracking_priority <= 99:
-            raise ValueError(f"tracking_priority must be an int in [0, 99], got {tracking_priority!r}")
-        self.tracking_priority = tracking_priority
+        self.tracking_priority = tracking_priority  # validated by the caller (RealtimeServo)
         self.tracking_real_time = False  # whether the tracker processes and their feeding thread got SCHED_FIFO
         self._process = None  # the TrackerProcess, while started
         self._compute_ms = {"instrument": collections.deque(maxlen=10_000), "target": collections.deque(maxlen=10_000)}

@@ -146,10 +146,8 @@ class ScannerProcess:
         if self._child is not None:
             child.stop([self._child], timeout_s)
             self._child = None
-        if self._shm is not None:
-            self._shm.close()
-            self._shm.unlink()
-            self._shm = None
+        child.free_block(self._shm)
+        self._shm = None
 
     def __enter__(self) -> ScannerProcess:
         return self.start()

@@ -187,10 +187,8 @@ class TrackerProcess:
         child.stop(self._children, timeout_s)
         self._children = []
         self.real_time = False
-        if self._shm is not None:
-            self._shm.close()
-            self._shm.unlink()
-            self._shm = None
+        child.free_block(self._shm)
+        self._shm = None
 
     def __enter__(self) -> TrackerProcess:
         return self.start()
@@ -229,9 +227,7 @@ class TrackerProcess:
         self._shm = shared_memory.SharedMemory(create=True, size=size)
         for _, conn in self._children:
             self._send(conn, ("shm", self._shm.name, size))
-        if old is not None:
-            old.close()
-            old.unlink()
+        child.free_block(old)
 
     @staticmethod
     def _send(conn, msg) -> None:

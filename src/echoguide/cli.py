@@ -290,6 +290,43 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_validate(args) -> int:
+    from echoguide import io
+    from echoguide.validation import evaluate, load_labelled_folder, summarize_by_field_of_view
+    from echoguide.validation.report import markdown_table, write_montages
+
+    volumes = load_labelled_folder(args.folder)
+    results = evaluate(volumes, ransac=not args.no_ransac, progress=not (args.quiet or args.json))
+    summary = summarize_by_field_of_view(results)
+    out = Path(args.out) if args.out else Path("echoguide-out") / "validate"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "validate.md").write_text(markdown_table(results, summary), encoding="utf-8")
+    pages = [] if args.no_montages else write_montages(out, volumes, results)
+    doc = {"folder": str(args.folder), "summary": summary, "volumes": [r.to_dict() for r in results],
+           "table": str(out / "validate.md"), "montages": [str(p) for p in pages]}
+    io.write_json_atomic(out / "validate.json", doc)
+    if args.json:
+        print(json.dumps({k: doc[k] for k in ("folder", "summary", "table", "montages")}))
+    else:
+        for r in results:
+            e = r.instrument
+            state = ("found" if r.instrument_found else "MISSED") if r.has_instrument else (
+                "FALSE POSE" if r.instrument_found else "no instrument, none found")
+            err = (f"angle {e.angle_deg:5.2f} deg  offset {e.axis_offset_mm:4.2f} mm  tip {e.tip_mm:5.2f} mm "
+                   f"({r.tip_source})" if e else "")
+            tgt = "" if not (r.has_target or r.target_found) else (
+                f"  target {'%.2f mm' % r.target_mm if r.target_mm is not None else ('FALSE POSE' if not r.has_target else 'missed')}")
+            print(f"{r.name:36s} {r.field_of_view:8s} {state:10s} {err}{tgt}")
+        for kind, s in summary.items():
+            print(f"[{kind}] detected {s['detected_fraction']}  angle rms/max {s['angle_rms_deg']}/{s['angle_max_deg']} deg"
+                  f"  offset max {s['axis_offset_max_mm']} mm  tip rms (markers) {s['tip_rms_mm']} mm"
+                  f"  false poses {s['false_poses']}  target rms {s['target_rms_mm']} mm"
+                  f"  (RANSAC angle rms {s['ransac']['angle_rms_deg']} deg, offset max "
+                  f"{s['ransac']['axis_offset_max_mm']} mm)")
+        print(f"wrote {out / 'validate.md'}, {out / 'validate.json'} and {len(pages)} montage page(s)")
+    return 0
+
+
 def _cmd_experiment(args) -> int:
     out = Path(args.out) if args.out else Path("echoguide-out") / args.name
     if args.name == "tank":
@@ -464,6 +501,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mp4", action="store_true", help="also write frames.mp4 (needs imageio and imageio-ffmpeg)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_render)
+
+    v = sub.add_parser("validate", help="run both trackers (default settings) on a folder of labelled volumes",
+                       description="Run the instrument and target trackers, with default settings, and the "
+                                   "RANSAC peer on every labelled volume of FOLDER (NAME.nrrd + NAME.json, or "
+                                   "NAME.seq.nrrd + NAME.seq.json; the label format is in the README). Prints "
+                                   "per-volume errors and a summary (linear and pyramidal fields of view apart); "
+                                   "writes validate.md, validate.json and PNG montages to --out.")
+    v.add_argument("folder", help="folder of labelled volumes, e.g. validation/physics/volumes")
+    v.add_argument("--out", help="output folder (default: ./echoguide-out/validate)")
+    v.add_argument("--json", action="store_true", help="print one JSON object (summary and output paths)")
+    v.add_argument("--no-ransac", action="store_true", help="skip the RANSAC peer")
+    v.add_argument("--no-montages", action="store_true", help="skip the PNG montages")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_cmd_validate)
 
     b = sub.add_parser("bench", help="run a benchmark and print one JSON object")
     b.add_argument("name", choices=sorted(BENCHMARKS))

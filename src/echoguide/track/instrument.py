@@ -56,7 +56,8 @@ from echoguide import geometry
 from echoguide.markers import MarkerLayout
 from echoguide.track import _search_kernels as _sk
 from echoguide.track import markers as mk
-from echoguide.track.cross_section import cross_section_basis, cross_section_grid, shaft_template
+from echoguide.track.cross_section import (cross_section_basis, cross_section_grid, shaft_template,
+                                           shaft_template_bank)
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
 from echoguide.track.search import (Line, _norm, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
                                     local_candidates, refine_line, ridge_contrast)
@@ -64,9 +65,10 @@ from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["InstrumentModel", "InstrumentPose", "InstrumentTracker", "SEARCHES"]
+__all__ = ["InstrumentModel", "InstrumentPose", "InstrumentTracker", "SEARCHES", "GATES"]
 
 SEARCHES = ("coarse-to-fine", "exhaustive")
+GATES = ("adaptive", "thesis")
 
 
 @dataclass(frozen=True)
@@ -78,18 +80,26 @@ class InstrumentModel:
     diameter_mm : shaft diameter.
     markers : passive marker layout, or None (axis and extent only; roll unknown).
     segment_length_mm : length L of the Radon segment (Eq. 3.9).
-    ncc_threshold : cross-section NCC gate (thesis: 0.85). With the template bank and
-        the probe-facing mask, simulated instruments score 0.85-0.99 (tank and beating
-        heart); tissue lines mostly score below 0.8 and the rest fail the other gates.
-    min_contrast : minimum ridge contrast (grey levels): the line's mean intensity minus
-        the brightest parallel line one radius + 2 mm beside it (a shaft is a ridge;
-        noise, empty volumes and tissue plates are not).
-    template_pixel_mm, template_margin_mm : cross-section image sampling.
-    rim_lobes_deg : rim responses of the template bank: ``None`` for a diffuse
-        (cosine) surface, a lobe width in degrees for a specular one (bare or
-        lacquered metal shows only the strip of rim facing the probe). The gate
-        takes the best NCC over the bank, on the probe-facing half of the cross
-        section.
+    ncc_threshold : cross-section NCC gate (thesis: 0.85), the best NCC over the gate's templates.
+    gate : ``"adaptive"`` (default) or ``"thesis"``. The thesis' gate compares the cross
+        section with one fixed template (a diffuse rim blurred by a 0.5 x 0.9 mm PSF, shown
+        over 25 dB: a choice that suits echoguide's own simulator, not other scanners). The
+        adaptive gate fits the template to the data: it takes the best NCC over a bank of
+        rims blurred by every PSF and shown over every display range of a physically plausible
+        family (:func:`~echoguide.track.cross_section.shaft_template_bank`), a generalised
+        likelihood-ratio test in which the scanner's PSF and dynamic range are nuisance
+        parameters estimated from the candidate itself.
+    psf_sigma_mm, dynamic_range_db : explicit overrides for users who know their scanner:
+        ``(axial, lateral)`` Gaussian PSF sigmas (mm) and the display's dynamic range (dB);
+        the adaptive bank then holds only those.
+    min_ridge_ratio : a shaft is a ridge: its line's mean intensity minus the brightest
+        parallel line one radius + 2 mm beside it must reach this fraction of the line's
+        height above the volume's median (noise, empty volumes and tissue plates are not
+        ridges). A ratio, so the same for any gain, dynamic range or grey-level scale.
+    min_contrast : optional absolute floor on that difference, in the volume's grey levels
+        (None: no absolute floor).
+    template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and
+        2.5 mm for the thesis gate, 0.4 mm and 6 mm for the adaptive one).
     marker_ncc_threshold : minimum NCC of a marker candidate on the axis slice.
     track_marker_ncc_threshold : while tracking, when no triple or pair is found at
         ``marker_ncc_threshold``, a full triple of fainter peaks down to this NCC is accepted
@@ -138,9 +148,10 @@ class InstrumentModel:
     markers: MarkerLayout | None = None
     segment_length_mm: float = 30.0
     ncc_threshold: float = 0.85
-    min_contrast: float = 20.0
-    template_pixel_mm: float = 0.3
-    template_margin_mm: float = 2.5
+    min_ridge_ratio: float = 0.2
+    min_contrast: float | None = None
+    template_pixel_mm: float | None = None
+    template_margin_mm: float | None = None
     marker_ncc_threshold: float = 0.5
     track_marker_ncc_threshold: float = 0.35
     roll_from: str = "distance"
@@ -158,8 +169,11 @@ class InstrumentModel:
     extent_resume_mm: float = 3.0
     detect_candidates: int = 14
     memory_s: float = 1.0
-    rim_lobes_deg: tuple = (None, 20.0, 10.0, 5.0)
-    templates: tuple = field(init=False, repr=False)
+    gate: str = "adaptive"
+    psf_sigma_mm: tuple | None = None
+    dynamic_range_db: float | None = None
+    templates: np.ndarray = field(init=False, repr=False)
+    template_params: tuple = field(init=False, repr=False)
     template_mask: np.ndarray = field(init=False, repr=False)
     _gate: tuple = field(init=False, repr=False, compare=False)
 
@@ -172,29 +186,59 @@ class InstrumentModel:
             raise ValueError(f"ncc_threshold must be in (0, 1), got {self.ncc_threshold}")
         if self.markers is not None and not isinstance(self.markers, MarkerLayout):
             raise TypeError("markers must be a MarkerLayout or None")
-        if not self.rim_lobes_deg:
-            raise ValueError("rim_lobes_deg must name at least one rim response")
-        object.__setattr__(self, "templates", tuple(
-            shaft_template(self.radius_mm, self.half_width_mm, self.template_pixel_mm, rim_lobe_deg=lobe)
-            for lobe in self.rim_lobes_deg))
-        a, b = cross_section_grid(self.half_width_mm, self.template_pixel_mm)
+        if self.gate not in GATES:
+            raise ValueError(f"gate must be one of {GATES}, got {self.gate!r}")
+        if not (0.0 <= self.min_ridge_ratio < 1.0):
+            raise ValueError(f"min_ridge_ratio must be in [0, 1), got {self.min_ridge_ratio}")
+        if self.psf_sigma_mm is not None:
+            su, sw = (float(v) for v in self.psf_sigma_mm)
+            if not (0.05 <= su <= 5 and 0.05 <= sw <= 10):
+                raise ValueError(f"psf_sigma_mm must be (axial, lateral) sigmas in mm, got {self.psf_sigma_mm}")
+        if self.dynamic_range_db is not None and not (10 <= self.dynamic_range_db <= 120):
+            raise ValueError(f"dynamic_range_db must be in [10, 120], got {self.dynamic_range_db}")
+        r, hw, px = self.radius_mm, self.half_width_mm, self.pixel_mm
+        if self.gate == "thesis":
+            # thesis section 3.2.2: one fixed template, NCC > 0.85
+            templates = shaft_template(r, hw, px)[None]
+            params = ((0.5, 0.9, 25.0, None),)
+        else:
+            kw = {}
+            if self.psf_sigma_mm is not None:
+                kw["axial_sigmas_mm"], kw["lateral_sigmas_mm"] = ((float(v),) for v in self.psf_sigma_mm)
+            if self.dynamic_range_db is not None:
+                kw["dynamic_ranges_db"] = (float(self.dynamic_range_db),)
+            templates, params = shaft_template_bank(r, hw, px, **kw)
+        object.__setattr__(self, "templates", templates)
+        object.__setattr__(self, "template_params", params)
+        a, b = cross_section_grid(hw, px)
         # Compare only the probe-facing half: what lies behind the rim (acoustic shadow, or the
         # comet tail of metal) depends on the material and on the tissue behind the shaft.
-        object.__setattr__(self, "template_mask", a >= -0.3 * self.radius_mm)
+        object.__setattr__(self, "template_mask", a >= -0.3 * r)
         # The gate's cross-section pixels (only the compared ones are sampled) and the bank,
         # masked, zero-mean, unit norm: Eq. 3.12 is then one dot product per template.
         mask = self.template_mask
-        bank = np.stack([t[mask] - t[mask].mean() for t in self.templates])
+        bank = templates[:, mask] - templates[:, mask].mean(axis=1, keepdims=True)
         bank /= np.linalg.norm(bank, axis=1, keepdims=True)
-        object.__setattr__(self, "_gate", (a[mask] - self.radius_mm, b[mask], bank))
+        object.__setattr__(self, "_gate", (a[mask] - r, b[mask], np.ascontiguousarray(bank)))
 
     @property
     def radius_mm(self) -> float:
         return self.diameter_mm / 2
 
     @property
+    def pixel_mm(self) -> float:
+        """Cross-section pixel (mm): the configured one, else 0.3 (thesis gate) or 0.4 (adaptive)."""
+        if self.template_pixel_mm is not None:
+            return float(self.template_pixel_mm)
+        return 0.3 if self.gate == "thesis" else 0.4
+
+    @property
     def half_width_mm(self) -> float:
-        return self.radius_mm + self.template_margin_mm
+        """Half width of the cross-section window: radius + margin (2.5 mm thesis gate, 6 mm adaptive: wide
+        enough that a shaft blurred by a 3.6 mm lateral PSF still falls off inside it, as a plate does not)."""
+        if self.template_margin_mm is not None:
+            return self.radius_mm + float(self.template_margin_mm)
+        return self.radius_mm + (2.5 if self.gate == "thesis" else 6.0)
 
     @classmethod
     def from_instrument(cls, instrument, **kw) -> "InstrumentModel":
@@ -250,6 +294,29 @@ class _Background:
         return cls(0.5 * (float(lo) + float(hi)))
 
 
+@dataclass(frozen=True)
+class _Psf:
+    """The imaging system's appearance of the shaft, as the gate's best template fitted it.
+
+    ``axial_mm``, ``lateral_mm``: Gaussian PSF sigmas along u (toward the probe) and w (across);
+    ``range_db``: the display's dynamic range. They set how wide a ribbon the axis fit looks at and
+    how far beside the shaft the ridge test looks (never narrower than for a sharp PSF).
+    """
+
+    axial_mm: float
+    lateral_mm: float
+    range_db: float
+
+    def ribbon_half_width_mm(self, radius_mm: float) -> float:
+        return radius_mm + max(1.5, 1.5 * self.lateral_mm)
+
+    def side_offset_mm(self, radius_mm: float) -> float:
+        return radius_mm + max(2.0, 2.0 * self.lateral_mm)
+
+
+_SHARP_PSF = _Psf(0.5, 0.9, 25.0)  # the thesis template's
+
+
 class InstrumentTracker:
     """Track an instrument from volume to volume.
 
@@ -284,6 +351,7 @@ class InstrumentTracker:
         self._line: Line | None = None
         self._line_length_mm = model.segment_length_mm  # the search segment's length along self._line
         self._last: InstrumentPose | None = None
+        self._psf: _Psf | None = None  # fitted by the gate on the last found pose (a stream's PSF is steady)
         self._rejected: list[str] = []  # why the last candidates were rejected (debug logging)
 
     # ------------------------------------------------------------------ public
@@ -294,6 +362,7 @@ class InstrumentTracker:
         self._last = None
         self._recent = None
         self._line_hint = None
+        self._psf = None
         self._ever_found = False
         self.reinit_count = 0
         self.recover_count = 0
@@ -426,9 +495,10 @@ class InstrumentTracker:
                 best = ev
         if best is None:
             return InstrumentPose("lost", float(t_s))
-        _, line, length, pose_kw = best
+        _, line, length, pose_kw, psf = best
         self._line = line
         self._line_length_mm = length
+        self._psf = psf
         return InstrumentPose(status=status, timestamp_s=float(t_s), **pose_kw)
 
     def _reject(self, why: str) -> None:
@@ -451,16 +521,19 @@ class InstrumentTracker:
         if prev is not None and prev.direction is not None and np.dot(d, prev.direction) < 0:
             d = -d
         c = line.center_mm
-        ext = self._extent(sampler, bg, c, d, prev)
+        psf = self._candidate_psf(sampler, c, d, local)
+        r = m.radius_mm
+        ribbon, side = psf.ribbon_half_width_mm(r), psf.side_offset_mm(r)
+        ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
         if ext is None or ext[1] - ext[0] < min_length_mm:
             # The search's segment may be a degree or two off a shaft that is only partly in view
             # (so the ridge seems to end early): fit the ridge along the segment, then look again.
             fit = fit_ridge_line(sampler, c, d, -0.5 * m.segment_length_mm, 0.5 * m.segment_length_mm,
-                                 half_width_mm=m.radius_mm + 1.5, iterations=2)
+                                 half_width_mm=ribbon, iterations=2)
             if fit is None:
                 return self._reject("extent" if ext is None else "short")
             c, d = fit.center_mm, fit.direction if np.dot(fit.direction, d) > 0 else -fit.direction
-            ext = self._extent(sampler, bg, c, d, prev)
+            ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
             if ext is None:
                 return self._reject("extent")
         tip_s, end_s, d, firm_s = ext
@@ -471,12 +544,12 @@ class InstrumentTracker:
         # search started from last frame's accurate axis; a shaft that moved far needs up to four).
         # On each cross-section the ridge is the leading surface: the strong peak nearest the probe, not
         # a metal shaft's reverberation a chord length deeper (or tissue below it).
-        fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0), half_width_mm=m.radius_mm + 1.5,
+        fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0), half_width_mm=ribbon,
                              leading_peak=0.7,
                              **({"iterations": 4, "tol_deg": 0.3} if prev is not None else {"iterations": 2}))
         if fit is not None:
             c, d = fit.center_mm, fit.direction
-            ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True)
+            ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
             if ext is None:
                 return self._reject("extent after fit")
             tip_s, end_s, d, firm_s = ext
@@ -488,17 +561,22 @@ class InstrumentTracker:
         centre = surface_tip + 0.5 * length * d
         value = float(sampler.segment_means(centre[None], d[None], length)[0])
         contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), length,
-                                        offset_mm=m.radius_mm + 2.0)[0])
-        if contrast < m.min_contrast:
-            return self._reject(f"contrast {contrast:.0f}")
+                                        offset_mm=side)[0])
+        # A ridge: the parallel lines beside the shaft are darker than it, by a fraction of the line's own
+        # height above the volume's median (invariant to gain, dynamic range and grey-level scale).
+        if contrast < m.min_ridge_ratio * (value - bg.median) or (m.min_contrast is not None
+                                                                  and contrast < m.min_contrast):
+            return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f}")
         u, w = cross_section_basis(d)
         # The gate looks at up to three overlapping windows along the visible shaft and keeps the
         # best: tissue lying along part of it (an open leaflet) must not hide the whole instrument.
         spare = max(end_s - tip_s - m.segment_length_mm, 0.0)  # visible length beyond one window
         starts = np.linspace(0.0, spare, 1 if spare == 0 else min(3, 1 + math.ceil(spare / (0.5 * m.segment_length_mm))))
-        score = -1.0
+        score, best = -1.0, 0
         for s0 in starts:
-            score = max(score, self._cross_section_ncc(sampler, centre + s0 * d, d, u, w, length))
+            sc, k = self._cross_section_ncc(sampler, centre + s0 * d, d, u, w, length)
+            if sc > score:
+                score, best = sc, k
             if score >= ncc_threshold:
                 break
         if score < ncc_threshold:
@@ -535,7 +613,8 @@ class InstrumentTracker:
         us_from_instr = geometry.frame_from_axis(tip, d, roll if roll is not None else 0.0)
         kw = {"tip_mm": tip, "direction": d, "roll_rad": roll, "us_from_instr": us_from_instr,
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
-        return contrast * score, Line(centre, d, value), length, kw
+        su, sw, dr, _lobe = m.template_params[best]
+        return contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr)
 
     def _cross_section_ncc(self, sampler, center, d, u, w, length_mm: float | None = None) -> float:
         """Eq. 3.12 between the template and the median projection along the candidate segment.
@@ -550,9 +629,26 @@ class InstrumentTracker:
         img = np.median(sampler.sample_offsets(center[None] + s[:, None] * d[None], plane), axis=0)
         img = img - img.mean()
         den = float(np.sqrt(img @ img))
-        return float(np.max(bank @ img)) / den if den > 0 else 0.0
+        if not den > 0:
+            return 0.0, 0
+        scores = bank @ img
+        k = int(np.argmax(scores))
+        return float(scores[k]) / den, k
 
-    def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False):
+    def _candidate_psf(self, sampler, c, d, local: bool) -> _Psf:
+        """The PSF the gate's best template fits on this candidate (the last pose's while tracking)."""
+        m = self.model
+        if m.gate == "thesis" or len(m.template_params) == 1:
+            su, sw, dr, _ = m.template_params[0]
+            return _Psf(su, sw, dr)
+        if local and self._psf is not None:
+            return self._psf
+        u, w = cross_section_basis(d)
+        _, k = self._cross_section_ncc(sampler, c, d, u, w)
+        su, sw, dr, _ = m.template_params[k]
+        return _Psf(su, sw, dr)
+
+    def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False, side_mm: float | None = None):
         """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset):
         offsets from ``center`` along the returned direction, oriented tip -> handle; the firm tip
         is where the ridge from the centre was first interrupted (the tip end is less sure beyond
@@ -568,7 +664,7 @@ class InstrumentTracker:
         # Beyond the tip the line runs into blood (dark) or tissue (bright on both sides):
         # either way the ridge ends there.
         e1, e2 = cross_section_basis(d)
-        off = self.model.radius_mm + 2.0
+        off = self.model.radius_mm + 2.0 if side_mm is None else side_mm
         k = max(1, int(round(1.5 / step)))
         box = np.ones(k) / k
         c0 = int(np.argmin(np.abs(s)))

@@ -88,7 +88,7 @@ import zlib
 import nrrd
 import numpy as np
 
-from echoguide.volume import Volume
+from echoguide.volume import FieldOfView, Volume
 
 logger = logging.getLogger(__name__)
 
@@ -117,6 +117,7 @@ _COMPRESSIONS = ("raw", "gzip")
 _LPS = "left-posterior-superior"
 _TIMESTAMP_KEY = "echoguide_timestamp_s"
 _FRAME_INDEX_KEY = "echoguide_frame_index"
+_FOV_KEY = "echoguide_field_of_view"  # JSON of FieldOfView.to_dict(), where the volume knows its field of view
 _FRAME_INDICES_KEY = "echoguide_frame_indices"
 _RECORDING_ID_KEY = "echoguide_recording_id"
 _SPATIAL_KINDS = {"domain", "space"}
@@ -240,6 +241,8 @@ def write_volume(path, volume, *, compression="raw"):
     header = _geometry_header(volume.us_from_ijk, compression, list_axis=False)
     header[_TIMESTAMP_KEY] = repr(volume.timestamp_s)
     header[_FRAME_INDEX_KEY] = str(volume.frame_index)
+    if volume.field_of_view is not None:
+        header[_FOV_KEY] = json.dumps(volume.field_of_view.to_dict(), separators=(",", ":"))
     with _atomic_output(path) as fh:
         _write_nrrd(fh, volume.voxels, header)
     logger.debug("wrote volume %s (%s, %s)", path, volume.shape_xyz, compression)
@@ -305,6 +308,8 @@ def write_sequence(path, volumes, *, frames=None, metadata=None, compression="ra
     header["axis 3 index values"] = " ".join(repr(t) for t in times)
     header[_FRAME_INDICES_KEY] = " ".join(str(v.frame_index) for v in vols)
     header[_RECORDING_ID_KEY] = recording_id
+    if vols[0].field_of_view is not None:
+        header[_FOV_KEY] = json.dumps(vols[0].field_of_view.to_dict(), separators=(",", ":"))
     data = np.stack([v.voxels for v in vols])  # (n, nz, ny, nx): NRRD sizes nx ny nz n
     with _atomic_output(path) as fh:
         _write_nrrd(fh, data, header)
@@ -394,8 +399,9 @@ def read_volume(path, *, max_voxels=DEFAULT_MAX_VOXELS):
         affine = _affine_from_header(info.header, path, spatial_axes=(0, 1, 2))
         timestamp = _float_field(info.header, _TIMESTAMP_KEY, path, default=0.0)
         frame_index = _int_field(info.header, _FRAME_INDEX_KEY, path, default=0)
+        fov = _fov_field(info.header, path)
         data = _read_data(fh, info, path)
-    return _make_volume(path, data, affine, timestamp, frame_index)
+    return _make_volume(path, data, affine, timestamp, frame_index, fov)
 
 
 def read_sequence(path, *, max_voxels=DEFAULT_MAX_VOXELS):
@@ -440,10 +446,11 @@ def read_sequence(path, *, max_voxels=DEFAULT_MAX_VOXELS):
         times = _index_values(info.header, list_axis, n_frames, path)
         frame_indices = _frame_indices(info.header, n_frames, path)
         recording_id = info.header.get(_RECORDING_ID_KEY)
+        fov = _fov_field(info.header, path)
         data = _read_data(fh, info, path)
     if list_axis == 0:  # C-order (nz, ny, nx, n) -> (n, nz, ny, nx)
         data = np.ascontiguousarray(np.moveaxis(data, -1, 0))
-    volumes = tuple(_make_volume(path, data[t], affine, times[t], frame_indices[t]) for t in range(n_frames))
+    volumes = tuple(_make_volume(path, data[t], affine, times[t], frame_indices[t], fov) for t in range(n_frames))
     frames, metadata = _read_sidecar(path, n_frames, recording_id)
     return Recording(volumes=volumes, timestamps_s=np.array(times), us_from_ijk=volumes[0].us_from_ijk,
                      frames=frames, metadata=metadata)
@@ -932,9 +939,19 @@ def _frame_indices(header, n_frames, path):
     return values
 
 
-def _make_volume(path, data, affine, timestamp, frame_index):
+def _fov_field(header, path):
+    text = header.get(_FOV_KEY)
+    if text is None:
+        return None
     try:
-        return Volume(data, affine, timestamp_s=timestamp, frame_index=frame_index)
+        return FieldOfView.from_dict(json.loads(text))
+    except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
+        raise _fail(path, f"invalid {_FOV_KEY} field: {exc}") from exc
+
+
+def _make_volume(path, data, affine, timestamp, frame_index, fov=None):
+    try:
+        return Volume(data, affine, timestamp_s=timestamp, frame_index=frame_index, field_of_view=fov)
     except (TypeError, ValueError) as exc:
         raise _fail(path, f"invalid volume: {exc}") from exc
 

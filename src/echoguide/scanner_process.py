@@ -21,7 +21,7 @@ size and sends ``("shm", name)``. Each ``("render", t_s, frame_index,
 wrist_mm)`` poses the instrument for that true wrist position
 (:meth:`~echoguide.pipeline.ServoRig.placement_for_wrist`), renders the
 scene at ``t_s``, writes the voxels into the block and answers
-``("volume", us_from_ijk, truth, wall_s)``; the parent copies the voxels
+``("volume", us_from_ijk, truth, wall_s, field_of_view)``; the parent copies the voxels
 out before it asks for the next volume. A render exception travels back as
 ``("error", text)``; a child that dies or stops answering within
 ``reply_timeout_s`` raises :class:`ScannerProcessError`. The child exits
@@ -132,14 +132,14 @@ class ScannerProcess:
         w = np.asarray(wrist_mm, dtype=float).reshape(3)
         proc, conn = self._child
         child.send(conn, ("render", float(t_s), int(frame_index), w), ScannerProcessError)
-        kind, us_from_ijk, truth, wall_s = child.receive(proc, conn, self.reply_timeout_s, "render",
-                                                         ScannerProcessError)
+        kind, us_from_ijk, truth, wall_s, fov = child.receive(proc, conn, self.reply_timeout_s, "render",
+                                                              ScannerProcessError)
         if kind != "volume":
             raise ScannerProcessError(f"scanner process sent {kind!r}, expected 'volume'")
         self.last_render_s = wall_s
         voxels = np.ndarray(self._shape, self._dtype, buffer=self._shm.buf).copy()
-        return SimulatedVolume(Volume(voxels, us_from_ijk, timestamp_s=float(t_s), frame_index=int(frame_index)),
-                               truth)
+        return SimulatedVolume(Volume(voxels, us_from_ijk, timestamp_s=float(t_s), frame_index=int(frame_index),
+                                      field_of_view=fov), truth)
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop the child and free the shared block. Idempotent."""
@@ -186,6 +186,7 @@ def _serve(conn, rig_factory, nice: int, threads: int, parent_pid: int) -> None:
             raise ValueError(f"volume {vox.shape} {vox.dtype} does not fit the block "
                              f"({first.voxels.shape} {first.voxels.dtype})")
         np.ndarray(vox.shape, vox.dtype, buffer=shm.buf)[...] = vox
-        conn.send(("volume", np.asarray(sim.volume.us_from_ijk), sim.truth, time.perf_counter() - w0))
+        conn.send(("volume", np.asarray(sim.volume.us_from_ijk), sim.truth, time.perf_counter() - w0,
+                   sim.volume.field_of_view))
 
     child.serve(conn, parent_pid, start, handle)

@@ -13,7 +13,7 @@ arrival to its poses in the demo, against 9.5-12 ms for one child running both).
 Protocol (one :class:`multiprocessing.connection.Connection` per child, spawn
 context): the parent copies a volume's voxels into a shared-memory block and
 sends ``("track", shape, dtype, us_from_ijk, timestamp_s, frame_index,
-exclude)``; the child copies them out (its trackers may keep the volume), runs the
+exclude, field_of_view)``; the child copies them out (its trackers may keep the volume), runs the
 instrument tracker (if it has one), sends ``("instrument", pose, (wall_s, cpu_s))``, runs the
 target tracker (if it has one) with that pose (or ``exclude``) excluded, and sends ``("target", pose, (wall_s,
 cpu_s))`` (:attr:`TrackerProcess.last_compute_s`). The parent sends
@@ -163,7 +163,8 @@ class TrackerProcess:
             self._replace_block(max(data.nbytes, 1))
         np.ndarray(data.shape, data.dtype, buffer=self._shm.buf)[...] = data
         msg = ("track", data.shape, data.dtype.str, np.asarray(volume.us_from_ijk, dtype=float),
-               float(volume.timestamp_s), int(volume.frame_index), exclude if self.parallel else None)
+               float(volume.timestamp_s), int(volume.frame_index), exclude if self.parallel else None,
+               volume.field_of_view)
         for _, conn in self._in_wake_order():
             self._send(conn, msg)
         if not self.parallel:
@@ -281,9 +282,9 @@ def _serve(conn, blob: bytes, parent_pid: int) -> None:
         return ("ready", os.getpid())
 
     def handle(msg, shm):
-        _, shape, dtype, us_from_ijk, t_s, frame_index, exclude = msg
+        _, shape, dtype, us_from_ijk, t_s, frame_index, exclude, fov = msg
         voxels = np.ndarray(shape, np.dtype(dtype), buffer=shm.buf).copy()
-        volume = Volume(voxels, us_from_ijk, timestamp_s=t_s, frame_index=frame_index)
+        volume = Volume(voxels, us_from_ijk, timestamp_s=t_s, frame_index=frame_index, field_of_view=fov)
         if itrack is not None:
             w0, c0 = time.perf_counter(), time.thread_time()
             exclude = itrack.update(volume)

@@ -23,7 +23,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Volume", "SUPPORTED_DTYPES"]
+__all__ = ["Volume", "FieldOfView", "SUPPORTED_DTYPES"]
 
 #: Voxel dtypes a Volume accepts (native byte order).
 SUPPORTED_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.int16), np.dtype(np.float32))
@@ -125,6 +125,90 @@ def _as_points(points, name):
     return arr
 
 
+@dataclasses.dataclass(frozen=True)
+class FieldOfView:
+    """Where a volume's beams come from and which of its voxels they image (us frame, mm).
+
+    Parameters
+    ----------
+    kind : {"linear", "sector"}
+        ``"linear"``: parallel beams along +z; every voxel of the box is
+        imaged (a linear array, or a scan-converted box as the thesis'
+        SONOS 7500 volumes are stored). ``"sector"``: beams diverge from
+        ``apex_mm`` (a phased matrix array steers every beam from its
+        centre).
+    apex_mm : (3,) tuple of float, optional
+        Origin of the beams for ``"sector"`` (default: the us origin, the
+        centre of the transducer face).
+    half_angles_deg : (2,) tuple of float or None, optional
+        For ``"sector"``: half-opening angles (lateral in the x-z plane,
+        elevation in the y-z plane), degrees in (0, 90). Only the pyramid
+        ``|x - ax| <= (z - az) tan(lateral)``, ``|y - ay| <= (z - az) tan(elevation)``
+        is imaged; voxels outside it carry no echo. None: the whole box is
+        imaged.
+
+    A :class:`Volume` whose source does not know its field of view has
+    ``field_of_view=None``; the trackers then infer one
+    (:func:`echoguide.track.field.infer_field_of_view`).
+    """
+
+    kind: str = "sector"
+    apex_mm: tuple = (0.0, 0.0, 0.0)
+    half_angles_deg: tuple | None = None
+
+    def __post_init__(self):
+        if self.kind not in ("linear", "sector"):
+            raise ValueError(f"field_of_view kind must be 'linear' or 'sector', got {self.kind!r}")
+        apex = tuple(float(v) for v in np.asarray(self.apex_mm, dtype=np.float64).ravel())
+        if len(apex) != 3 or not all(np.isfinite(apex)):
+            raise ValueError(f"apex_mm must be 3 finite numbers, got {self.apex_mm!r}")
+        object.__setattr__(self, "apex_mm", apex)
+        if self.half_angles_deg is not None:
+            angles = tuple(float(a) for a in self.half_angles_deg)
+            if len(angles) != 2 or not all(0.0 < a < 90.0 for a in angles):
+                raise ValueError(f"half_angles_deg must be (lateral, elevation) in (0, 90), got {self.half_angles_deg!r}")
+            if self.kind == "linear":
+                raise ValueError("half_angles_deg applies to a 'sector' field of view only")
+            object.__setattr__(self, "half_angles_deg", angles)
+
+    def beam_directions(self, points_mm):
+        """Unit beam directions (away from the probe) at ``points_mm`` (..., 3): +z, or from the apex."""
+        p = _as_points(points_mm, "points_mm")
+        if self.kind == "linear":
+            return np.broadcast_to(np.array([0.0, 0.0, 1.0]), p.shape).copy()
+        v = p - np.asarray(self.apex_mm)
+        n = np.linalg.norm(v, axis=-1, keepdims=True)
+        return np.where(n > 1e-9, v / np.where(n > 1e-9, n, 1.0), np.array([0.0, 0.0, 1.0]))
+
+    def contains(self, points_mm):
+        """Bool (...,): the points lie inside the imaged region (always True without half angles)."""
+        p = _as_points(points_mm, "points_mm")
+        if self.half_angles_deg is None:
+            return np.ones(p.shape[:-1], dtype=bool)
+        v = p - np.asarray(self.apex_mm)
+        tx, ty = (np.tan(np.radians(a)) for a in self.half_angles_deg)
+        return (v[..., 2] > 0) & (np.abs(v[..., 0]) <= v[..., 2] * tx) & (np.abs(v[..., 1]) <= v[..., 2] * ty)
+
+    def to_dict(self) -> dict:
+        out = {"kind": self.kind}
+        if self.kind == "sector":
+            out["apex_mm"] = list(self.apex_mm)
+            out["half_angles_deg"] = None if self.half_angles_deg is None else list(self.half_angles_deg)
+        return out
+
+    @classmethod
+    def from_dict(cls, obj) -> "FieldOfView":
+        """Inverse of :meth:`to_dict`; raises ValueError on a malformed object."""
+        if not isinstance(obj, dict) or obj.get("kind") not in ("linear", "sector"):
+            raise ValueError(f"field of view must be {{'kind': 'linear' | 'sector', ...}}, got {obj!r}")
+        if obj["kind"] == "linear":
+            return cls("linear")
+        return cls("sector", tuple(obj.get("apex_mm", (0.0, 0.0, 0.0))), obj.get("half_angles_deg"))
+
+
+LINEAR = FieldOfView("linear")
+
+
 @dataclasses.dataclass(frozen=True, eq=False, repr=False)
 class Volume:
     """A 3D ultrasound volume: voxels, geometry and acquisition time.
@@ -147,6 +231,9 @@ class Volume:
         Acquisition time in seconds (finite).
     frame_index : int, optional
         Non-negative sequence number of the frame.
+    field_of_view : FieldOfView or None, optional
+        Where the beams come from and which voxels they image, where the
+        source knows it (None: unknown; the trackers infer it).
 
     Raises
     ------
@@ -158,8 +245,11 @@ class Volume:
     us_from_ijk: np.ndarray
     timestamp_s: float = 0.0
     frame_index: int = 0
+    field_of_view: FieldOfView | None = None
 
     def __post_init__(self):
+        if self.field_of_view is not None and not isinstance(self.field_of_view, FieldOfView):
+            raise TypeError(f"field_of_view must be a FieldOfView or None, got {type(self.field_of_view).__name__}")
         object.__setattr__(self, "voxels", _validate_voxels(self.voxels))
         object.__setattr__(self, "us_from_ijk", _validate_affine(self.us_from_ijk))
         object.__setattr__(self, "timestamp_s", _validate_timestamp(self.timestamp_s))
@@ -167,7 +257,8 @@ class Volume:
 
     def __reduce__(self):
         # Re-run validation on unpickling so the arrays are read-only again.
-        return (type(self), (np.asarray(self.voxels), self.us_from_ijk, self.timestamp_s, self.frame_index))
+        return (type(self), (np.asarray(self.voxels), self.us_from_ijk, self.timestamp_s, self.frame_index,
+                             self.field_of_view))
 
     def __repr__(self):
         sx, sy, sz = self.spacing_mm
@@ -180,7 +271,8 @@ class Volume:
     # ------------------------------------------------------------------
 
     @classmethod
-    def from_spacing(cls, voxels, spacing_mm, origin_mm=None, *, timestamp_s=0.0, frame_index=0):
+    def from_spacing(cls, voxels, spacing_mm, origin_mm=None, *, timestamp_s=0.0, frame_index=0,
+                     field_of_view=None):
         """Build an axis-aligned Volume from voxel spacing and origin.
 
         Parameters
@@ -197,6 +289,7 @@ class Volume:
             first voxel slice) lies at ``z = 0``.
         timestamp_s : float, optional
         frame_index : int, optional
+        field_of_view : FieldOfView, optional
 
         Returns
         -------
@@ -221,7 +314,7 @@ class Volume:
         affine = np.eye(4)
         affine[:3, :3] = np.diag(spacing)
         affine[:3, 3] = origin
-        return cls(voxels, affine, timestamp_s=timestamp_s, frame_index=frame_index)
+        return cls(voxels, affine, timestamp_s=timestamp_s, frame_index=frame_index, field_of_view=field_of_view)
 
     def with_voxels(self, new_voxels, *, timestamp_s=None, frame_index=None):
         """A new Volume with the same geometry and new voxel values.
@@ -246,6 +339,7 @@ class Volume:
             self.us_from_ijk,
             timestamp_s=self.timestamp_s if timestamp_s is None else timestamp_s,
             frame_index=self.frame_index if frame_index is None else frame_index,
+            field_of_view=self.field_of_view,
         )
 
     # ------------------------------------------------------------------

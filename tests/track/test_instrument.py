@@ -144,8 +144,11 @@ def test_bad_inputs_raise():
         tracker.detect(np.zeros((10, 10, 10), np.uint8))
     with pytest.raises(ValueError, match="too small"):
         tracker.detect(Volume(np.zeros((2, 30, 30), np.uint8), np.eye(4)))
-    with pytest.raises(ValueError, match="uint8"):
-        tracker.detect(Volume(np.zeros((10, 10, 10), np.int16), np.eye(4)))
+    # every accepted scalar type has a display scale, or is refused at the boundary with the reason
+    with pytest.raises(ValueError, match="negative"):
+        tracker.detect(Volume(np.full((10, 10, 10), -5, np.int16), np.eye(4)))
+    with pytest.raises(ValueError, match="float32 values up to"):
+        tracker.detect(Volume(np.linspace(0, 1000, 1000, dtype=np.float32).reshape(10, 10, 10), np.eye(4)))
 
 
 def test_never_locks_onto_beating_heart_tissue_without_an_instrument():

@@ -65,10 +65,10 @@ class Probe:
 
 
 PROBES = {
-    # 3 MHz, 24 x 24 elements, 10.8 mm aperture, receive f-number 1.0 (a small transthoracic-like matrix)
-    "A": Probe("A", 3.0e6, 70.0, 24, 0.45, 1.0),
-    # 4.5 MHz, 24 x 24 elements, 8.4 mm aperture, receive f-number 1.75 (TEE-like, narrower band)
-    "B": Probe("B", 4.5e6, 55.0, 24, 0.35, 1.75),
+    # 3 MHz, 24 x 24 elements at 0.62 wavelength, 7.7 mm aperture, receive f-number 0.5
+    "A": Probe("A", 3.0e6, 70.0, 24, 0.32, 0.5),
+    # 4.5 MHz, 24 x 24 elements at 0.64 wavelength, 5.3 mm aperture, receive f-number 0.8, narrower band
+    "B": Probe("B", 4.5e6, 55.0, 24, 0.22, 0.8),
 }
 
 C_M_S = 1540.0
@@ -126,21 +126,21 @@ def _scenes() -> list[Scene]:
     for i, phi in enumerate([0, 10, 20, 30, 40, 50, 60]):
         sp, dr = nxt()
         s.append(Scene(f"rod_A_phi{phi:02d}", "A", 100 + i, sp, dr, instrument="rod", phi_deg=phi,
-                       tip_mm=(4.0 - 0.3 * phi / 6, 0.0, 34.0 + phi / 5), slab=(i % 2 == 1),
+                       tip_mm=(-8.0 + 0.05 * phi, 0.0, 34.0 + phi / 5), slab=(i % 2 == 1),
                        gain_db=(3.0 if i % 3 == 2 else 0.0)))
     # one out of plane (theta 20) and one with the handle away from the probe
     sp, dr = nxt()
     s.append(Scene("rod_A_phi20_theta20", "A", 120, sp, dr, instrument="rod", phi_deg=20, theta_deg=20,
-                   tip_mm=(2.0, 1.0, 38.0), slab=True))
+                   tip_mm=(-7.0, 1.0, 38.0), slab=True))
     sp, dr = nxt()
     s.append(Scene("rod_A_phi30_down", "A", 121, sp, dr, instrument="rod", phi_deg=30, handle_up=False,
-                   tip_mm=(6.0, 0.0, 30.0)))
+                   tip_mm=(-4.0, 0.0, 30.0)))
     # rod, probe B, with tissue walls
     for i, (phi, theta, wall) in enumerate([(0, 0, "beside"), (15, 10, "crossed"), (30, 0, "crossed"),
                                             (45, 15, None), (60, 0, "beside")]):
         sp, dr = nxt()
         s.append(Scene(f"rod_B_phi{phi:02d}" + (f"_{wall}" if wall else ""), "B", 200 + i, sp, dr,
-                       instrument="rod", phi_deg=phi, theta_deg=theta, tip_mm=(3.0, -1.0, 30.0 + phi / 4),
+                       instrument="rod", phi_deg=phi, theta_deg=theta, tip_mm=(-7.0, -1.0, 30.0 + phi / 4),
                        wall=wall, slab=(wall is None)))
     # anchor driver with markers, probe A and B, rolls all round, tips at several depths
     for i, (probe, phi, theta, roll, depth, slab, wall) in enumerate([
@@ -151,7 +151,7 @@ def _scenes() -> list[Scene]:
         sp, dr = nxt()
         s.append(Scene(f"anchor_{probe}_phi{phi:02d}_roll{roll:03d}" + (f"_{wall}" if wall else ""), probe,
                        300 + i, sp, dr, instrument="anchor", phi_deg=phi, theta_deg=theta, roll_deg=roll,
-                       tip_mm=(2.0, 0.5, depth), slab=slab, wall=wall, gain_db=(2.0 if i % 4 == 1 else 0.0)))
+                       tip_mm=(-6.0, 0.5, depth), slab=slab, wall=wall, gain_db=(2.0 if i % 4 == 1 else 0.0)))
     # pyramidal (sector) volumes
     for i, (inst, probe, phi, theta, roll, slab) in enumerate([
             ("rod", "A", 10, 0, 0, True), ("rod", "B", 40, 10, 0, False),
@@ -159,7 +159,7 @@ def _scenes() -> list[Scene]:
         _, dr = nxt()
         sp = [(0.6, 0.7, 0.5), (0.8, 0.8, 0.6), (0.7, 0.6, 0.8), (0.6, 0.8, 0.5)][i]  # sector volumes are larger
         s.append(Scene(f"pyr_{inst}_{probe}_phi{phi:02d}", probe, 400 + i, sp, dr, fov="pyramid",
-                       instrument=inst, phi_deg=phi, theta_deg=theta, roll_deg=roll, tip_mm=(3.0, 0.0, 40.0),
+                       instrument=inst, phi_deg=phi, theta_deg=theta, roll_deg=roll, tip_mm=(-5.0, 0.0, 40.0),
                        slab=slab))
     # no instrument: water, slab, wall + slab, a bright leaflet-like sheet, a sector with tissue
     for i, (probe, slab, wall, leaflet, fov) in enumerate([
@@ -462,7 +462,7 @@ def simulate(scene: Scene, out_dir: str) -> dict:
         nt = int(math.ceil(2 * (scene.z_range_mm[1] + 10) * 1e-3 / C_M_S * param.fs))
         RF = np.zeros((nt, el.shape[1]))
     # electronic noise (white, every channel) relative to the strongest element signal of a
-    # reference echo level (a tissue-like RMS of 1 at 40 mm for the water-only volume)
+    # reference echo level
     ref = float(np.max(np.abs(RF))) if np.any(RF) else 1e-3
     RF = RF + rng.standard_normal(RF.shape) * ref * 10 ** (scene.noise_db / 20)
     t_sim = time.time() - t_sim
@@ -503,16 +503,12 @@ def _write(scene, out_dir, vox, A, truth, probe, src, n_scat, seconds):
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, scene.name + ".nrrd")
     write_volume(path, Volume(vox, A), compression="gzip")
-    fov = {"kind": "linear"}
-    if scene.fov == "pyramid":
-        fov = {"kind": "pyramid", "apex_mm": [0.0, 0.0, 0.0],
-               "half_angles_deg": [float(a) for a in scene.half_angles_deg]}
     sidecar = {
         "format": "echoguide-labels/1",
         "volume": os.path.basename(path),
         "instrument": truth["instrument"],
         "target": truth["target"],
-        "field_of_view": fov,
+        "field_of_view": field_of_view(scene, src),
         "imaging": {"simulator": "pymust SIMUS3 + DASMTX3 (validation/physics/generate.py)",
                     "probe": asdict(probe), "transmit": "one diverging wave", "receive_apodization": "Hann",
                     "virtual_source_mm": [float(v) for v in src],
@@ -526,6 +522,33 @@ def _write(scene, out_dir, vox, A, truth, probe, src, n_scat, seconds):
     return sidecar
 
 
+def field_of_view(scene: Scene, src) -> dict:
+    """The sidecar's field of view (echoguide.volume.FieldOfView.to_dict): beams diverge from the virtual
+    source over the whole box; a pyramidal volume images only the pyramid from the array's centre."""
+    if scene.fov == "pyramid":
+        return {"kind": "sector", "apex_mm": [0.0, 0.0, 0.0],
+                "half_angles_deg": [float(a) for a in scene.half_angles_deg]}
+    return {"kind": "sector", "apex_mm": [float(v) for v in src], "half_angles_deg": None}
+
+
+def relabel(scenes, out_dir):
+    """Rewrite the field of view of existing sidecars (the schema changed after they were simulated)."""
+    import json as _json
+
+    for scene in scenes:
+        path = os.path.join(out_dir, scene.name + ".json")
+        if not os.path.exists(path):
+            continue
+        with open(path) as fh:
+            side = _json.load(fh)
+        probe = PROBES[scene.probe]
+        src = _virtual_source_mm(probe, max(scene.half_angles_deg) if scene.fov == "pyramid" else 30.0)
+        side["field_of_view"] = field_of_view(scene, src)
+        side["imaging"]["virtual_source_mm"] = [float(v) for v in src]
+        with open(path, "w") as fh:
+            _json.dump(side, fh, indent=2)
+
+
 def _run(args):
     scene, out = args
     simulate(scene, out)
@@ -537,6 +560,7 @@ def main(argv=None):
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--only", nargs="*", help="scene names to (re)generate")
     ap.add_argument("--list", action="store_true", help="list the scenes and exit")
+    ap.add_argument("--relabel", action="store_true", help="only rewrite the sidecars' field of view")
     a = ap.parse_args(argv)
     scenes = _scenes()
     if a.list:
@@ -548,6 +572,9 @@ def main(argv=None):
         if unknown:
             ap.error(f"unknown scenes: {sorted(unknown)}")
         scenes = [s for s in scenes if s.name in a.only]
+    if a.relabel:
+        relabel(scenes, a.out)
+        return 0
     # smallest first (a quick first look); the result does not depend on the order
     scenes.sort(key=lambda sc: int(_grid(sc)[2].sum()))
     work = [(s, a.out) for s in scenes]

@@ -97,6 +97,15 @@ class ProbeGeometry:
         o, s = self.origin_mm, self.spacing_mm
         return tuple(o[a] + s[a] * np.arange(self.shape_xyz[a]) for a in range(3))
 
+    @property
+    def field_of_view(self):
+        """:class:`~echoguide.volume.FieldOfView` of this probe's volumes (parallel beams, or the pyramid)."""
+        from echoguide.volume import FieldOfView
+
+        if not self.pyramidal:
+            return FieldOfView("linear")
+        return FieldOfView("sector", (0.0, 0.0, 0.0), (self.half_angle_x_deg, self.half_angle_y_deg))
+
     def fov_mask(self) -> np.ndarray:
         """Boolean (nz, ny, nx): True inside the scanned field of view."""
         nz, ny, nx = self.shape_zyx

@@ -234,7 +234,8 @@ class Simulator:
             env = np.sqrt(power)
             if self.probe.pyramidal:
                 env[~self._fov] = 0.0
-        vol = Volume(out, self.probe.us_from_ijk, timestamp_s=float(t_s), frame_index=int(frame_index))
+        vol = Volume(out, self.probe.us_from_ijk, timestamp_s=float(t_s), frame_index=int(frame_index),
+                     field_of_view=self.probe.field_of_view)
         return (vol, env) if return_envelope else vol
 
     # -- packing ----------------------------------------------------------------------

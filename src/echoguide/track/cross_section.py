@@ -16,16 +16,16 @@ import numpy as np
 
 from echoguide.track.search import perturbation_basis
 
-__all__ = ["ncc", "shaft_template", "shaft_template_bank", "cross_section_grid", "cross_section_basis",
+__all__ = ["ncc", "shaft_template", "shaft_template_bank", "ridge_ratio", "cross_section_grid", "cross_section_basis",
            "PSF_AXIAL_SIGMAS_MM", "PSF_LATERAL_SIGMAS_MM", "DISPLAY_RANGES_DB", "RIM_LOBES_DEG"]
 
 #: Axial PSF widths (Gaussian sigma, mm) the adaptive gate considers: the pulse-echo envelope of
 #: 2-10 MHz probes at 50-90 % fractional bandwidth (-6 dB axial resolution c / (2 B f0) ~ 0.15-1 mm,
 #: sigma = FWHM / 2.355), broadened by voxel spacings up to ~1 mm.
-PSF_AXIAL_SIGMAS_MM = (0.25, 0.45, 0.8, 1.3)
+PSF_AXIAL_SIGMAS_MM = (0.2, 0.28, 0.4, 0.56, 0.8, 1.1, 1.5)
 #: Lateral / elevation PSF widths (sigma, mm): lambda F# from 0.15 mm x 2 (10 MHz, F# 2) to 0.77 mm x 8
 #: (2 MHz, a 10 mm matrix aperture at 80 mm depth), -6 dB widths ~ 0.5-6 mm.
-PSF_LATERAL_SIGMAS_MM = (0.5, 0.9, 1.5, 2.4, 3.6)
+PSF_LATERAL_SIGMAS_MM = (0.4, 0.5, 0.63, 0.8, 1.0, 1.25, 1.6, 2.0, 2.5, 3.2, 4.0)
 #: Displayed dynamic ranges (dB) of the log-compressed volume: how far down the PSF's skirt shows.
 DISPLAY_RANGES_DB = (20.0, 35.0, 50.0)
 #: Rim responses: diffuse (Lambertian, None) and specular lobes (degrees) of bare or lacquered metal.
@@ -56,6 +56,19 @@ def cross_section_grid(half_width_mm: float, pixel_mm: float) -> tuple[np.ndarra
     c = (np.arange(n) - (n - 1) / 2) * pixel_mm
     a, b = np.meshgrid(c, c, indexing="ij")
     return a, b
+
+
+def ridge_ratio(radius_mm: float, blur_u_mm: float, blur_w_mm: float, dynamic_range_db: float,
+                rim_lobe_deg: float | None, side_offset_mm: float) -> float:
+    """How much of a ridge an ideal shaft is in the display: (line - brightest side line) / line, where the line
+    runs along the leading surface and the side lines ``side_offset_mm`` beside it (toward the probe and
+    across; not behind it, where shadow or reverberation lie), on the log-compressed template (0 = background)."""
+    r, o = radius_mm, side_offset_mm
+    a = np.array([r, r, r, r + o])
+    b = np.array([0.0, o, -o, 0.0])
+    amp = _rim_image(a, b, r, blur_u_mm, blur_w_mm, rim_lobe_deg)
+    t = _log_compress(amp, dynamic_range_db)
+    return float((t[0] - t[1:].max()) / t[0]) if t[0] > 0 else 0.0
 
 
 def shaft_template(radius_mm: float, half_width_mm: float, pixel_mm: float, *, blur_u_mm: float = 0.5,
@@ -116,7 +129,7 @@ def shaft_template_bank(radius_mm: float, half_width_mm: float, pixel_mm: float,
     -------
     templates : (n_templates, n, n) ndarray in [0, 1]
         On :func:`cross_section_grid` (rows along u).
-    params : list of (blur_u_mm, blur_w_mm, dynamic_range_db, rim_lobe_deg)
+    params : tuple of (blur_u_mm, blur_w_mm, dynamic_range_db, rim_lobe_deg)
     """
     a, b = cross_section_grid(half_width_mm, pixel_mm)
     out, params = [], []

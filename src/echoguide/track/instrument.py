@@ -56,8 +56,11 @@ from echoguide import geometry
 from echoguide.markers import MarkerLayout
 from echoguide.track import _search_kernels as _sk
 from echoguide.track import markers as mk
-from echoguide.track.cross_section import (cross_section_basis, cross_section_grid, shaft_template,
+from echoguide.track.cross_section import (cross_section_basis, cross_section_grid, ridge_ratio, shaft_template,
                                            shaft_template_bank)
+from echoguide.track.psf import SpeckleSize, estimate_psf
+from echoguide.track.field import cross_section_frame, field_of_view, toward_probe
+from echoguide.track.intensity import tracking_voxels
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
 from echoguide.track.search import (Line, _norm, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
                                     local_candidates, refine_line, ridge_contrast)
@@ -96,6 +99,12 @@ class InstrumentModel:
         parallel line one radius + 2 mm beside it must reach this fraction of the line's
         height above the volume's median (noise, empty volumes and tissue plates are not
         ridges). A ratio, so the same for any gain, dynamic range or grey-level scale.
+    min_ridge_fraction : the same test relative to the ridge an ideal shaft makes through the gate's
+        best template (its PSF and display range): the measured ratio must reach this fraction of it
+        (a wide PSF makes a true shaft less of a ridge; a streak on a plate is less still).
+    psf_band : the adaptive gate's templates are those whose PSF lies within this factor of the PSF
+        measured from the volume's own speckle (:func:`~echoguide.track.psf.estimate_psf`), projected
+        on the candidate's cross-section; the whole bank where the volume has too little speckle.
     min_contrast : optional absolute floor on that difference, in the volume's grey levels
         (None: no absolute floor).
     template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and
@@ -149,6 +158,8 @@ class InstrumentModel:
     segment_length_mm: float = 30.0
     ncc_threshold: float = 0.85
     min_ridge_ratio: float = 0.2
+    min_ridge_fraction: float = 0.6
+    psf_band: float = 1.6
     min_contrast: float | None = None
     template_pixel_mm: float | None = None
     template_margin_mm: float | None = None
@@ -174,6 +185,8 @@ class InstrumentModel:
     dynamic_range_db: float | None = None
     templates: np.ndarray = field(init=False, repr=False)
     template_params: tuple = field(init=False, repr=False)
+    template_ridge: np.ndarray = field(init=False, repr=False)
+    _template_sigmas: np.ndarray = field(init=False, repr=False, compare=False)
     template_mask: np.ndarray = field(init=False, repr=False)
     _gate: tuple = field(init=False, repr=False, compare=False)
 
@@ -210,6 +223,10 @@ class InstrumentModel:
             templates, params = shaft_template_bank(r, hw, px, **kw)
         object.__setattr__(self, "templates", templates)
         object.__setattr__(self, "template_params", params)
+        # how much of a ridge an ideal shaft is, shown through each template's PSF and range
+        object.__setattr__(self, "template_ridge", np.array(
+            [ridge_ratio(r, su, sw, dr, lobe, _Psf(su, sw, dr).side_offset_mm(r)) for su, sw, dr, lobe in params]))
+        object.__setattr__(self, "_template_sigmas", np.array([(su, sw) for su, sw, _, _ in params]))
         a, b = cross_section_grid(hw, px)
         # Compare only the probe-facing half: what lies behind the rim (acoustic shadow, or the
         # comet tail of metal) depends on the material and on the tissue behind the shaft.
@@ -283,8 +300,11 @@ class _Background:
     median: float
 
     @classmethod
-    def of(cls, voxels: np.ndarray) -> "_Background":
+    def of(cls, voxels: np.ndarray, imaged: np.ndarray | None = None) -> "_Background":
+        """``imaged``: bool mask of the imaged voxels of ``voxels[::4, ::4, ::4]`` (None: all)."""
         sub = voxels[::4, ::4, ::4]
+        if imaged is not None:
+            sub = sub[imaged]
         if sub.dtype != np.uint8:
             return cls(float(np.median(sub)))
         # np.median through the histogram (5x faster on uint8): mean of the two middle order statistics
@@ -352,6 +372,8 @@ class InstrumentTracker:
         self._line_length_mm = model.segment_length_mm  # the search segment's length along self._line
         self._last: InstrumentPose | None = None
         self._psf: _Psf | None = None  # fitted by the gate on the last found pose (a stream's PSF is steady)
+        self._field_cache = None  # (geometry key, FieldOfView, imaged mask of the background grid)
+        self._speckle: tuple | None = None  # (geometry key, SpeckleSize or None): measured when detecting
         self._rejected: list[str] = []  # why the last candidates were rejected (debug logging)
 
     # ------------------------------------------------------------------ public
@@ -363,6 +385,7 @@ class InstrumentTracker:
         self._recent = None
         self._line_hint = None
         self._psf = None
+        self._speckle = None
         self._ever_found = False
         self.reinit_count = 0
         self.recover_count = 0
@@ -404,7 +427,25 @@ class InstrumentTracker:
     # ----------------------------------------------------------------- stages
     def _prepare(self, volume: Volume):
         check_tracking_volume(volume)
-        return RadonSampler(volume, backend=self.backend), _Background.of(volume.voxels)
+        vox = tracking_voxels(volume)  # other scalar types on the uint8 display scale
+        sampler = RadonSampler(volume, backend=self.backend, _voxels=vox, _ijk_from_us=volume.ijk_from_us)
+        fov, imaged = self._field(volume)
+        sampler.field_of_view = fov
+        return sampler, _Background.of(vox, imaged)
+
+    def _field(self, volume: Volume):
+        """The volume's field of view (inferred once per stream geometry when the source does not say) and
+        the imaged voxels of the background's subsampled grid (None: all)."""
+        key = (volume.voxels.shape, volume.us_from_ijk.tobytes(), volume.field_of_view)
+        if self._field_cache is None or self._field_cache[0] != key:
+            fov = field_of_view(volume)
+            imaged = None
+            if fov.half_angles_deg is not None:
+                nz, ny, nx = volume.voxels.shape
+                k, j, i = np.meshgrid(np.arange(0, nz, 4), np.arange(0, ny, 4), np.arange(0, nx, 4), indexing="ij")
+                imaged = fov.contains(volume.us_from_ijk_points(np.stack([i, j, k], axis=-1).astype(float)))
+            self._field_cache = (key, fov, imaged)
+        return self._field_cache[1], self._field_cache[2]
 
     def _remember(self, pose: InstrumentPose) -> None:
         if pose.found:
@@ -416,10 +457,36 @@ class InstrumentTracker:
             self._line = None
             self._last = None
 
+    def _measure_speckle(self, sampler: RadonSampler) -> None:
+        """The PSF from the volume's speckle, once per stream geometry (the scanner's PSF is steady)."""
+        vol = sampler.volume
+        key = (vol.voxels.shape, vol.us_from_ijk.tobytes())
+        if self.model.gate == "thesis" or (self._speckle is not None and self._speckle[0] == key):
+            return
+        fov = sampler.field_of_view
+        imaged = None
+        if fov.half_angles_deg is not None:
+            nz, ny, nx = vol.voxels.shape
+            k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+            imaged = fov.contains(vol.us_from_ijk_points(np.stack([i, j, k], axis=-1).astype(float)))
+        self._speckle = (key, estimate_psf(sampler.voxels, vol.spacing_mm, imaged=imaged))
+
+    def _allowed_templates(self, u, w) -> np.ndarray | None:
+        """Templates whose PSF fits the measured speckle on this cross-section (None: all)."""
+        m = self.model
+        speckle = None if self._speckle is None else self._speckle[1]
+        if speckle is None or m.psf_sigma_mm is not None or len(m.template_params) == 1:
+            return None
+        want = np.array([speckle.along(u), speckle.along(w)])
+        ratio = m._template_sigmas / want[None]
+        ok = np.all((ratio >= 1.0 / m.psf_band) & (ratio <= m.psf_band), axis=1)
+        return ok if ok.any() else None
+
     def _detect(self, sampler: RadonSampler, bg: _Background, t_s: float, status: str,
                 prev: InstrumentPose | None = None) -> InstrumentPose:
         """Whole-volume search; ``prev`` (a pose found shortly before a loss) orients the
         shaft and anchors the tip and marker checks, as when tracking."""
+        self._measure_speckle(sampler)
         L = self.model.segment_length_mm
         if self.search == "exhaustive":
             candidates = [exhaustive_grid_search(sampler, L)]
@@ -560,36 +627,46 @@ class InstrumentTracker:
         length = float(min(m.segment_length_mm, end_s - tip_s))
         centre = surface_tip + 0.5 * length * d
         value = float(sampler.segment_means(centre[None], d[None], length)[0])
-        contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), length,
-                                        offset_mm=side)[0])
-        # A ridge: the parallel lines beside the shaft are darker than it, by a fraction of the line's own
-        # height above the volume's median (invariant to gain, dynamic range and grey-level scale).
-        if contrast < m.min_ridge_ratio * (value - bg.median) or (m.min_contrast is not None
-                                                                  and contrast < m.min_contrast):
-            return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f}")
-        u, w = cross_section_basis(d)
+        fov = sampler.field_of_view
+        u, w = cross_section_frame(fov, centre, d)  # u: back along the beam there, perpendicular to the shaft
+        allowed = self._allowed_templates(u, w)
         # The gate looks at up to three overlapping windows along the visible shaft and keeps the
         # best: tissue lying along part of it (an open leaflet) must not hide the whole instrument.
         spare = max(end_s - tip_s - m.segment_length_mm, 0.0)  # visible length beyond one window
         starts = np.linspace(0.0, spare, 1 if spare == 0 else min(3, 1 + math.ceil(spare / (0.5 * m.segment_length_mm))))
         score, best = -1.0, 0
         for s0 in starts:
-            sc, k = self._cross_section_ncc(sampler, centre + s0 * d, d, u, w, length)
+            sc, k = self._cross_section_ncc(sampler, centre + s0 * d, d, u, w, length, allowed)
             if sc > score:
                 score, best = sc, k
             if score >= ncc_threshold:
                 break
         if score < ncc_threshold:
             return self._reject(f"ncc {score:.2f}")
+        su, sw, dr, _lobe = m.template_params[best]
+        side = _Psf(su, sw, dr).side_offset_mm(m.radius_mm)
+        contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), length,
+                                        offset_mm=side, behind=False, bases=(u[None], w[None]))[0])
+        # A ridge: the parallel lines beside the shaft are darker than it, by a fraction of the line's own
+        # height above the volume's median (invariant to gain, dynamic range and grey-level scale), and
+        # by at least min_ridge_fraction of what an ideal shaft shows through the fitted PSF and range.
+        need = max(m.min_ridge_ratio, m.min_ridge_fraction * float(m.template_ridge[best]))
+        if contrast < need * (value - bg.median) or (m.min_contrast is not None and contrast < m.min_contrast):
+            return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f} < {need:.2f}")
         tip_source, roll, found = "extent", None, None
         if m.markers is not None:
-            fit_m = self._markers(sampler, surface_tip, d, u, prev, t_s, firm_mm=firm_s - tip_s, local=local)
+            u_tip = toward_probe(fov, surface_tip, d)
+            fit_m = self._markers(sampler, surface_tip, d, u_tip, prev, t_s, firm_mm=firm_s - tip_s, local=local)
             if fit_m is not None:
                 surface_tip = surface_tip + fit_m.tip_offset_mm * d
-                roll = fit_m.roll_rad
                 tip_source = "markers"
-                found = (surface_tip[None] + (fit_m.offsets_mm - fit_m.tip_offset_mm)[:, None] * d[None]
-                         - m.radius_mm * u[None])
+                pts = surface_tip[None] + (fit_m.offsets_mm - fit_m.tip_offset_mm)[:, None] * d[None]
+                found = pts - m.radius_mm * toward_probe(fov, pts, d)
+                # The helix is seen where it faces the beam: at the beam's azimuth about the shaft, which is
+                # the roll reference's (-z) only for parallel beams.
+                e1, e2 = geometry.roll_reference(d)
+                n_helix = toward_probe(fov, pts[2], d)
+                roll = (fit_m.roll_rad + math.atan2(float(n_helix @ e2), float(n_helix @ e1))) % (2 * math.pi)
         if require_markers and tip_source != "markers":
             return self._reject("no markers")
         if tip_source != "markers" and end_s - tip_s < m.min_visible_length_mm:
@@ -602,21 +679,29 @@ class InstrumentTracker:
             # runs on from it): keep the previous tip on the new axis where it lies beyond the visible
             # shaft (hidden); where the shaft is seen beyond it, the instrument has advanced.
             # (a re-detection keeps it only where the visible tip jumped implausibly far from it)
-            prev_s = float(np.dot(prev.tip_mm + m.radius_mm * u - surface_tip, d))
+            prev_s = float(np.dot(prev.tip_mm + m.radius_mm * toward_probe(fov, prev.tip_mm, d) - surface_tip, d))
             if (prev_s < 1.5) if local else (abs(prev_s) > m.max_tip_jump_mm):
                 surface_tip = surface_tip + prev_s * d
                 tip_source = "previous"
-        tip = surface_tip - m.radius_mm * u
+        # The axis lies one radius from the leading surface, away from the probe along the beam at each
+        # point (the surface seen is the part of the rim facing the beam): move both ends of the visible
+        # surface line (up to one segment) and join them.
+        far = surface_tip + min(max(end_s - tip_s, 5.0), m.segment_length_mm) * d
+        tip = surface_tip - m.radius_mm * toward_probe(fov, surface_tip, d)
+        axis = far - m.radius_mm * toward_probe(fov, far, d) - tip
+        axis_d = axis / _norm(axis)
         # next frame's segment: on the shaft from the tip, over its visible part (at least 15 mm)
         length = float(np.clip(end_s - tip_s, 15.0, m.segment_length_mm))
         centre = surface_tip + 0.5 * length * d
-        us_from_instr = geometry.frame_from_axis(tip, d, roll if roll is not None else 0.0)
-        kw = {"tip_mm": tip, "direction": d, "roll_rad": roll, "us_from_instr": us_from_instr,
+        us_from_instr = geometry.frame_from_axis(tip, axis_d, roll if roll is not None else 0.0)
+        logger.debug("pose: ridge ratio %.2f (ideal %.2f), ncc %.2f, psf %s", contrast / max(value - bg.median, 1e-9),
+                     m.template_ridge[best], score, m.template_params[best])
+        kw = {"tip_mm": tip, "direction": axis_d, "roll_rad": roll, "us_from_instr": us_from_instr,
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
-        su, sw, dr, _lobe = m.template_params[best]
         return contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr)
 
-    def _cross_section_ncc(self, sampler, center, d, u, w, length_mm: float | None = None) -> float:
+    def _cross_section_ncc(self, sampler, center, d, u, w, length_mm: float | None = None,
+                           allowed: np.ndarray | None = None) -> tuple[float, int]:
         """Eq. 3.12 between the template and the median projection along the candidate segment.
 
         The median (not the mean) along the segment keeps clutter that crosses
@@ -632,6 +717,8 @@ class InstrumentTracker:
         if not den > 0:
             return 0.0, 0
         scores = bank @ img
+        if allowed is not None:
+            scores = np.where(allowed, scores, -np.inf)
         k = int(np.argmax(scores))
         return float(scores[k]) / den, k
 
@@ -643,8 +730,8 @@ class InstrumentTracker:
             return _Psf(su, sw, dr)
         if local and self._psf is not None:
             return self._psf
-        u, w = cross_section_basis(d)
-        _, k = self._cross_section_ncc(sampler, c, d, u, w)
+        u, w = cross_section_frame(sampler.field_of_view, c, d)
+        _, k = self._cross_section_ncc(sampler, c, d, u, w, allowed=self._allowed_templates(u, w))
         su, sw, dr, _ = m.template_params[k]
         return _Psf(su, sw, dr)
 
@@ -660,6 +747,7 @@ class InstrumentTracker:
         pts = center[None] + s[:, None] * d[None]
         ijk = sampler.to_ijk(pts)
         inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
+        inside &= sampler.field_of_view.contains(pts)  # a sector's edge is the field's edge
         # Ridge profile: the line's intensity minus the brightest parallel line beside it.
         # Beyond the tip the line runs into blood (dark) or tissue (bright on both sides):
         # either way the ridge ends there.

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from echoguide.track import _radon_kernels as _k
-from echoguide.volume import Volume
+from echoguide.volume import LINEAR, Volume
 
 __all__ = ["RadonSampler", "line_integral", "BACKENDS", "check_tracking_volume"]
 
@@ -85,8 +85,8 @@ def check_tracking_volume(volume) -> None:
     """Raise TypeError / ValueError unless ``volume`` is a Volume the trackers can search."""
     if not isinstance(volume, Volume):
         raise TypeError(f"volume must be a Volume, got {type(volume).__name__}")
-    if volume.voxels.dtype not in (np.uint8, np.uint16, np.float32):
-        raise ValueError(f"volume.voxels must be uint8, uint16 or float32, got {volume.voxels.dtype}")
+    if volume.voxels.dtype not in (np.uint8, np.uint16, np.int16, np.float32):
+        raise ValueError(f"volume.voxels must be uint8, uint16, int16 or float32, got {volume.voxels.dtype}")
     if min(volume.voxels.shape) < 4:
         raise ValueError(f"volume too small for tracking: shape {volume.voxels.shape}")
 
@@ -116,6 +116,8 @@ class RadonSampler:
         self._half_diagonal_mm: float | None = None
         self.backend = backend
         self.volume = volume
+        #: the imaging geometry the trackers read (set by them; parallel beams over the whole box by default)
+        self.field_of_view = LINEAR
         self._coarse: RadonSampler | None = None
 
     # conversions -------------------------------------------------------------

@@ -314,7 +314,7 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
 
 def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.ndarray, values: np.ndarray,
                    length_mm: float, *, offset_mm: float = 2.5, step_mm: float = 1.5,
-                   offset_across_mm: float | None = None) -> np.ndarray:
+                   offset_across_mm: float | None = None, behind: bool = True, bases=None) -> np.ndarray:
     """Line value minus the brightest of the four parallel lines ``offset_mm`` away, (N,).
 
     An instrument is a ridge: parallel lines beside it are dark. A plate of
@@ -324,13 +324,18 @@ def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.nd
     across the line (the second :func:`perturbation_basis` vector; the first
     points toward the probe) to that distance instead: a thin line is sharp
     along the beam but as wide as the lateral / elevation beam across it.
+    ``behind=False`` leaves out the line behind (away from the probe): an instrument's acoustic shadow
+    or its reverberation tail lies there, whatever the instrument is. ``bases``: the (e1, e2) vectors
+    (N, 3) each, e1 toward the probe (default: :func:`perturbation_bases`, toward -z).
     """
     n = len(centers)
-    e1, e2 = perturbation_bases(directions)
+    e1, e2 = perturbation_bases(directions) if bases is None else bases
     across = offset_mm if offset_across_mm is None else offset_across_mm
-    offs = np.concatenate([centers + offset_mm * e1, centers - offset_mm * e1,
-                           centers + across * e2, centers - across * e2])
-    side = sampler.segment_means(offs, np.tile(directions, (4, 1)), length_mm, step_mm).reshape(4, n)
+    sides = [centers + offset_mm * e1, centers + across * e2, centers - across * e2]
+    if behind:
+        sides.append(centers - offset_mm * e1)
+    offs = np.concatenate(sides)
+    side = sampler.segment_means(offs, np.tile(directions, (len(sides), 1)), length_mm, step_mm).reshape(len(sides), n)
     return values - side.max(axis=0)
 
 

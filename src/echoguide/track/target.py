@@ -41,6 +41,7 @@ import numpy as np
 from echoguide.track import _radon_kernels as _k
 from echoguide.track import _search_kernels as _sk
 from echoguide.track.instrument import InstrumentPose
+from echoguide.track.intensity import tracking_voxels
 from echoguide.track.radon import _SERIAL_BELOW, BACKENDS, RadonSampler, check_tracking_volume, sample_numpy
 from echoguide.track.search import (Line, _cross, _norm, _parabolic_offset, coarse_candidates, fit_ridge_line,
                                     perturbation_bases, perturbation_basis, refine_line, ridge_contrast)
@@ -323,7 +324,8 @@ class TargetTracker:
         check_tracking_volume(volume)
         if exclude is not None and not isinstance(exclude, InstrumentPose):
             raise TypeError(f"exclude must be an InstrumentPose or None, got {type(exclude).__name__}")
-        return RadonSampler(volume, backend=self.backend)
+        vox = tracking_voxels(volume)  # other scalar types on the uint8 display scale
+        return RadonSampler(volume, backend=self.backend, _voxels=vox, _ijk_from_us=volume.ijk_from_us)
 
     def _remember(self, pose: TargetPose) -> None:
         if pose.found:

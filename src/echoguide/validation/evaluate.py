@@ -141,7 +141,7 @@ def evaluate_volume(lv: LabelledVolume, models: list[InstrumentModel], *, ransac
     if tpose.found and lv.target is not None:
         t_err = float(np.linalg.norm(tpose.position_mm - lv.target.position_mm))
     return VolumeResult(
-        name=lv.name, field_of_view=lv.field_of_view.kind, has_instrument=lab is not None,
+        name=lv.name, field_of_view=lv.geometry, has_instrument=lab is not None,
         has_target=lv.target is not None, has_markers=lab is not None and lab.markers is not None,
         instrument_found=bool(pose.found), instrument=errs, tip_source=pose.tip_source, ncc=float(pose.ncc),
         ransac=r_err, target_found=bool(tpose.found), target_mm=t_err, instrument_ms=ms, ransac_ms=r_ms,

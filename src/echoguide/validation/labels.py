@@ -17,10 +17,13 @@ object per volume. The label object (format ``"echoguide-labels/1"``)::
                              "helix_pitch_mm": 10, "band_width_mm": 1.2, "height_mm": 0.8}
       },
       "target": null | {"position_mm": [x, y, z], "normal": [nx, ny, nz]},
-      "field_of_view": {"kind": "linear"}
-                     | {"kind": "pyramid", "apex_mm": [x, y, z], "half_angles_deg": [lateral, elevation]}
+      "field_of_view": {"kind": "linear"}          # optional: the imaging geometry, for the report
+                     | {"kind": "sector", "apex_mm": [x, y, z], "half_angles_deg": [lateral, elevation] | null}
     }
 
+``field_of_view`` (:class:`echoguide.volume.FieldOfView`) is ground truth for the
+report only (pyramidal volumes are summarised apart); the trackers are never
+given it, they see the volume as a scanner stream would deliver it.
 ``instrument: null`` states that the volume has no instrument (a pose found
 there is a false pose); the same for ``target``. Every other key is kept but
 not read (simulation parameters, notes). Coordinates are in the volume's us
@@ -39,9 +42,9 @@ import numpy as np
 
 from echoguide import io
 from echoguide.markers import MarkerLayout
-from echoguide.volume import Volume
+from echoguide.volume import FieldOfView, Volume
 
-__all__ = ["LabelError", "InstrumentLabel", "TargetLabel", "FieldOfView", "LabelledVolume", "parse_labels",
+__all__ = ["LabelError", "InstrumentLabel", "TargetLabel", "LabelledVolume", "parse_labels",
            "load_labelled_folder", "LABEL_FORMAT"]
 
 LABEL_FORMAT = "echoguide-labels/1"
@@ -70,22 +73,19 @@ class TargetLabel:
 
 
 @dataclass(frozen=True)
-class FieldOfView:
-    """``kind`` "linear" (the whole voxel box is imaged) or "pyramid" (a sector from ``apex_mm``)."""
-
-    kind: str = "linear"
-    apex_mm: np.ndarray | None = None
-    half_angles_deg: tuple[float, float] | None = None
-
-
-@dataclass(frozen=True)
 class LabelledVolume:
     name: str
     volume: Volume
     instrument: InstrumentLabel | None
     target: TargetLabel | None
-    field_of_view: FieldOfView
+    field_of_view: FieldOfView | None
     extra: dict
+
+    @property
+    def geometry(self) -> str:
+        """``"pyramidal"`` (a sector with half angles: voxels outside it are not imaged) or ``"box"``."""
+        fov = self.field_of_view
+        return "pyramidal" if fov is not None and fov.half_angles_deg is not None else "box"
 
 
 def _fail(where, message):
@@ -159,22 +159,17 @@ def _target(obj, where) -> TargetLabel | None:
     return TargetLabel(position_mm=_vec(obj, "position_mm", w), normal=normal)
 
 
-def _fov(obj, where) -> FieldOfView:
+def _fov(obj, where) -> FieldOfView | None:
     if obj is None:
-        return FieldOfView()
-    if not isinstance(obj, dict) or obj.get("kind") not in ("linear", "pyramid"):
-        raise _fail(where, f"'field_of_view' must be {{'kind': 'linear'}} or a pyramid, got {obj!r}")
-    if obj["kind"] == "linear":
-        return FieldOfView()
-    w = where + " field_of_view"
-    angles = obj.get("half_angles_deg")
-    if (not isinstance(angles, (list, tuple)) or len(angles) != 2
-            or not all(isinstance(a, (int, float)) and 0 < a < 90 for a in angles)):
-        raise _fail(w, f"'half_angles_deg' must be [lateral, elevation] in (0, 90), got {angles!r}")
-    return FieldOfView("pyramid", _vec(obj, "apex_mm", w), (float(angles[0]), float(angles[1])))
+        return None
+    try:
+        return FieldOfView.from_dict(obj)
+    except (TypeError, ValueError) as exc:
+        raise _fail(where, f"bad 'field_of_view': {exc}") from None
 
 
-def parse_labels(obj, where: str = "labels") -> tuple[InstrumentLabel | None, TargetLabel | None, FieldOfView]:
+def parse_labels(obj, where: str = "labels") -> tuple[InstrumentLabel | None, TargetLabel | None,
+                                                     FieldOfView | None]:
     """Validate one label object (see the module docstring); raise :class:`LabelError` naming ``where``."""
     if not isinstance(obj, dict):
         raise _fail(where, f"labels must be a JSON object, got {type(obj).__name__}")

@@ -1,0 +1,89 @@
+"""The imaging geometry the trackers work in: beam directions and the imaged region of a volume.
+
+A shaft's echo comes from the part of its rim that faces the beam, so "toward
+the probe" at a point is the reverse of the beam direction there, not -z:
+in a sector scan (and in a box-shaped volume scan-converted from one) the
+beams diverge from the array's centre, by up to the sector's half angle.
+A volume's :attr:`~echoguide.volume.Volume.field_of_view` says where its
+beams come from where its source knows it; otherwise
+:func:`infer_field_of_view` makes the most general assumption a matrix
+array allows, and reads the imaged region from the data.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from echoguide.volume import FieldOfView, Volume
+
+__all__ = ["infer_field_of_view", "field_of_view", "toward_probe", "cross_section_frame"]
+
+#: voxels sampled per axis when inferring the imaged region (the angular extent of the echoes)
+_INFER_STRIDE = 2
+
+
+def infer_field_of_view(volume: Volume) -> FieldOfView:
+    """The field of view of a volume whose source did not say.
+
+    Beams are assumed to diverge from the us origin (the centre of the
+    transducer face, where a phased matrix array steers every beam from;
+    within a few degrees of a diverging wave's virtual source just behind
+    it). The imaged region is the smallest pyramid from that apex holding
+    every non-zero voxel (a sector scan's outside is exactly 0); when the
+    echoes reach the box's corners, the whole box is imaged (no half angles).
+    """
+    vox = volume.voxels[::_INFER_STRIDE, ::_INFER_STRIDE, ::_INFER_STRIDE]
+    k, j, i = np.nonzero(vox)
+    if k.size < 16:
+        return FieldOfView("sector")
+    ijk = np.stack([i, j, k], axis=1).astype(np.float64) * _INFER_STRIDE
+    p = volume.us_from_ijk_points(ijk)
+    deep = p[:, 2] > 1e-6
+    if not deep.all():
+        return FieldOfView("sector")  # echoes at or above the face: not a sector from the origin
+    tx = float(np.max(np.abs(p[:, 0]) / p[:, 2]))
+    ty = float(np.max(np.abs(p[:, 1]) / p[:, 2]))
+    # A pyramid through the box's deepest edges has half angles atan(x_max / z_max), atan(y_max / z_max);
+    # echoes wider than that (shallow voxels near the box's sides) mean the whole box is imaged.
+    nz, ny, nx = volume.voxels.shape
+    far = volume.us_from_ijk_points(np.array([[a, b, nz - 1] for a in (0, nx - 1) for b in (0, ny - 1)], float))
+    z_max = float(far[:, 2].max())
+    sx, sy, _ = volume.spacing_mm
+    gx = float(np.max(np.abs(far[:, 0]))) / z_max
+    gy = float(np.max(np.abs(far[:, 1]))) / z_max
+    if tx > gx + 2 * (sx * _INFER_STRIDE) / z_max or ty > gy + 2 * (sy * _INFER_STRIDE) / z_max:
+        return FieldOfView("sector")
+    ax = min(math.degrees(math.atan(tx)) + 0.5, 89.0)
+    ay = min(math.degrees(math.atan(ty)) + 0.5, 89.0)
+    return FieldOfView("sector", (0.0, 0.0, 0.0), (ax, ay))
+
+
+def field_of_view(volume: Volume) -> FieldOfView:
+    """The volume's own field of view, else :func:`infer_field_of_view`."""
+    return volume.field_of_view if volume.field_of_view is not None else infer_field_of_view(volume)
+
+
+def toward_probe(fov: FieldOfView, points_mm: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Unit vectors perpendicular to ``direction`` pointing back along the beam at ``points_mm`` (..., 3).
+
+    The rim of a shaft along ``direction`` that faces the beam at a point lies this way from its axis.
+    Where the beam runs along the shaft (no perpendicular part), the x axis's perpendicular part is used.
+    """
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    back = -fov.beam_directions(points_mm)
+    perp = back - (back @ d)[..., None] * d
+    n = np.linalg.norm(perp, axis=-1, keepdims=True)
+    x = np.array([1.0, 0.0, 0.0]) - d[0] * d
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([0.0, 1.0, 0.0])
+    return np.where(n > 1e-6, perp / np.where(n > 1e-6, n, 1.0), x)
+
+
+def cross_section_frame(fov: FieldOfView, point_mm: np.ndarray, direction: np.ndarray):
+    """(u, w) at ``point_mm``: u toward the probe along the beam there (:func:`toward_probe`), w = d x u."""
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    u = toward_probe(fov, np.asarray(point_mm, dtype=np.float64), d)
+    return u, np.cross(d, u)

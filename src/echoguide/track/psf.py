@@ -1,0 +1,129 @@
+"""The scanner's point spread function, measured from a volume's own speckle.
+
+Speckle is the PSF's fingerprint: the image of many unresolved scatterers
+has the size of the resolution cell. For an amplitude PSF
+``h ~ exp(-x^2 / 2 sigma^2)`` along an axis, the intensity's autocorrelation
+coefficient is ``|R_h(dx)|^2 = exp(-dx^2 / 2 sigma^2)`` (Goodman, *Speckle
+Phenomena in Optics*, 2007, ch. 4; Wagner et al., IEEE Trans. Sonics
+Ultrason. 30:156, 1983), so the lag at which it falls to 1/2 gives
+``sigma = lag / sqrt(2 ln 2)`` along each voxel axis. Log compression
+narrows the correlation a little; the trackers allow for that with a band
+of widths around the estimate.
+
+Structures larger than speckle (walls, the instrument's ribbon, the field's
+edge) are removed first by subtracting a local mean, so that the
+autocorrelation is that of the texture. Only imaged, non-zero and
+non-saturated voxels take part.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["SpeckleSize", "estimate_psf"]
+
+#: width (mm) of the local mean removed before the autocorrelation (several speckle grains)
+_DETREND_MM = 6.0
+#: lags examined per axis (voxels)
+_MAX_LAG = 10
+#: side of the blocks whose autocorrelations are combined by their median (mm)
+_BLOCK_MM = 10.0
+
+
+@dataclass(frozen=True)
+class SpeckleSize:
+    """Gaussian amplitude-PSF sigmas (mm) along the volume's x, y and z axes, and how many voxels told."""
+
+    sigma_xyz_mm: tuple
+    voxels: int
+
+    def along(self, direction: np.ndarray) -> float:
+        """The PSF's sigma (mm) along a unit vector of the us frame (an ellipsoid's radius, Gaussian-projected)."""
+        d = np.asarray(direction, dtype=np.float64)
+        s = np.asarray(self.sigma_xyz_mm, dtype=np.float64)
+        return float(np.sqrt(np.sum((d * s) ** 2)))
+
+
+def _half_lag(rho: np.ndarray) -> float:
+    """The (fractional) lag where the autocorrelation coefficient first falls to 1/2."""
+    below = np.flatnonzero(rho < 0.5)
+    if below.size == 0:
+        return float(len(rho) - 1)
+    k = int(below[0])
+    if k == 0:
+        return 0.0
+    r0, r1 = float(rho[k - 1]), float(rho[k])
+    return (k - 1) + (r0 - 0.5) / max(r0 - r1, 1e-12)
+
+
+def estimate_psf(voxels: np.ndarray, spacing_mm, *, imaged: np.ndarray | None = None,
+                 full_scale: float = 255.0) -> SpeckleSize | None:
+    """Measure the PSF's sigmas along the voxel axes from the speckle of ``voxels`` (nz, ny, nx).
+
+    Parameters
+    ----------
+    voxels : (nz, ny, nx) array on the 0-255 display scale (:func:`~echoguide.track.intensity.tracking_voxels`)
+    spacing_mm : (3,) voxel spacing (x, y, z), mm
+    imaged : (nz, ny, nx) bool array, optional
+        The imaged voxels (a sector's inside); None: all.
+    full_scale : float
+        Saturated voxels (at full scale) are left out.
+
+    Returns
+    -------
+    SpeckleSize, or None when fewer than 2000 voxels carry texture (an empty volume).
+    The sigmas include the blur of trilinear interpolation between voxels (``s^2 / 6`` per axis), which
+    is what the trackers' sampled cross-sections see.
+    """
+    v = np.asarray(voxels, dtype=np.float32)
+    sx, sy, sz = (float(x) for x in spacing_mm)
+    use = (v > 0) & (v < full_scale)
+    if imaged is not None:
+        use &= imaged
+    # a textured voxel has textured neighbours: erode once so the edges of empty regions do not count
+    use = ndimage.binary_erosion(use, iterations=1)
+    n = int(use.sum())
+    if n < 2000:
+        return None
+    size = [max(3, int(round(_DETREND_MM / s)) | 1) for s in (sz, sy, sx)]
+    w = use.astype(np.float32)
+    mean = ndimage.uniform_filter(v * w, size) / np.maximum(ndimage.uniform_filter(w, size), 1e-6)
+    t = np.where(use, v - mean, 0.0).astype(np.float32)
+    # Per block (~_BLOCK_MM on a side) autocorrelation coefficients, then the median block: a bright
+    # structure (the instrument's ribbon, a specular wall) that the local mean does not remove correlates
+    # over its own length, but only in the few blocks it crosses.
+    blk = [max(4, int(round(_BLOCK_MM / s))) for s in (sz, sy, sx)]
+    nb = [m // b_ for m, b_ in zip(t.shape, blk)]
+    if min(nb) < 1:
+        return None
+    crop = tuple(slice(0, n_ * b_) for n_, b_ in zip(nb, blk))
+    t, w = t[crop], w[crop]
+
+    def block_sums(x):
+        return x.reshape(nb[0], blk[0], nb[1], blk[1], nb[2], blk[2]).sum(axis=(1, 3, 5)).ravel()
+
+    good = block_sums(w) >= 0.25 * blk[0] * blk[1] * blk[2]
+    p0 = block_sums(t * t)
+    good &= p0 > 0
+    if good.sum() < 3:
+        return None
+    sigmas = []
+    for axis, s in ((2, sx), (1, sy), (0, sz)):
+        rho = [np.ones(int(good.sum()))]
+        for lag in range(1, _MAX_LAG + 1):
+            shifted = np.zeros_like(t)
+            dst = [slice(None)] * 3
+            src = [slice(None)] * 3
+            dst[axis] = slice(0, -lag)
+            src[axis] = slice(lag, None)
+            shifted[tuple(dst)] = t[tuple(src)]
+            rho.append(block_sums(t * shifted)[good] / p0[good])
+        rho = np.stack(rho, axis=1)  # (blocks, lags)
+        half = np.array([_half_lag(r) for r in rho])
+        sigma = float(np.median(half)) * s / math.sqrt(2.0 * math.log(2.0))
+        sigmas.append(math.sqrt(sigma ** 2 + s ** 2 / 6.0))
+    return SpeckleSize(tuple(sigmas), n)

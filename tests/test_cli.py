@@ -64,6 +64,14 @@ def test_bench_track_quick_prints_one_json_object(capsys):
                 "beating_heart_sequence"):
         assert key in result
     assert result["tank_sweep"]["tape_steel"]["trials"] > 0
+    physics = result["physics_set"]
+    if "skipped" not in physics:  # the set is part of a source checkout, not of an installed wheel
+        for key in ("folder", "volumes", "subset", "detected_fraction", "angle_rms_deg", "angle_max_deg",
+                    "axis_offset_max_mm", "tip_rms_mm", "false_poses", "target_rms_mm", "ransac",
+                    "by_field_of_view", "baseline_config"):
+            assert key in physics
+        assert physics["subset"] == "every 4th volume" and physics["volumes"] > 0
+        assert physics["baseline_config"]["function"] == "echoguide.track.ransac.ransac_line"
 
 
 def test_bench_target_quick_prints_one_json_object(capsys):

@@ -10,10 +10,11 @@ from __future__ import annotations
 import os
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["BENCHMARKS", "bench_sim", "bench_track", "bench_target", "bench_render"]
+__all__ = ["BENCHMARKS", "bench_sim", "bench_track", "bench_target", "bench_render", "physics_set_folder"]
 
 
 def _median_time_s(fn, n: int) -> list[float]:
@@ -161,12 +162,90 @@ def _tracking_sequence(scene, n_frames: int, model) -> dict:
             "update_ms_p99": round(float(np.percentile(upd, 99)), 3) if upd else None}, upd
 
 
+#: environment variable naming another folder of labelled volumes for ``physics_set``
+PHYSICS_SET_ENV = "ECHOGUIDE_PHYSICS_SET"
+
+
+def physics_set_folder() -> Path:
+    """The physics validation set: ``$ECHOGUIDE_PHYSICS_SET``, else ``validation/physics/volumes`` of the checkout.
+
+    The default is located relative to the source tree (``src/echoguide`` -> the
+    repository root); an installed wheel has no such folder.
+    """
+    override = os.environ.get(PHYSICS_SET_ENV)
+    if override:
+        return Path(override)
+    import echoguide
+
+    return Path(echoguide.__file__).resolve().parents[2] / "validation" / "physics" / "volumes"
+
+
+def _ransac_config() -> dict:
+    """The RANSAC peer as :mod:`echoguide.validation.evaluate` runs it (its defaults read from its signature)."""
+    import inspect
+
+    from echoguide.track.ransac import ransac_line
+
+    defaults = {name: p.default for name, p in inspect.signature(ransac_line).parameters.items()
+                if p.default is not inspect.Parameter.empty}
+    defaults["seed"] = 0
+    return {"function": "echoguide.track.ransac.ransac_line", "arguments": defaults, "seed": 0,
+            "tip_and_axis": "its line (the bright leading surface) is moved one shaft radius (the label's "
+                            "diameter_mm / 2) away from the probe, along -e1 of echoguide.geometry.roll_reference "
+                            "(us -z made perpendicular to the line), before its errors are taken, as the tracker "
+                            "moves its own",
+            "false_poses": "not counted: the peer has no gate and returns a line on every volume"}
+
+
+def _physics_set(quick: bool) -> dict:
+    """``echoguide validate``'s figures on the physics validation set, default trackers and the RANSAC peer.
+
+    Top level: :func:`echoguide.validation.summarize` of every evaluated volume
+    (its ``ransac`` sub-object holds the peer's figures on the same volumes, in
+    this run); ``by_field_of_view``: the same per field-of-view kind
+    (:func:`echoguide.validation.summarize_by_field_of_view` without its
+    ``"all"``, which is the top level). ``quick`` evaluates every 4th volume.
+    ``{"folder": ..., "skipped": reason}`` where the set cannot be read.
+    """
+    from echoguide.io import RecordingError
+    from echoguide.validation import LabelError, evaluate, load_labelled_folder, summarize_by_field_of_view
+
+    folder = physics_set_folder()
+    if not folder.is_dir():
+        if os.environ.get(PHYSICS_SET_ENV):
+            why = f"${PHYSICS_SET_ENV} names {folder}, which is not a folder"
+        else:
+            why = (f"no physics validation set at {folder}: it is part of a source checkout, not of an installed "
+                   f"wheel (set ${PHYSICS_SET_ENV} to a folder of labelled volumes)")
+        return {"folder": str(folder), "skipped": why}
+    try:
+        volumes = load_labelled_folder(folder)
+    except (LabelError, RecordingError, OSError) as exc:
+        return {"folder": str(folder), "skipped": f"cannot read the physics validation set: {exc}"}
+    chosen = volumes[::4] if quick else volumes
+    t0 = time.perf_counter()
+    results = evaluate(chosen)
+    seconds = time.perf_counter() - t0
+    by_fov = summarize_by_field_of_view(results)
+    summary = by_fov.pop("all")
+    out = {"folder": str(folder), "volumes": len(results), "volumes_in_set": len(volumes)}
+    if quick:
+        out["subset"] = "every 4th volume"
+    out.update({k: v for k, v in summary.items() if k != "volumes"})
+    out["by_field_of_view"] = by_fov
+    out["baseline_config"] = _ransac_config()
+    out["evaluate_s"] = round(seconds, 1)
+    return out
+
+
 def bench_track(*, quick: bool = False) -> dict:
     """Instrument tracking: speed (tracker vs the thesis' exhaustive search vs RANSAC) and accuracy.
 
     Tank sweep (Fig. 3.5 protocol) for tape-coated steel and the marker anchor
     driver, a servo-tank sequence with the instrument moving (update timing),
-    and a beating-heart sequence (robustness: false locks, re-initialisations).
+    a beating-heart sequence (robustness: false locks, re-initialisations),
+    and ``physics_set``: accuracy on the independent physics validation set
+    (volumes not made by echoguide's simulator; :func:`_physics_set`).
     """
     import numba
 
@@ -212,6 +291,7 @@ def bench_track(*, quick: bool = False) -> dict:
                                window_voxels=5, window_deg=10.0, direction=found.direction)
         ex_times.append(1e3 * (time.perf_counter() - t0))
     exh_update_ms = float(np.median(ex_times))
+    physics = _physics_set(quick)
     det_med = float(np.median(detect_ms))
     upd_med = servo_res["update_ms_median"]
     return {
@@ -234,6 +314,7 @@ def bench_track(*, quick: bool = False) -> dict:
         "beating_heart_other_seeds": {str(k): {x: v[x] for x in ("tracked_frames", "lost_frames", "false_locks",
                                                                  "reinit_count", "angle_rms_deg", "tip_rms_mm")}
                                       for k, v in heart_runs.items() if k != 3},
+        "physics_set": physics,
         "quick": bool(quick),
         "machine": {"cpus": os.cpu_count(), "numba_threads": numba.get_num_threads()},
     }

@@ -148,8 +148,9 @@ class FieldOfView:
         imaged.
 
     A :class:`Volume` whose source does not know its field of view has
-    ``field_of_view=None``; the trackers then infer one
-    (:func:`echoguide.track.field.infer_field_of_view`).
+    ``field_of_view=None``; the trackers then infer one from the data
+    (:func:`echoguide.track.field.infer_field_of_view`: a sector where the
+    echoes fill only a pyramid, parallel beams where they fill the box).
     """
 
     kind: str = "sector"

@@ -245,7 +245,10 @@ def _instrument_scatterers(scene, rng, src):
     if scene.instrument == "anchor":
         lay = ANCHOR_MARKERS
         h, bw = lay["height_mm"], lay["band_width_mm"]
-        a_marker = 2.5 * a_surface  # polyurethane foam: ~ +8 dB above the PTFE coating
+        # polyurethane foam: closed air cells, an impedance mismatch thousands of times that of the solid
+        # coating (thesis Table 3.1, air against water), a strong diffuse scatterer: ~ +16 dB above the
+        # PTFE coating (the markers are distinct bright bands in the thesis' Figs. 3.3B and 3.4B)
+        a_marker = 6.0 * a_surface
         for r_off in lay["ring_offsets_mm"]:
             p, n_, _, _ = _cylinder_surface(rng, tip, d, radius + h, r_off - bw / 2, r_off + bw / 2, 3 * density)
             parts.append((p, n_, a_marker * np.ones(len(p))))
@@ -579,9 +582,14 @@ def main(argv=None):
     scenes.sort(key=lambda sc: int(_grid(sc)[2].sum()))
     work = [(s, a.out) for s in scenes]
     if a.jobs > 1:
-        with multiprocessing.get_context("spawn").Pool(a.jobs) as pool:
+        pool = multiprocessing.get_context("spawn").Pool(a.jobs)
+        try:
             for _ in pool.imap_unordered(_run, work):
                 pass
+            pool.close()
+        finally:
+            pool.terminate()  # no orphaned workers on an interrupt or an error
+            pool.join()
     else:
         for w in work:
             _run(w)

@@ -6,8 +6,8 @@ in a sector scan (and in a box-shaped volume scan-converted from one) the
 beams diverge from the array's centre, by up to the sector's half angle.
 A volume's :attr:`~echoguide.volume.Volume.field_of_view` says where its
 beams come from where its source knows it; otherwise
-:func:`infer_field_of_view` makes the most general assumption a matrix
-array allows, and reads the imaged region from the data.
+:func:`infer_field_of_view` reads a sector from the data (its outside is
+0) and takes a filled box for parallel beams.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from echoguide.volume import FieldOfView, Volume
+from echoguide.volume import LINEAR, FieldOfView, Volume
 
 __all__ = ["infer_field_of_view", "field_of_view", "toward_probe", "cross_section_frame"]
 
@@ -25,24 +25,26 @@ _INFER_STRIDE = 2
 
 
 def infer_field_of_view(volume: Volume) -> FieldOfView:
-    """The field of view of a volume whose source did not say.
+    """The field of view of a volume whose source did not say, read from the data.
 
-    Beams are assumed to diverge from the us origin (the centre of the
-    transducer face, where a phased matrix array steers every beam from;
-    within a few degrees of a diverging wave's virtual source just behind
-    it). The imaged region is the smallest pyramid from that apex holding
-    every non-zero voxel (a sector scan's outside is exactly 0); when the
-    echoes reach the box's corners, the whole box is imaged (no half angles).
+    A sector scan's outside is exactly 0: when every non-zero voxel lies in a
+    pyramid from the us origin (the centre of the transducer face, where a
+    phased matrix array steers its beams from) narrower than the box, the
+    volume is that sector, its beams radial from the origin. When the echoes
+    fill the box, it is taken as the thesis' scanners store their volumes: a
+    scan-converted box with parallel beams along +z (``"linear"``); a source
+    that knows better (a matrix array's box of diverging beams) says so with
+    :attr:`~echoguide.volume.Volume.field_of_view`.
     """
     vox = volume.voxels[::_INFER_STRIDE, ::_INFER_STRIDE, ::_INFER_STRIDE]
     k, j, i = np.nonzero(vox)
     if k.size < 16:
-        return FieldOfView("sector")
+        return LINEAR
     ijk = np.stack([i, j, k], axis=1).astype(np.float64) * _INFER_STRIDE
     p = volume.us_from_ijk_points(ijk)
     deep = p[:, 2] > 1e-6
     if not deep.all():
-        return FieldOfView("sector")  # echoes at or above the face: not a sector from the origin
+        return LINEAR  # echoes at or above the face: not a sector from the origin
     tx = float(np.max(np.abs(p[:, 0]) / p[:, 2]))
     ty = float(np.max(np.abs(p[:, 1]) / p[:, 2]))
     # A pyramid through the box's deepest edges has half angles atan(x_max / z_max), atan(y_max / z_max);
@@ -54,7 +56,7 @@ def infer_field_of_view(volume: Volume) -> FieldOfView:
     gx = float(np.max(np.abs(far[:, 0]))) / z_max
     gy = float(np.max(np.abs(far[:, 1]))) / z_max
     if tx > gx + 2 * (sx * _INFER_STRIDE) / z_max or ty > gy + 2 * (sy * _INFER_STRIDE) / z_max:
-        return FieldOfView("sector")
+        return LINEAR
     ax = min(math.degrees(math.atan(tx)) + 0.5, 89.0)
     ay = min(math.degrees(math.atan(ty)) + 0.5, 89.0)
     return FieldOfView("sector", (0.0, 0.0, 0.0), (ax, ay))

@@ -105,6 +105,11 @@ class InstrumentModel:
     psf_band : the adaptive gate's templates are those whose PSF lies within this factor of the PSF
         measured from the volume's own speckle (:func:`~echoguide.track.psf.estimate_psf`), projected
         on the candidate's cross-section; the whole bank where the volume has too little speckle.
+    wide_psf_mm : where the measured lateral PSF sigma across the shaft exceeds this (mm), the PSF is
+        wide: the axis direction comes from a weighted fit through the shaft's whole ribbon rather than
+        from the ridge centres of its cross-sections (``InstrumentTracker._ribbon_direction``), and the
+        blur's bloom past the tip (``InstrumentTracker._bloom_mm``) is taken off the visible extent: off
+        the tip found without markers, and off the length a detection needs. None: never.
     min_contrast : optional absolute floor on that difference, in the volume's grey levels
         (None: no absolute floor).
     template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and
@@ -160,6 +165,7 @@ class InstrumentModel:
     min_ridge_ratio: float = 0.2
     min_ridge_fraction: float = 0.6
     psf_band: float = 1.6
+    wide_psf_mm: float | None = 1.2
     min_contrast: float | None = None
     template_pixel_mm: float | None = None
     template_margin_mm: float | None = None
@@ -374,6 +380,7 @@ class InstrumentTracker:
         self._psf: _Psf | None = None  # fitted by the gate on the last found pose (a stream's PSF is steady)
         self._field_cache = None  # (geometry key, FieldOfView, imaged mask of the background grid)
         self._speckle: tuple | None = None  # (geometry key, SpeckleSize or None): measured when detecting
+        self._bank_cache = None  # (allowed mask bytes, indices, rows) of the gate's template bank
         self._rejected: list[str] = []  # why the last candidates were rejected (debug logging)
 
     # ------------------------------------------------------------------ public
@@ -603,7 +610,7 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
             if ext is None:
                 return self._reject("extent")
-        tip_s, end_s, d, firm_s = ext
+        tip_s, end_s, d, firm_s, handle_gap = ext
         if end_s - tip_s < min_length_mm:
             return self._reject("short")  # too short for a shaft entering the field (e.g. a target string)
         # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
@@ -619,9 +626,20 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
             if ext is None:
                 return self._reject("extent after fit")
-            tip_s, end_s, d, firm_s = ext
+            tip_s, end_s, d, firm_s, handle_gap = ext
             if end_s - tip_s < min_length_mm:
                 return self._reject("short after fit")
+            turned = self._ribbon_direction(sampler, c, d, tip_s, end_s)
+            if turned is not None:
+                # pivot at the middle of the visible shaft; the extent is measured again along the new line
+                mid = c + 0.5 * (tip_s + min(end_s, tip_s + 60.0)) * d
+                c, d = mid, turned
+                ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
+                if ext is None:
+                    return self._reject("extent after ribbon fit")
+                tip_s, end_s, d, firm_s, handle_gap = ext
+                if end_s - tip_s < min_length_mm:
+                    return self._reject("short after ribbon fit")
         surface_tip = c + tip_s * d
         # The gates look at the visible shaft (up to one segment): the field's edge is not dark tissue.
         length = float(min(m.segment_length_mm, end_s - tip_s))
@@ -669,7 +687,12 @@ class InstrumentTracker:
                 roll = (fit_m.roll_rad + math.atan2(float(n_helix @ e2), float(n_helix @ e1))) % (2 * math.pi)
         if require_markers and tip_source != "markers":
             return self._reject("no markers")
-        if tip_source != "markers" and end_s - tip_s < m.min_visible_length_mm:
+        bloom = self._bloom_mm(sampler, centre, d, dr)
+        if tip_source == "extent":
+            surface_tip = surface_tip + bloom * d  # the visible echo blooms past the tip
+        # a visible end short of the field's edge blooms too: it is an end, not the shaft leaving the field
+        deblurred = end_s - tip_s - bloom * (2.0 if handle_gap > 0.5 else 1.0)
+        if (tip_source != "markers" or not local) and deblurred < m.min_visible_length_mm:
             # A shaft shorter than a detection accepts (the tracking minimum lets one leaving the field
             # be followed) must show its markers: a line that runs off a short visible shaft into
             # tissue beyond its tip (the X, a leaflet) is as long, but has none.
@@ -700,6 +723,81 @@ class InstrumentTracker:
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
         return contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr)
 
+    def _bloom_mm(self, sampler, point, d, range_db: float) -> float:
+        """How far past its tip a shaft's echo stays visible through a wide PSF (mm; 0 for a sharp one).
+
+        The extent ends about halfway down the display's range (its ridge test is at 0.4 of the shaft's
+        level): a step blurred by a Gaussian of sigma ``s`` along the shaft falls to ``10^(-DR / 40)`` of its
+        amplitude ``sqrt(2) s erfcinv(2 * 10^(-DR / 40))`` past the edge (DR from the gate's best template).
+        """
+        from scipy.special import erfcinv
+
+        m = self.model
+        speckle = None if self._speckle is None else self._speckle[1]
+        if speckle is None or m.wide_psf_mm is None:
+            return 0.0
+        u, w = cross_section_frame(sampler.field_of_view, point, d)
+        if speckle.along(w) < m.wide_psf_mm:
+            return 0.0
+        return float(math.sqrt(2.0) * speckle.along(d) * erfcinv(2.0 * 10 ** (-range_db / 40.0)))
+
+    def _ribbon_direction(self, sampler, c, d, tip_s: float, end_s: float) -> np.ndarray | None:
+        """The shaft's direction from a weighted fit through its whole bright ribbon, where the PSF is wide.
+
+        With a lateral PSF much wider than a voxel, the ridge centre of each cross-section wanders with the
+        speckle of the shaft's own coating (a diffuse surface is a field of scatterers) and the centres'
+        line tilts by degrees. A total-least-squares line through every ribbon voxel, weighted by how far
+        it stands above half of the brightest voxel of its 2 mm stretch, averages that speckle over the
+        ribbon's whole width and length. The ends are left out by two PSF sigmas (the blur blooms past the
+        tip and is cut by the field's edge). None where the measured PSF is sharp (the ridge centres are
+        then the better estimate) or the ribbon too short.
+        """
+        m = self.model
+        speckle = None if self._speckle is None else self._speckle[1]
+        if speckle is None or m.wide_psf_mm is None:
+            return None
+        u, w = cross_section_frame(sampler.field_of_view, c, d)
+        sig_w = speckle.along(w)
+        if sig_w < m.wide_psf_mm:
+            return None
+        margin = 2.0 * speckle.along(d)
+        s0, s1 = tip_s + margin, min(end_s, tip_s + 60.0) - margin
+        if s1 - s0 < 10.0:
+            return None
+        half = m.radius_mm + 1.5 * sig_w
+        vol = sampler.volume
+        ends = np.stack([c + s0 * d, c + s1 * d])
+        ijk = vol.ijk_from_us_points(np.concatenate([ends - half, ends + half]))
+        lo = np.maximum(np.floor(ijk.min(axis=0)).astype(int), 0)
+        hi = np.minimum(np.ceil(ijk.max(axis=0)).astype(int) + 1, np.array(sampler.voxels.shape[::-1]))
+        sub = np.asarray(sampler.voxels[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], dtype=np.float64)
+        if sub.size == 0:
+            return None
+        kk, jj, ii = np.nonzero(sub > 0)
+        vals = sub[kk, jj, ii]
+        pts = vol.us_from_ijk_points(np.stack([ii + lo[0], jj + lo[1], kk + lo[2]], axis=1).astype(np.float64))
+        pivot = c.copy()
+        for _ in range(3):
+            rel = pts - pivot
+            t = rel @ d
+            dist = np.linalg.norm(rel - t[:, None] * d, axis=1)
+            sel = (t >= s0) & (t <= s1) & (dist <= half)
+            if sel.sum() < 50:
+                return None
+            v, p, tt = vals[sel], pts[sel], t[sel]
+            bins = np.floor((tt - s0) / 2.0).astype(int)
+            top = np.zeros(int(bins.max()) + 1)
+            np.maximum.at(top, bins, v)
+            wgt = np.clip(v - 0.5 * top[bins], 0.0, None)
+            if not wgt.sum() > 0:
+                return None
+            cen = (wgt[:, None] * p).sum(axis=0) / wgt.sum()
+            _, _, vt = np.linalg.svd((p - cen) * np.sqrt(wgt)[:, None], full_matrices=False)
+            dn = vt[0] if vt[0] @ d > 0 else -vt[0]
+            pivot = cen + float((pivot - cen) @ dn) * dn
+            d = dn
+        return d
+
     def _cross_section_ncc(self, sampler, center, d, u, w, length_mm: float | None = None,
                            allowed: np.ndarray | None = None) -> tuple[float, int]:
         """Eq. 3.12 between the template and the median projection along the candidate segment.
@@ -716,11 +814,23 @@ class InstrumentTracker:
         den = float(np.sqrt(img @ img))
         if not den > 0:
             return 0.0, 0
-        scores = bank @ img
-        if allowed is not None:
-            scores = np.where(allowed, scores, -np.inf)
-        k = int(np.argmax(scores))
-        return float(scores[k]) / den, k
+        if allowed is None:
+            scores = bank @ img
+            k = int(np.argmax(scores))
+            return float(scores[k]) / den, k
+        idx, sub = self._sub_bank(allowed)
+        scores = sub @ img
+        j = int(np.argmax(scores))
+        return float(scores[j]) / den, int(idx[j])
+
+    def _sub_bank(self, allowed: np.ndarray):
+        """(indices, rows) of the gate's bank that ``allowed`` keeps; the last one is kept (while tracking the
+        allowed set rarely changes, and copying the rows every volume would cost more than the product)."""
+        key = allowed.tobytes()
+        if self._bank_cache is None or self._bank_cache[0] != key:
+            idx = np.flatnonzero(allowed)
+            self._bank_cache = (key, idx, np.ascontiguousarray(self.model._gate[2][idx]))
+        return self._bank_cache[1], self._bank_cache[2]
 
     def _candidate_psf(self, sampler, c, d, local: bool) -> _Psf:
         """The PSF the gate's best template fits on this candidate (the last pose's while tracking)."""
@@ -736,10 +846,11 @@ class InstrumentTracker:
         return _Psf(su, sw, dr)
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False, side_mm: float | None = None):
-        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset):
+        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap):
         offsets from ``center`` along the returned direction, oriented tip -> handle; the firm tip
         is where the ridge from the centre was first interrupted (the tip end is less sure beyond
-        it). None if the line is not a ridge there."""
+        it); the handle gap (mm) is how far the visible echo ends before the field's edge. None if the
+        line is not a ridge there."""
         nz, ny, nx = sampler.voxels.shape
         reach = sampler.half_diagonal_mm
         step = 0.25
@@ -806,8 +917,8 @@ class InstrumentTracker:
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         if handle_plus:
-            return float(s[lo]), float(s[hi]), d, float(s[lo_firm])
-        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm])
+            return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm
+        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm
 
     def _markers(self, sampler, surface_tip, d, u, prev, t_s: float, firm_mm: float = 0.0,
                  local: bool = False) -> mk.MarkerFit | None:
@@ -818,9 +929,17 @@ class InstrumentTracker:
         px = 0.2
         back = self.model.marker_search_back_mm
         s = np.arange(-4.0 - back, layout.helix_start_mm + layout.helix_pitch_mm + 4.0, px)
-        h = np.arange(-1.0, layout.height_mm + 1.0 + 1e-9, 0.25)
+        # The bands are seen through the PSF: sharp along the shaft on echoguide's own simulator's volumes,
+        # several mm on a small-aperture matrix array. Blur the template by the measured PSF where it is
+        # wider than the bands themselves.
+        speckle = None if self._speckle is None else self._speckle[1]
+        blur_s = speckle.along(d) if speckle is not None else 0.0
+        blur_s = blur_s if blur_s > layout.band_width_mm else 0.0
+        blur_h = max(0.35, speckle.along(u)) if blur_s > 0 else 0.35
+        margin = 1.0 + (2 * blur_h if blur_s > 0 else 0.0)
+        h = np.arange(-margin, layout.height_mm + margin + 1e-9, 0.25)
         img = sampler.sample_offsets(surface_tip[None] + h[:, None] * u[None], s[:, None] * d[None])  # (h, s)
-        tmpl = mk.marker_template(layout, px, h)
+        tmpl = mk.marker_template(layout, px, h, blur_along_mm=blur_s, blur_height_mm=blur_h)
         score = mk.match_profile(img, tmpl)
         offset0 = s[0] + 0.5 * (tmpl.shape[1] - 1) * px  # s of the template centre at column 0
         prev_tip, prev_tol, prev_roll = None, 0.0, None
@@ -832,8 +951,9 @@ class InstrumentTracker:
                 prev_roll = prev.roll_rad
             else:  # a re-detection: as far as the previous tip may be, and no other priors
                 prev_tol = 4.0
+        # the visible echo starts up to ~2 PSF sigmas before the true tip (the blur blooms past it)
         kw = {"extent_tip_mm": 0.0, "prev_tip_mm": prev_tip, "prev_tol_mm": prev_tol, "extent_before_mm": back + 3.0,
-              "extent_tol_mm": 3.0 + (float(np.clip(firm_mm, 0.0, 8.0)) if prev_roll is not None else 0.0),
+              "extent_tol_mm": 3.0 + 2.0 * blur_s + (float(np.clip(firm_mm, 0.0, 8.0)) if prev_roll is not None else 0.0),
               "roll_from": self.model.roll_from}
         fit = self._assign(score, px, offset0, self.model.marker_ncc_threshold,
                            {**kw, "layout": layout, "prev_roll_rad": prev_roll})

@@ -27,8 +27,26 @@ __all__ = ["tracking_voxels"]
 _LATTICE_SAMPLE = 1 << 16
 
 
-def _lattice_step(values: np.ndarray) -> float | None:
-    """``q`` if every value is ``q`` times an integer in 0..255 (``q > 0``), else None."""
+#: conventional factors from an 8-bit volume to each type (tried first, in order)
+_FACTORS = {np.dtype(np.float32): (1.0 / 255.0, 1.0), np.dtype(np.uint16): (257.0, 256.0, 16.0, 1.0),
+            np.dtype(np.int16): (128.0, 129.0, 1.0)}
+
+
+def _is_lattice(values: np.ndarray, q: float) -> bool:
+    k = values / q
+    return bool(k.max() <= 255.0 + 1e-6 and np.max(np.abs(k - np.rint(k))) <= 1e-3)
+
+
+def _lattice_step(values: np.ndarray, dtype) -> float | None:
+    """``q`` if every value is ``q`` times an integer in 0..255, else None.
+
+    The conventional factors of the type are tried first (``/ 255`` into [0, 1], ``* 257`` into
+    16 bits, ...): a volume with few grey levels sharing a divisor is then not taken for a
+    coarser one. Otherwise the smallest step between the values, divided down as far as 255 allows.
+    """
+    for q in _FACTORS.get(np.dtype(dtype), ()):
+        if _is_lattice(values, q):
+            return q
     u = np.unique(values)
     u = u[u > 0]
     if u.size == 0:
@@ -37,10 +55,8 @@ def _lattice_step(values: np.ndarray) -> float | None:
     q = float(min(u[0], d.min())) if d.size else float(u[0])
     if not q > 0:
         return None
-    k = u / q
-    if k[-1] > 255.5 or np.max(np.abs(k - np.rint(k))) > 1e-3:
-        return None
-    return q
+    q /= max(1.0, np.floor(255.0 / max(float(u[-1]) / q, 1.0)))  # the finest step that still fits 0..255
+    return q if _is_lattice(u, q) else None
 
 
 def tracking_voxels(volume: Volume) -> np.ndarray:
@@ -60,7 +76,7 @@ def tracking_voxels(volume: Volume) -> np.ndarray:
         raise ValueError(f"volume.voxels: negative values ({lo:g}) have no display scale; "
                          "give the trackers a B-mode (envelope, log-compressed) volume")
     step = max(1, flat.size // _LATTICE_SAMPLE)
-    q = _lattice_step(flat[::step])
+    q = _lattice_step(flat[::step], vox.dtype)
     if q is not None:
         k = np.rint(vox / q)
         if float(np.max(np.abs(k - vox / q))) <= 1e-3 and float(k.max()) <= 255:

@@ -34,14 +34,23 @@ class MarkerFit:
     roll_rad: float
 
 
-def marker_template(layout: MarkerLayout, pixel_mm: float, heights_mm: np.ndarray) -> np.ndarray:
-    """Template (len(heights), n_s): the surface line, raised and brightened over one marker band."""
-    half = layout.band_width_mm
-    s = np.arange(-2 * half, 2 * half + 1e-9, pixel_mm)
+def marker_template(layout: MarkerLayout, pixel_mm: float, heights_mm: np.ndarray, *,
+                    blur_along_mm: float = 0.0, blur_height_mm: float = 0.35) -> np.ndarray:
+    """Template (len(heights), n_s): the surface line, raised and brightened over one marker band.
+
+    ``blur_along_mm``, ``blur_height_mm``: the PSF's sigmas along the shaft and toward the probe
+    (the band is seen through them); the template spans the band and twice the blur on each side.
+    """
+    half = max(layout.band_width_mm, 0.5 * layout.band_width_mm + 2.0 * blur_along_mm)
+    s = np.arange(-2 * half, 2 * half + 1e-9, pixel_mm) if blur_along_mm == 0 else \
+        np.arange(-half, half + 1e-9, pixel_mm)
     bump = np.clip(1.0 - (s / (0.5 * layout.band_width_mm)) ** 2, 0.0, None)
     surface = layout.height_mm * bump  # height of the echo above the plain shaft surface
-    sig = 0.35
-    img = np.exp(-0.5 * ((heights_mm[:, None] - surface[None, :]) / sig) ** 2) * (0.5 + bump[None, :])
+    img = np.exp(-0.5 * ((heights_mm[:, None] - surface[None, :]) / blur_height_mm) ** 2) * (0.5 + bump[None, :])
+    if blur_along_mm > 0:
+        k = np.arange(-3 * blur_along_mm, 3 * blur_along_mm + 1e-9, pixel_mm)
+        g = np.exp(-0.5 * (k / blur_along_mm) ** 2)
+        img = np.stack([np.convolve(row, g / g.sum(), mode="same") for row in img])
     return img
 
 

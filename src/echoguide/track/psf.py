@@ -7,8 +7,11 @@ coefficient is ``|R_h(dx)|^2 = exp(-dx^2 / 2 sigma^2)`` (Goodman, *Speckle
 Phenomena in Optics*, 2007, ch. 4; Wagner et al., IEEE Trans. Sonics
 Ultrason. 30:156, 1983), so the lag at which it falls to 1/2 gives
 ``sigma = lag / sqrt(2 ln 2)`` along each voxel axis. Log compression
-narrows the correlation a little; the trackers allow for that with a band
-of widths around the estimate.
+narrows the correlation: on log-compressed Gaussian-PSF speckle over 50 dB
+the estimate reads about 25 % low (7 % on a linear display;
+``tests/track/test_psf.py``), and the 6 mm detrending and the 10-lag limit
+squash PSFs wider than ~2 mm. The trackers allow for that with a band of
+widths around the estimate.
 
 Structures larger than speckle (walls, the instrument's ribbon, the field's
 edge) are removed first by subtracting a local mean, so that the

@@ -296,17 +296,17 @@ def _cmd_validate(args) -> int:
     from echoguide.validation.report import markdown_table, write_montages
 
     volumes = load_labelled_folder(args.folder)
-    results = evaluate(volumes, ransac=not args.no_ransac, progress=not (args.quiet or args.json))
+    results = evaluate(volumes, ransac=not args.no_ransac, progress=not (args.quiet or args.json), gate=args.gate)
     summary = summarize_by_field_of_view(results)
     out = Path(args.out) if args.out else Path("echoguide-out") / "validate"
     out.mkdir(parents=True, exist_ok=True)
     (out / "validate.md").write_text(markdown_table(results, summary), encoding="utf-8")
     pages = [] if args.no_montages else write_montages(out, volumes, results)
-    doc = {"folder": str(args.folder), "summary": summary, "volumes": [r.to_dict() for r in results],
+    doc = {"folder": str(args.folder), "gate": args.gate, "summary": summary, "volumes": [r.to_dict() for r in results],
            "table": str(out / "validate.md"), "montages": [str(p) for p in pages]}
     io.write_json_atomic(out / "validate.json", doc)
     if args.json:
-        print(json.dumps({k: doc[k] for k in ("folder", "summary", "table", "montages")}))
+        print(json.dumps({k: doc[k] for k in ("folder", "gate", "summary", "table", "montages")}))
     else:
         for r in results:
             e = r.instrument
@@ -512,6 +512,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", help="output folder (default: ./echoguide-out/validate)")
     v.add_argument("--json", action="store_true", help="print one JSON object (summary and output paths)")
     v.add_argument("--no-ransac", action="store_true", help="skip the RANSAC peer")
+    v.add_argument("--gate", choices=("adaptive", "thesis"), default="adaptive",
+                   help="the instrument tracker's NCC gate: fitted to the data (default) or the thesis' fixed "
+                        "template and 0.85, to show the difference")
     v.add_argument("--no-montages", action="store_true", help="skip the PNG montages")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_validate)

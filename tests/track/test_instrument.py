@@ -139,6 +139,12 @@ def test_bad_inputs_raise():
         InstrumentTracker(InstrumentModel(), search="random")
     with pytest.raises(ValueError, match="diameter_mm"):
         InstrumentModel(diameter_mm=0.1)
+    with pytest.raises(ValueError, match="gate"):
+        InstrumentModel(gate="fitted")
+    with pytest.raises(ValueError, match="psf_sigma_mm"):
+        InstrumentModel(psf_sigma_mm=(0.0, 1.0))
+    with pytest.raises(ValueError, match="dynamic_range_db"):
+        InstrumentModel(dynamic_range_db=5.0)
     tracker = InstrumentTracker(InstrumentModel())
     with pytest.raises(TypeError, match="Volume"):
         tracker.detect(np.zeros((10, 10, 10), np.uint8))
@@ -179,3 +185,42 @@ def test_tracks_the_instrument_through_heart_beats():
             assert tip < 1.0, (frame.truth.frame_index, tip)
     assert lost <= 1
     assert max(angs) < 3.5 and math.sqrt(np.mean(np.square(angs))) < 1.0, angs
+
+
+def test_gates_and_overrides_set_the_template_bank():
+    thesis = InstrumentModel(gate="thesis")
+    assert len(thesis.template_params) == 1 and thesis.ncc_threshold == 0.85
+    adaptive = InstrumentModel()
+    assert len(adaptive.template_params) > 100
+    known = InstrumentModel(psf_sigma_mm=(0.4, 1.2), dynamic_range_db=50.0)
+    assert {(su, sw, dr) for su, sw, dr, _ in known.template_params} == {(0.4, 1.2, 50.0)}
+    # every template's ideal ridge ratio is a ratio
+    assert np.all((adaptive.template_ridge > 0) & (adaptive.template_ridge <= 1.0))
+
+
+def test_the_thesis_gate_still_tracks_the_simulated_tank():
+    inst = Instrument.anchor_driver()
+    trial = tank_protocol(phis_deg=(30,), n_positions=1)[0]
+    sim = TankScene(inst, trial.pose, seed=11).simulate(0.0)
+    pose = InstrumentTracker(InstrumentModel.from_instrument(inst, gate="thesis")).detect(sim.volume)
+    assert pose.found
+    assert np.linalg.norm(pose.tip_mm - sim.truth.instrument_tip_mm) < 1.0
+
+
+def test_pyramidal_tank_volumes_are_tracked_like_linear_ones():
+    """On the simulator's pyramidal field of view the shaft ends at the sector's edge, not the box's, and the
+    beams are radial: detection holds there too (it found 0 of these 4 poses before the trackers knew it)."""
+    import dataclasses
+
+    from echoguide.sim.probe import THESIS_PROBE
+
+    probe = dataclasses.replace(THESIS_PROBE, pyramidal=True, half_angle_x_deg=30.0, half_angle_y_deg=15.0)
+    inst = Instrument.anchor_driver()
+    model = InstrumentModel.from_instrument(inst)
+    for trial in tank_protocol(phis_deg=(0, 20, 40, 60), n_positions=1):
+        sim = TankScene(inst, trial.pose, seed=3, probe=probe).simulate(0.0)
+        assert sim.volume.field_of_view.half_angles_deg == (30.0, 15.0)
+        pose = InstrumentTracker(model).detect(sim.volume)
+        assert pose.found, trial
+        assert math.degrees(geometry.line_angle_rad(pose.direction, sim.truth.instrument_direction)) < 1.5
+        assert np.linalg.norm(pose.tip_mm - sim.truth.instrument_tip_mm) < 0.5

@@ -151,3 +151,10 @@ def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
                           float(np.linalg.norm(p.tip_mm - ref.tip_mm)), lv.name, name))
     assert max(w[0] for w in worst) <= 0.5, max(worst)
     assert max(w[1] for w in worst) <= 0.3, max(worst, key=lambda w: w[1])
+
+
+def test_the_thesis_gate_stays_available_and_shows_the_difference(volumes, summary):
+    """The thesis' fixed template and 0.85 (InstrumentModel(gate="thesis")) on the same volumes: the
+    adaptive gate exists because this one rejects instruments imaged by another system."""
+    thesis = summarize(evaluate(volumes, ransac=False, gate="thesis"))
+    assert thesis["detected_fraction"] < summary["detected_fraction"]

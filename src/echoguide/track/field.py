@@ -75,8 +75,13 @@ def toward_probe(fov: FieldOfView, points_mm: np.ndarray, direction: np.ndarray)
     """
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
-    back = -fov.beam_directions(points_mm)
-    perp = back - (back @ d)[..., None] * d
+    p = np.asarray(points_mm, dtype=np.float64)
+    if fov.kind == "linear":  # the hot path of a live stream: one constant beam direction
+        back = np.array([0.0, 0.0, -1.0])
+        perp = np.broadcast_to(back + d[2] * d, p.shape)  # back - (back . d) d, with back . d = -d_z
+    else:
+        back = -fov.beam_directions(p)
+        perp = back - (back @ d)[..., None] * d
     n = np.linalg.norm(perp, axis=-1, keepdims=True)
     x = np.array([1.0, 0.0, 0.0]) - d[0] * d
     x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([0.0, 1.0, 0.0])

@@ -621,25 +621,23 @@ class InstrumentTracker:
         fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0), half_width_mm=ribbon,
                              leading_peak=0.7,
                              **({"iterations": 4, "tol_deg": 0.3} if prev is not None else {"iterations": 2}))
-        if fit is not None:
-            c, d = fit.center_mm, fit.direction
+        def ribbon(c_, d_, t_, e_):
+            # through a wide PSF, the direction of the whole ribbon, pivoting at the visible shaft's middle
+            turned = self._ribbon_direction(sampler, c_, d_, t_, e_)
+            return None if turned is None else (c_ + 0.5 * (t_ + min(e_, t_ + 60.0)) * d_, turned)
+
+        refits = [] if fit is None else [("fit", lambda *_: (fit.center_mm, fit.direction)), ("ribbon fit", ribbon)]
+        for name, refit in refits:
+            new = refit(c, d, tip_s, end_s)
+            if new is None:
+                continue
+            c, d = new
             ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
             if ext is None:
-                return self._reject("extent after fit")
+                return self._reject(f"extent after {name}")
             tip_s, end_s, d, firm_s, handle_gap = ext
             if end_s - tip_s < min_length_mm:
-                return self._reject("short after fit")
-            turned = self._ribbon_direction(sampler, c, d, tip_s, end_s)
-            if turned is not None:
-                # pivot at the middle of the visible shaft; the extent is measured again along the new line
-                mid = c + 0.5 * (tip_s + min(end_s, tip_s + 60.0)) * d
-                c, d = mid, turned
-                ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
-                if ext is None:
-                    return self._reject("extent after ribbon fit")
-                tip_s, end_s, d, firm_s, handle_gap = ext
-                if end_s - tip_s < min_length_mm:
-                    return self._reject("short after ribbon fit")
+                return self._reject(f"short after {name}")
         surface_tip = c + tip_s * d
         # The gates look at the visible shaft (up to one segment): the field's edge is not dark tissue.
         length = float(min(m.segment_length_mm, end_s - tip_s))

@@ -96,14 +96,14 @@ def _errors(label: InstrumentLabel, tip, direction, roll=None) -> PoseErrors:
     return PoseErrors(angle, offset, tip_err, roll_err)
 
 
-def _models(volumes: list[LabelledVolume]) -> list[InstrumentModel]:
+def _models(volumes: list[LabelledVolume], gate: str = "adaptive") -> list[InstrumentModel]:
     """One default model per distinct (diameter, markers) of the set's instrument labels."""
     seen = {}
     for lv in volumes:
         if lv.instrument is not None:
             key = (lv.instrument.diameter_mm, lv.instrument.markers)
-            seen.setdefault(key, InstrumentModel(diameter_mm=key[0], markers=key[1]))
-    return list(seen.values()) or [InstrumentModel()]
+            seen.setdefault(key, InstrumentModel(diameter_mm=key[0], markers=key[1], gate=gate))
+    return list(seen.values()) or [InstrumentModel(gate=gate)]
 
 
 def _ransac(volume, label: InstrumentLabel | None):
@@ -120,11 +120,13 @@ def _ransac(volume, label: InstrumentLabel | None):
     return _errors(label, tip, r.direction), ms, (tuple(tip.tolist()), tuple(r.direction.tolist()))
 
 
-def evaluate_volume(lv: LabelledVolume, models: list[InstrumentModel], *, ransac: bool = True) -> VolumeResult:
-    """Run the trackers (and the RANSAC peer) on one labelled volume."""
+def evaluate_volume(lv: LabelledVolume, models: list[InstrumentModel], *, ransac: bool = True,
+                    gate: str = "adaptive") -> VolumeResult:
+    """Run the trackers (and the RANSAC peer) on one labelled volume; ``gate`` names the instrument
+    tracker's NCC gate (``InstrumentModel.gate``: the default adaptive one, or the thesis' fixed template)."""
     lab = lv.instrument
     if lab is not None:
-        models = [InstrumentModel(diameter_mm=lab.diameter_mm, markers=lab.markers)]
+        models = [InstrumentModel(diameter_mm=lab.diameter_mm, markers=lab.markers, gate=gate)]
     pose, ms = None, 0.0
     for model in models:
         t0 = time.perf_counter()
@@ -151,14 +153,15 @@ def evaluate_volume(lv: LabelledVolume, models: list[InstrumentModel], *, ransac
         found_target_mm=tuple(tpose.position_mm.tolist()) if tpose.found else None)
 
 
-def evaluate(volumes: list[LabelledVolume], *, ransac: bool = True, progress: bool = False) -> list[VolumeResult]:
+def evaluate(volumes: list[LabelledVolume], *, ransac: bool = True, progress: bool = False,
+             gate: str = "adaptive") -> list[VolumeResult]:
     """:func:`evaluate_volume` on every volume (a progress bar on stderr with ``progress``)."""
     import sys
 
     from tqdm import tqdm
 
-    models = _models(volumes)
-    return [evaluate_volume(lv, models, ransac=ransac)
+    models = _models(volumes, gate)
+    return [evaluate_volume(lv, models, ransac=ransac, gate=gate)
             for lv in tqdm(volumes, desc="validate", unit="vol", disable=not progress, file=sys.stderr)]
 
 

@@ -93,7 +93,7 @@ def test_axis_accuracy(summary):
     assert summary["axis_offset_max_mm"] <= 1.0
 
 
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: tip RMS 4.94 mm on marker volumes; markers found on 2 of 13 (one misassigned, 13.9 mm)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: tip RMS 4.94 mm on marker volumes; markers found on 2 of the 12 marker volumes (one misassigned: 13.9 mm)')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 

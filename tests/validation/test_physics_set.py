@@ -75,12 +75,12 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
             assert np.all(ijk >= 0) and np.all(ijk <= np.array(lv.volume.shape_xyz) - 1), lv.name
 
 
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 0.759 of 29 instrument volumes (7 missed: anchors with probe B, rods crossing a wall, rod_A_phi50, rod_B_phi60_beside); the thesis gate finds 0')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 0.621 of the 29 instrument volumes (box 0.56, pyramidal 1.0); 11 missed, most anchors with probe B, rods crossing a wall, rod_A_phi10/30/50; the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
 
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 5 false poses (empty_A_4, empty_B_1, empty_B_3, xtarget_A_0, xtarget_A_4): tissue edges and a blurred X string pass the wide-PSF gate')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 4 false poses (empty_A_4, empty_B_1, empty_B_3, xtarget_A_0): tissue edges and a blurred X string pass the gate through a wide PSF')
 def test_no_pose_on_volumes_without_an_instrument(results):
     false = [r.name for r in results if not r.has_instrument and r.instrument_found]
     assert false == []
@@ -93,12 +93,12 @@ def test_axis_accuracy(summary):
     assert summary["axis_offset_max_mm"] <= 1.0
 
 
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: tip RMS 4.94 mm on marker volumes; markers found on 2 of the 12 marker volumes (one misassigned: 13.9 mm)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: tip RMS 2.15 mm on the marker volumes found; markers found on 1 of the 12 marker volumes')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
 
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: the X is found in 0 of 5 volumes (strings blurred to ~2x their length)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: the X is found in 0 of 5 volumes (its 14 mm strings blurred to ~22 mm)')
 def test_x_target(summary):
     assert summary["target_detected_fraction"] >= 0.95
     assert summary["target_rms_mm"] <= 0.5
@@ -139,7 +139,7 @@ def _display_variants(lv):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 on 5 volumes x 6 variants: pyr_rod_B_phi40 lost at +6 dB gain and a 25 % wider range; up to 4.1 deg and 4.4 mm apart (pyr_rod_B_phi40); rod_B_phi30_crossed not found at all')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 on 5 volumes x 6 variants: found in one display and not the other 3 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range, anchor_B_phi20_roll330_crossed at 1.3 x spacing); up to 9.0 deg and 5.3 mm apart (pyr_rod_B_phi40, 20 % narrower range)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

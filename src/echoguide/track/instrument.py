@@ -101,7 +101,8 @@ class InstrumentModel:
         ridges). A ratio, so the same for any gain, dynamic range or grey-level scale.
     min_ridge_fraction : the same test relative to the ridge an ideal shaft makes through the gate's
         best template (its PSF and display range): the measured ratio must reach this fraction of it
-        (a wide PSF makes a true shaft less of a ridge; a streak on a plate is less still).
+        (a wide PSF makes a true shaft less of a ridge; a streak on a plate is less still). Detection
+        only: a shaft followed from the previous volume keeps ``min_ridge_ratio``.
     psf_band : the adaptive gate's templates are those whose PSF lies within this factor of the PSF
         measured from the volume's own speckle (:func:`~echoguide.track.psf.estimate_psf`), projected
         on the candidate's cross-section; the whole bank where the volume has too little speckle.
@@ -660,13 +661,14 @@ class InstrumentTracker:
         if score < ncc_threshold:
             return self._reject(f"ncc {score:.2f}")
         su, sw, dr, _lobe = m.template_params[best]
-        side = _Psf(su, sw, dr).side_offset_mm(m.radius_mm)
+        side = self._candidate_psf(sampler, centre, d, local).side_offset_mm(m.radius_mm)
         contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), length,
                                         offset_mm=side, behind=False, bases=(u[None], w[None]))[0])
         # A ridge: the parallel lines beside the shaft are darker than it, by a fraction of the line's own
         # height above the volume's median (invariant to gain, dynamic range and grey-level scale), and
         # by at least min_ridge_fraction of what an ideal shaft shows through the fitted PSF and range.
-        need = max(m.min_ridge_ratio, m.min_ridge_fraction * float(m.template_ridge[best]))
+        # (while tracking, continuity is evidence too: tissue beside a followed shaft makes it less of a ridge)
+        need = max(m.min_ridge_ratio, 0.0 if local else m.min_ridge_fraction * float(m.template_ridge[best]))
         if contrast < need * (value - bg.median) or (m.min_contrast is not None and contrast < m.min_contrast):
             return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f} < {need:.2f}")
         tip_source, roll, found = "extent", None, None
@@ -730,13 +732,10 @@ class InstrumentTracker:
         """
         from scipy.special import erfcinv
 
-        m = self.model
-        speckle = None if self._speckle is None else self._speckle[1]
-        if speckle is None or m.wide_psf_mm is None:
-            return 0.0
         u, w = cross_section_frame(sampler.field_of_view, point, d)
-        if speckle.along(w) < m.wide_psf_mm:
+        if not self._wide(w):
             return 0.0
+        speckle = self._speckle[1]
         return float(math.sqrt(2.0) * speckle.along(d) * erfcinv(2.0 * 10 ** (-range_db / 40.0)))
 
     def _ribbon_direction(self, sampler, c, d, tip_s: float, end_s: float) -> np.ndarray | None:
@@ -751,13 +750,11 @@ class InstrumentTracker:
         then the better estimate) or the ribbon too short.
         """
         m = self.model
-        speckle = None if self._speckle is None else self._speckle[1]
-        if speckle is None or m.wide_psf_mm is None:
-            return None
         u, w = cross_section_frame(sampler.field_of_view, c, d)
-        sig_w = speckle.along(w)
-        if sig_w < m.wide_psf_mm:
+        if not self._wide(w):
             return None
+        speckle = self._speckle[1]
+        sig_w = speckle.along(w)
         margin = 2.0 * speckle.along(d)
         s0, s1 = tip_s + margin, min(end_s, tip_s + 60.0) - margin
         if s1 - s0 < 10.0:
@@ -831,7 +828,8 @@ class InstrumentTracker:
         return self._bank_cache[1], self._bank_cache[2]
 
     def _candidate_psf(self, sampler, c, d, local: bool) -> _Psf:
-        """The PSF the gate's best template fits on this candidate (the last pose's while tracking)."""
+        """The PSF on this candidate's cross-section: measured from the volume's speckle where it has some,
+        else the one the gate's best template fits (the last pose's while tracking)."""
         m = self.model
         if m.gate == "thesis" or len(m.template_params) == 1:
             su, sw, dr, _ = m.template_params[0]
@@ -839,9 +837,18 @@ class InstrumentTracker:
         if local and self._psf is not None:
             return self._psf
         u, w = cross_section_frame(sampler.field_of_view, c, d)
+        speckle = None if self._speckle is None else self._speckle[1]
+        if speckle is not None:  # the PSF measured from the volume's speckle, on this cross-section
+            return _Psf(speckle.along(u), speckle.along(w), _SHARP_PSF.range_db)
         _, k = self._cross_section_ncc(sampler, c, d, u, w, allowed=self._allowed_templates(u, w))
         su, sw, dr, _ = m.template_params[k]
         return _Psf(su, sw, dr)
+
+    def _wide(self, w) -> bool:
+        """Whether the PSF measured from the volume's speckle is wide across the shaft (``wide_psf_mm``)."""
+        speckle = None if self._speckle is None else self._speckle[1]
+        return bool(speckle is not None and self.model.wide_psf_mm is not None
+                    and speckle.along(w) >= self.model.wide_psf_mm)
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False, side_mm: float | None = None):
         """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap):

@@ -377,8 +377,7 @@ def exhaustive_grid_search(sampler: RadonSampler, length_mm: float, *, spatial_s
 
 def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.ndarray, s_from_mm: float,
                    s_to_mm: float, *, half_width_mm: float, step_mm: float = 1.5, iterations: int = 2,
-                   use_slice=None, tol_deg: float | None = None, leading_peak: float | None = None,
-                   half_depth_mm: float = 1.4, profile=None) -> Line | None:
+                   use_slice=None, tol_deg: float | None = None, leading_peak: float | None = None) -> Line | None:
     """Sub-voxel, sub-degree axis refinement: a least-squares line through per-slice ridge centres.
 
     The mean along a segment barely changes when the segment tilts inside
@@ -397,27 +396,17 @@ def fit_ridge_line(sampler: RadonSampler, point_mm: np.ndarray, direction: np.nd
     rough start needs more than one iteration). ``leading_peak``, if given (a fraction, e.g.
     0.7), takes on each cross-section the peak nearest the probe (largest u) among the local
     maxima at least that fraction of the brightest, instead of the brightest: the leading
-    surface of a metal shaft, not its reverberations a chord length deeper. ``half_depth_mm``:
-    the cross-sections reach that far toward and away from the probe (at least the ribbon's
-    axial extent, else its peak is sought inside a window that cuts it).
+    surface of a metal shaft, not its reverberations a chord length deeper.
     """
     c = np.asarray(point_mm, dtype=float)
     d = np.asarray(direction, dtype=float)
     d = d / _norm(d)
     if s_to_mm - s_from_mm < 4 * step_mm:
         return None
-    a = np.arange(-half_depth_mm, half_depth_mm + 1e-9, 0.2)
+    a = np.arange(-1.4, 1.4 + 1e-9, 0.2)
     b = np.arange(-half_width_mm, half_width_mm + 1e-9, 0.25)
     for _ in range(iterations):
         u, w = perturbation_basis(d)
-        if profile is not None:
-            # the leading surface's depth is read along the beam (where the PSF is sharpest), not
-            # perpendicular to the shaft, where a tilted shaft's profile takes in the lateral PSF
-            v = -np.asarray(profile(c), dtype=float)
-            v = v / _norm(v)
-            w = _cross(d, v)
-            w = w / _norm(w)
-            u = v
         s = np.arange(s_from_mm, s_to_mm + 1e-9, step_mm)
         base = c[None] + s[:, None] * d[None]
         grid = a[:, None, None] * u + b[None, :, None] * w  # (len(a), len(b), 3) across the line

@@ -35,13 +35,12 @@ The set is fully determined by this file: every scene has a fixed seed.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import multiprocessing
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -455,7 +454,6 @@ def simulate(scene: Scene, out_dir: str) -> dict:
     opt.dBThresh = -50  # spectral components below -50 dB of the pulse's peak are left out
     # elements are about one wavelength wide: far-field radiation of the whole element (no splitting)
     opt.ElementSplitting = np.array([1, 1])
-    t_sim = time.time()
     if len(pts):
         m = pts * 1e-3
         RF, _ = pymust.simus3(m[:, 0].reshape(1, -1), m[:, 1].reshape(1, -1), m[:, 2].reshape(1, -1),
@@ -468,7 +466,6 @@ def simulate(scene: Scene, out_dir: str) -> dict:
     # reference echo level
     ref = float(np.max(np.abs(RF))) if np.any(RF) else 1e-3
     RF = RF + rng.standard_normal(RF.shape) * ref * 10 ** (scene.noise_db / 20)
-    t_sim = time.time() - t_sim
     IQ = pymust.rf2iq(RF, param.fs, param.fc)
     # static Hann receive apodization over the array (element weights; sidelobes ~ -30 dB instead of -13 dB)
     hann = np.hanning(probe.n_side + 2)[1:-1]
@@ -482,7 +479,6 @@ def simulate(scene: Scene, out_dir: str) -> dict:
         M = pymust.dasmtx3(1j * np.array(IQ.shape), q[:, 0], q[:, 1], q[:, 2], delays, param)
         vals[c0:c0 + chunk] = M @ IQ.ravel(order="F")
     env[inside] = np.abs(vals)
-    t_das = time.time() - t_sim - t0
     # depth-gain compensation (the scanner's TGC): spherical spreading from the virtual source and
     # the round-trip attenuation of the medium at the centre frequency
     r_mm = np.linalg.norm(xyz - src, axis=-1)

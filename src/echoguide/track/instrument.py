@@ -58,9 +58,9 @@ from echoguide.track import _search_kernels as _sk
 from echoguide.track import markers as mk
 from echoguide.track.cross_section import (cross_section_basis, cross_section_grid, ridge_ratio, shaft_template,
                                            shaft_template_bank)
-from echoguide.track.psf import SpeckleSize, estimate_psf
 from echoguide.track.field import cross_section_frame, field_of_view, toward_probe
 from echoguide.track.intensity import tracking_voxels
+from echoguide.track.psf import estimate_psf
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
 from echoguide.track.search import (Line, _norm, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
                                     local_candidates, refine_line, ridge_contrast)

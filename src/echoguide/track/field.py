@@ -67,30 +67,48 @@ def field_of_view(volume: Volume) -> FieldOfView:
     return volume.field_of_view if volume.field_of_view is not None else infer_field_of_view(volume)
 
 
+def _unit3(v):
+    """(v / |v|, |v|) of a 3-vector; v itself where |v| is 0."""
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return (v / n if n > 0 else v), n
+
+
 def toward_probe(fov: FieldOfView, points_mm: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """Unit vectors perpendicular to ``direction`` pointing back along the beam at ``points_mm`` (..., 3).
 
     The rim of a shaft along ``direction`` that faces the beam at a point lies this way from its axis.
     Where the beam runs along the shaft (no perpendicular part), the x axis's perpendicular part is used.
     """
-    d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
+    d, _ = _unit3(np.asarray(direction, dtype=np.float64))
     p = np.asarray(points_mm, dtype=np.float64)
-    if fov.kind == "linear":  # the hot path of a live stream: one constant beam direction
-        back = np.array([0.0, 0.0, -1.0])
-        perp = np.broadcast_to(back + d[2] * d, p.shape)  # back - (back . d) d, with back . d = -d_z
+    if p.shape == (3,):  # one point (the trackers' hot path): no broadcasting machinery
+        if fov.kind == "linear":
+            perp = np.array([0.0, 0.0, -1.0]) + d[2] * d  # back - (back . d) d, with back . d = -d_z
+        else:
+            back = -fov.beam_directions(p)
+            perp = back - float(back @ d) * d
+        perp, n = _unit3(perp)
+        if n > 1e-6:
+            return perp
+        return _fallback(d)
+    if fov.kind == "linear":
+        perp = np.broadcast_to(np.array([0.0, 0.0, -1.0]) + d[2] * d, p.shape)
     else:
         back = -fov.beam_directions(p)
         perp = back - (back @ d)[..., None] * d
     n = np.linalg.norm(perp, axis=-1, keepdims=True)
-    x = np.array([1.0, 0.0, 0.0]) - d[0] * d
-    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([0.0, 1.0, 0.0])
-    return np.where(n > 1e-6, perp / np.where(n > 1e-6, n, 1.0), x)
+    return np.where(n > 1e-6, perp / np.where(n > 1e-6, n, 1.0), _fallback(d))
+
+
+def _fallback(d):
+    """The x axis made perpendicular to ``d`` (y where ``d`` is along x): for a beam along the shaft."""
+    x, n = _unit3(np.array([1.0, 0.0, 0.0]) - d[0] * d)
+    return x if n > 1e-9 else np.array([0.0, 1.0, 0.0])
 
 
 def cross_section_frame(fov: FieldOfView, point_mm: np.ndarray, direction: np.ndarray):
     """(u, w) at ``point_mm``: u toward the probe along the beam there (:func:`toward_probe`), w = d x u."""
-    d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
-    u = toward_probe(fov, np.asarray(point_mm, dtype=np.float64), d)
-    return u, np.cross(d, u)
+    d, _ = _unit3(np.asarray(direction, dtype=np.float64))
+    u = toward_probe(fov, point_mm, d)
+    w = np.array([d[1] * u[2] - d[2] * u[1], d[2] * u[0] - d[0] * u[2], d[0] * u[1] - d[1] * u[0]])  # d x u
+    return u, w

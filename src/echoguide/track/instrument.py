@@ -687,7 +687,7 @@ class InstrumentTracker:
                 roll = (fit_m.roll_rad + math.atan2(float(n_helix @ e2), float(n_helix @ e1))) % (2 * math.pi)
         if require_markers and tip_source != "markers":
             return self._reject("no markers")
-        bloom = self._bloom_mm(sampler, centre, d, dr)
+        bloom = self._bloom_mm(w, d, dr)
         if tip_source == "extent":
             surface_tip = surface_tip + bloom * d  # the visible echo blooms past the tip
         # a visible end short of the field's edge blooms too: it is an end, not the shaft leaving the field
@@ -723,7 +723,7 @@ class InstrumentTracker:
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
         return contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr)
 
-    def _bloom_mm(self, sampler, point, d, range_db: float) -> float:
+    def _bloom_mm(self, w, d, range_db: float) -> float:
         """How far past its tip a shaft's echo stays visible through a wide PSF (mm; 0 for a sharp one).
 
         The extent ends about halfway down the display's range (its ridge test is at 0.4 of the shaft's
@@ -732,8 +732,7 @@ class InstrumentTracker:
         """
         from scipy.special import erfcinv
 
-        u, w = cross_section_frame(sampler.field_of_view, point, d)
-        if not self._wide(w):
+        if not self._wide(w):  # w: across the shaft, perpendicular to the beam
             return 0.0
         speckle = self._speckle[1]
         return float(math.sqrt(2.0) * speckle.along(d) * erfcinv(2.0 * 10 ** (-range_db / 40.0)))

@@ -16,7 +16,7 @@ from PIL import Image  # noqa: E402
 from echoguide.experiments.tank import (ANCHOR_DRIVER, TRACKED_MAX_ERROR_DEG, TankExperimentResult,  # noqa: E402
                                         TankTrialRecord, load_thesis_figures, run_tank_experiment)
 
-SEED_FIGURES = Path(__file__).resolve().parents[3] / "shared" / "seed" / "thesis-figures.json"
+PACKAGED_FIGURES = Path(__file__).resolve().parents[2] / "src" / "echoguide" / "data" / "thesis_figures.json"
 FILES = ("tank.json", "tank.md", "fig3_6_materials.png", "fig3_7_anchor_angle.png", "fig3_8_anchor_tip.png")
 
 
@@ -168,9 +168,8 @@ def test_thesis_figures_are_packaged():
     assert figs["material_limits_deg"] == {"tape_steel": 50, "acetyl": 45, "wood": 30, "acrylic_steel": 20}
     assert figs["tip_rms_mm_markers_found"] == 1.8
     assert figs["tip_error_over_5mm_trials"] == 8
-    if SEED_FIGURES.is_file():  # the packaged copy agrees with the project's seed
-        seed = json.loads(SEED_FIGURES.read_text("utf-8"))["instrument_tracking"]
-        assert figs == seed
+    # the loader returns the repository's own copy of the thesis' figures, whole (a clean clone has no seed folder)
+    assert figs == json.loads(PACKAGED_FIGURES.read_text("utf-8"))["instrument_tracking"]
 
 
 def test_rejects_bad_arguments(tmp_path):

@@ -323,7 +323,7 @@ class _Background:
 
 @dataclass(frozen=True)
 class _Psf:
-    """The imaging system's appearance of the shaft, as the gate's best template fitted it.
+    """The imaging system's appearance of the shaft: measured from the speckle, or fitted by the gate.
 
     ``axial_mm``, ``lateral_mm``: Gaussian PSF sigmas along u (toward the probe) and w (across);
     ``range_db``: the display's dynamic range. They set how wide a ribbon the axis fit looks at and
@@ -827,8 +827,9 @@ class InstrumentTracker:
         return self._bank_cache[1], self._bank_cache[2]
 
     def _candidate_psf(self, sampler, c, d, local: bool) -> _Psf:
-        """The PSF on this candidate's cross-section: measured from the volume's speckle where it has some,
-        else the one the gate's best template fits (the last pose's while tracking)."""
+        """The PSF on this candidate's cross-section. While tracking: the one the gate's best template
+        fitted on the last pose. Otherwise: measured from the volume's speckle where it has some, else the
+        gate's best template on this candidate."""
         m = self.model
         if m.gate == "thesis" or len(m.template_params) == 1:
             su, sw, dr, _ = m.template_params[0]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
-import time
+import threading
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -15,6 +15,7 @@ from echoguide.scanner_process import ScannerProcess, ScannerProcessError, rig_f
 from echoguide.sim import FrameTruth, SimulatedVolume
 from echoguide.volume import Volume
 
+HANG_S = 60.0  # without the reply timeout, render() would return (with no error) only after this
 TANK = functools.partial(servo_tank_rig, bpm=60.0, seed=3, cam_stroke_mm=5.0)
 
 
@@ -64,8 +65,8 @@ class _FakeScene:
         if self.calls > 2:  # the first call is the child's warm-up, the second a good volume
             if self.mode == "raise":
                 raise ValueError("bad frame")
-            if self.mode == "hang":
-                time.sleep(30.0)
+            if self.mode == "hang":  # a hung render: answers only after HANG_S, far past the reply timeout
+                threading.Event().wait(HANG_S)
             if self.mode == "die":
                 os._exit(3)
             if self.mode == "grow":
@@ -100,14 +101,14 @@ def _fake(mode: str) -> _FakeRig:
 @pytest.mark.parametrize("mode, error", [("raise", "ValueError: bad frame"), ("hang", "did not answer"),
                                          ("die", "died"), ("grow", "does not fit")])
 def test_a_failing_child_raises_in_the_parent_within_the_bound(mode, error):
-    with ScannerProcess(functools.partial(_fake, mode), nice=0, reply_timeout_s=1.0) as scanner:
+    with ScannerProcess(functools.partial(_fake, mode), nice=0, reply_timeout_s=3.0) as scanner:
         ok = scanner.render(0.0, 0, np.zeros(3))
         assert ok.volume.voxels.shape == (3, 4, 5) and int(ok.volume.voxels[0, 0, 0]) == 2
-        t0 = time.monotonic()
+        # bounded by behaviour, not by a clock: without the reply timeout a hung render would return a
+        # volume after HANG_S and raise nothing
         with pytest.raises(ScannerProcessError, match=error):
             scanner.render(0.04, 1, np.zeros(3))
             scanner.render(0.08, 2, np.zeros(3))  # a raising render reports the first call already
-        assert time.monotonic() - t0 < 5.0
 
 
 def test_start_errors_and_bad_arguments():

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-import time
+import threading
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -11,6 +11,8 @@ import pytest
 
 from echoguide.tracker_process import TrackerProcess, TrackerProcessError, _current_cpu
 from echoguide.volume import Volume
+
+HANG_S = 60.0  # without the reply timeout, a call would return (with no error) only after this
 
 
 class _Echo:
@@ -24,8 +26,8 @@ class _Echo:
         self.calls += 1
         if self.mode == "raise" and self.calls == 2:
             raise ValueError("bad volume")
-        if self.mode == "hang":
-            time.sleep(30.0)
+        if self.mode == "hang":  # a hung tracker: answers only after HANG_S, far past any reply timeout
+            threading.Event().wait(HANG_S)
         if self.mode == "die":
             os._exit(3)
         return {"sum": int(volume.voxels.sum()), "shape": volume.voxels.shape, "t": volume.timestamp_s,
@@ -120,11 +122,11 @@ def test_a_tracker_exception_is_raised_in_the_parent():
 
 
 def test_a_hung_tracker_times_out():
+    # The bound is shown by behaviour, not by a clock: without it, track() would return the hung
+    # tracker's answer after HANG_S and raise nothing.
     with TrackerProcess(_Echo("hang"), _Echo(), reply_timeout_s=0.5) as proc:
-        t0 = time.monotonic()
         with pytest.raises(TrackerProcessError, match="did not answer"):
             list(proc.track(_volume()))
-        assert time.monotonic() - t0 < 5.0
     assert not proc.running  # close() terminated it
 
 

@@ -127,8 +127,13 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
              bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier", imaging_delay_s: float = 0.030,
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
-             on_started=None, tracker_process: bool = True, simulator_process: bool = True) -> dict:
-    """Run until ``duration_s`` passes, ``stop_event`` is set or Ctrl-C; returns the final metrics.
+             on_started=None, tracker_process: bool = True, simulator_process: bool = True,
+             until=None) -> dict:
+    """Run until ``duration_s`` passes, ``stop_event`` is set, ``until`` holds or Ctrl-C; returns the final metrics.
+
+    ``until(metrics) -> bool``: checked once a second on the live metrics (the dict the status line
+    shows); the run stops as soon as it returns True. With ``duration_s`` as a bound, it lets a caller
+    run "until registered and 40 volumes in", however fast the machine is.
 
     ``tracker_process``: the trackers run in child processes (default) or in a thread.
     ``simulator_process``: the built-in simulator renders in a child process (default) or in a thread.
@@ -194,6 +199,8 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
                 raise RuntimeError(f"pipeline thread failed: {loop.failed!r}")
             if duration_s is not None and now - t0 >= duration_s - 1e-3:
                 break
+            if until is not None and until(m):
+                break
     except KeyboardInterrupt:
         print("\nechoguide demo: stopping", flush=True)
     finally:
@@ -202,6 +209,7 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
             server.stop()
     m = _metrics(loop)
     m["duration_s"] = time.monotonic() - t0
+    m["settle_s"] = SETTLE_S  # tip_error_*_all count from here on (registration and approach left out)
     m["frames_dropped"] = int(max(m.pop("dropped_volumes").values(), default=0))  # skipped by a tracker
     m = {k: (float(v) if isinstance(v, np.floating) else v) for k, v in m.items()}
     if report_dir is not None:

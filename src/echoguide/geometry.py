@@ -2,7 +2,7 @@
 
 Pure numpy: no numba, no I/O, no state.
 
-Conventions (see ``ARCHITECTURE.md``):
+Conventions (see ``docs/ARCHITECTURE.md``):
 
 - Points, directions and translations are ``(x, y, z)`` in millimetres.
 - A rigid transform is a 4x4 float64 matrix named ``b_from_a``:

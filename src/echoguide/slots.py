@@ -1,6 +1,6 @@
 """A newest-value hand-off between threads, shared by the pipeline and the stream transports.
 
-Latest-value semantics (ARCHITECTURE, "Real time"): a producer never blocks
+Latest-value semantics (docs/ARCHITECTURE.md, "Real time"): a producer never blocks
 and nothing queues; a slow consumer gets the newest value and the ones it
 never saw are counted.
 """

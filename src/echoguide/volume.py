@@ -4,7 +4,7 @@ A :class:`Volume` is the one data type passed between pipeline stages. It is
 immutable: the voxel array is stored as a read-only view and the geometry as
 a read-only copy.
 
-Conventions (see ``ARCHITECTURE.md``): the voxel array has shape
+Conventions (see ``docs/ARCHITECTURE.md``): the voxel array has shape
 ``(nz, ny, nx)`` and is indexed ``[k, j, i]`` (``i`` fastest in memory);
 ``us_from_ijk`` maps the homogeneous voxel index column ``(i, j, k, 1)`` to
 millimetres in the ultrasound ("us") frame, whose origin is the centre of the

@@ -20,7 +20,7 @@ class _Inbox:
             self.messages.append(msg)
             self.cond.notify_all()
 
-    def wait_for(self, pred, timeout=20.0):
+    def wait_for(self, pred, timeout=120.0):
         deadline = time.monotonic() + timeout
         with self.cond:
             while True:
@@ -52,7 +52,8 @@ def test_stp_mutes_and_stt_restores_transforms():
             inbox.clear()
             client.send(volume_to_image(vol))
             assert inbox.wait_for(lambda m: m.TYPE == "STATUS") is not None  # still tracked and answered
-            time.sleep(0.3)
+            # A volume's TRANSFORMs are posted before its STATUS on the same ordered connection, and the
+            # client delivers messages in order: with the STATUS here, any TRANSFORM would be here too.
             assert not [m for m in inbox.messages if m.TYPE == "TRANSFORM"]  # but no poses
             client.send(QueryMessage(device_name="", prefix="STT", data_type="TRANSFORM"))
             assert inbox.wait_for(lambda m: isinstance(m, QueryMessage) and m.prefix == "RTS") is not None

@@ -13,7 +13,7 @@ import pytest
 from echoguide.stream import codec as c
 from echoguide.stream.transport import Backoff, IgtlClient, IgtlServer, LatestSlot
 
-TIMEOUT = 10.0
+TIMEOUT = 60.0  # generous: every wait on it ends as soon as its condition holds
 
 
 def _wait(pred, timeout=TIMEOUT):
@@ -111,10 +111,14 @@ def test_post_is_newest_value_per_device():
         try:
             assert _wait(lambda: len(srv.connections) == 1)
             conn = srv.connections[0]
-            t0 = time.monotonic()
-            for i in range(2000):
+            # The peer reads nothing until every post is done: were post() to wait for the peer, the
+            # posting thread would still be blocked when the bounded join gives up.
+            poster = threading.Thread(target=lambda: [
                 conn.post(c.TransformMessage(matrix=np.eye(4), device_name="Pose", timestamp_s=float(i)))
-            assert time.monotonic() - t0 < TIMEOUT  # posting never waited for the peer
+                for i in range(2000)], daemon=True)
+            poster.start()
+            poster.join(TIMEOUT)
+            assert not poster.is_alive()  # posting never waited for the peer
             reader = c.MessageReader()
             raw.settimeout(TIMEOUT)
             last = None
@@ -248,7 +252,7 @@ def test_wait_connected_waits_through_a_dropped_connection():
 
     class SlowToClear(threading.Event):
         def clear(self):
-            time.sleep(0.3)
+            threading.Event().wait(0.3)  # a client thread descheduled for 0.3 s (a stand-in, not a sync)
             super().clear()
 
     with IgtlServer("127.0.0.1", 0) as srv:

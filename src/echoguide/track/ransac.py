@@ -13,7 +13,7 @@ worked around here.
 
 Requires scikit-image (imported lazily, on the first call).
 
-Conventions (see ``ARCHITECTURE.md``): points and directions are ``(x, y, z)``
+Conventions (see ``docs/ARCHITECTURE.md``): points and directions are ``(x, y, z)``
 in mm in the ultrasound frame "us"; the voxel array is ``(nz, ny, nx)``
 indexed ``[k, j, i]``.
 """

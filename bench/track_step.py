@@ -16,7 +16,8 @@ steady-state volume.
 ``--ref REF`` also measures the tracker code of a git revision (``git
 archive REF src/echoguide`` in a temporary directory, run in a subprocess on
 the same volumes, alternating with the current code), and compares the poses
-of both (largest differences, found flags).
+of both (largest differences, found flags). The JSON's ``baseline_config``
+says what the baseline ran (nothing without ``--ref``).
 
 Usage::
 
@@ -222,6 +223,41 @@ def _run_worker(src: Path, volumes: Path, repeats: int, tmp: Path, tag: str) -> 
     return json.loads(out.read_text())
 
 
+def baseline_config(args, n_volumes: int, steady: list) -> dict:
+    """What the baseline ran: the ``--ref`` revision's tracker code, or nothing without ``--ref``.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed command line.
+    n_volumes : int
+        Volumes of the workload (both sides run over all of them).
+    steady : list of int
+        Indices of the steady-state volumes the statistics of both sides are taken over.
+
+    Returns
+    -------
+    dict
+    """
+    if args.ref is None:
+        return {"implementation": None, "measured_in_this_run": False,
+                "reason": "no --ref given: only the current code was timed"}
+    return {"implementation": f"the tracker code of git revision {args.ref!r} (git archive {args.ref} "
+                              "src/echoguide), in a subprocess of the same Python",
+            "compared_with": "the working tree's tracker code, same subprocess harness",
+            "calls": "InstrumentTracker(model).update(volume), then TargetTracker().update(volume, "
+                     "exclude=instrument_pose), per volume, default arguments",
+            "volumes": str(args.volumes), "n_volumes": int(n_volumes),
+            "steady_state_volumes": len(steady),
+            "steady_state": "volumes where both of the current code's trackers were tracking locally in its first "
+                            "timed pass; both sides' statistics are over those same volumes",
+            "repetitions_per_volume": args.repeats * args.rounds,
+            "alternation": f"{args.rounds} round(s) of current then baseline workers, {args.repeats} timed passes "
+                           "each, after an untimed pass (numba compilation, first detections)",
+            "load_processes": args.load,
+            "threads": {"numba": os.environ.get("NUMBA_NUM_THREADS", "default")}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--volumes", type=Path, default=Path(tempfile.gettempdir()) / "echoguide_track_step.npz",
@@ -273,6 +309,7 @@ def main() -> None:
         result["baseline"] = {"ref": args.ref, **summarise([r for c in baseline for r in c["runs"]], steady),
                               "python_calls_per_volume": baseline[0]["calls"]}
         result["equivalence"] = compare(baseline[0]["poses"], current[0]["poses"])
+    result["baseline_config"] = baseline_config(args, len(current[0]["poses"]), steady)
     print(json.dumps(result))
 
 

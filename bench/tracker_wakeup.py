@@ -10,6 +10,8 @@ each child's main thread on its own half of the CPUs, the other half's
 child woken first; ``pin=False``: the scheduler places them), alternating
 over ``--rounds``: the delay from the send to each child's start, and to
 both poses back (median, p90, p99 over the volumes after the first 10).
+The baseline is the unpinned layout; the JSON's ``baseline_config`` says
+exactly what both layouts ran.
 
 Usage::
 
@@ -67,6 +69,32 @@ def _stats(x: np.ndarray) -> dict:
     return {k: round(float(np.percentile(x, q)), 3) for k, q in (("median_ms", 50), ("p90_ms", 90), ("p99_ms", 99))}
 
 
+def baseline_config(args, cpus: int) -> dict:
+    """What the baseline (``pin=False``) and the compared layout (``pin=True``) ran.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed command line.
+    cpus : int
+        CPUs this process may run on.
+
+    Returns
+    -------
+    dict
+    """
+    return {"implementation": "echoguide.tracker_process.TrackerProcess(SpinTracker(work_ms), SpinTracker(work_ms), "
+                              "parallel=True, pin=False, warm_up=volume): the scheduler places the children",
+            "compared_with": "the same with pin=True, alternating with it in every round",
+            "trackers": f"SpinTracker: {args.work_ms:g} ms of its own CPU time per volume (no numba, no tracking)",
+            "volume": "zeros, 204 x 48 x 128 uint8, identity us_from_ijk, sent every 40 ms",
+            "n_volumes": {"per_run": args.volumes, "timed_per_run": args.volumes - 10,
+                          "timed_total": (args.volumes - 10) * args.rounds},
+            "repetitions": {"rounds": args.rounds, "per_volume": 1},
+            "load": None if args.no_load else "one process at nice 10, busy 30 ms of every 40 ms",
+            "threads": {"cpus": cpus}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--volumes", type=int, default=150)
@@ -86,9 +114,10 @@ def main() -> None:
         if hog is not None:
             hog.kill()
             hog.wait()
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     out = {"workload": {"volumes_per_run": args.volumes, "rounds": args.rounds, "work_ms": args.work_ms,
-                        "nice10_load": not args.no_load, "cpus": len(os.sched_getaffinity(0))
-                        if hasattr(os, "sched_getaffinity") else os.cpu_count()}}
+                        "nice10_load": not args.no_load, "cpus": cpus},
+           "baseline_config": baseline_config(args, cpus)}
     for name, parts in runs.items():
         a = np.concatenate(parts)
         out[name] = {"instrument_start": _stats(a[:, 0]), "target_start": _stats(a[:, 1]),

@@ -52,6 +52,14 @@ def test_bench_sim_quick_prints_one_json_object(capsys):
     assert result["benchmark"] == "sim"
     assert result["volumes_per_s"] > 0 and result["modern"]["volumes_per_s"] > 0
     assert result["baseline_numpy_reference"]["volumes_per_s"] > 0
+    same = result["baseline_numpy_reference"]["same_frames"]  # both backends timed on the same frames
+    assert same["echoguide_n_volumes"] == same["baseline_n_volumes"] > 0
+    for key in ("echoguide_ms_median", "baseline_ms_median", "speedup"):
+        assert np.isfinite(same[key]) and same[key] > 0, key
+    assert result["speedup_vs_numpy"] == same["speedup"]
+    cfg = result["baseline_config"]
+    assert "backend='numpy'" in cfg["implementation"] and cfg["n_volumes"] == same["baseline_n_volumes"]
+    assert cfg["repetitions_per_volume"] == 1 and cfg["threads"]["echoguide_numba"] == result["numba_threads"]
 
 
 def test_bench_track_quick_prints_one_json_object(capsys):
@@ -61,9 +69,29 @@ def test_bench_track_quick_prints_one_json_object(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["benchmark"] == "track"
     for key in ("update_ms_median", "detect_ms_median", "baseline_exhaustive", "baseline_ransac", "tank_sweep",
-                "beating_heart_sequence"):
+                "beating_heart_sequence", "baseline_config"):
         assert key in result
     assert result["tank_sweep"]["tape_steel"]["trials"] > 0
+    assert "speedup_vs_ransac" not in result  # the old detection-vs-update ratio is gone
+    ransac, exhaustive, cfg = result["baseline_ransac"], result["baseline_exhaustive"], result["baseline_config"]
+    for comparison in (ransac["detect"], ransac["window"], exhaustive["detect"], exhaustive["window"]):
+        assert comparison["echoguide_n_volumes"] == comparison["baseline_n_volumes"] > 0  # the same volumes
+        for key in ("echoguide_ms_median", "baseline_ms_median", "speedup"):
+            assert np.isfinite(comparison[key]) and comparison[key] > 0, (key, comparison)
+    assert result["speedup_vs_ransac_detect"] == ransac["detect"]["speedup"]
+    assert result["speedup_vs_ransac_window"] == ransac["window"]["speedup"]
+    # detection: every sweep volume on both sides; the window: every windowed servo-tank frame
+    sweep = result["tank_sweep"]
+    assert ransac["detect"]["baseline_n_volumes"] == sweep["tape_steel"]["trials"] + sweep["anchor_driver"]["trials"]
+    servo = result["servo_tank_sequence"]
+    assert ransac["window"]["baseline_n_volumes"] == servo["windowed_frames"] > 0
+    assert exhaustive["window"]["baseline_n_volumes"] <= servo["windowed_frames"]
+    assert ransac["window"]["candidate_points_median"] < ransac["detect"]["candidate_points_median"]  # a window
+    for name, comparison in (("ransac_detect", ransac["detect"]), ("ransac_window", ransac["window"]),
+                             ("exhaustive_detect", exhaustive["detect"]), ("exhaustive_window", exhaustive["window"])):
+        assert cfg[name]["n_volumes"] == comparison["baseline_n_volumes"]
+        assert cfg[name]["repetitions_per_volume"] == 1 and "threads" in cfg[name] and cfg[name]["arguments"]
+    assert cfg["ransac_window"]["function"] == "echoguide.track.ransac.ransac_line"
     physics = result["physics_set"]
     if "skipped" not in physics:  # the set is part of a source checkout, not of an installed wheel
         for key in ("folder", "volumes", "subset", "detected_fraction", "angle_rms_deg", "angle_max_deg",
@@ -80,8 +108,9 @@ def test_bench_target_quick_prints_one_json_object(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["benchmark"] == "target"
     for key in ("rms_mm", "max_mm", "update_ms_median", "confusions_with_instrument", "frames_tracked",
-                "frames_total", "instrument_tip_touching_target"):
+                "frames_total", "instrument_tip_touching_target", "baseline_config"):
         assert key in result
+    assert result["baseline_config"]["measured_in_this_run"] is False  # compared with the thesis' figures only
 
 
 def test_render_writes_anaglyph_frames_with_overlays(tmp_path, capsys):
@@ -113,7 +142,19 @@ def test_bench_render_quick_prints_one_json_object(capsys):
     assert rc == 0
     result = json.loads(capsys.readouterr().out)
     assert result["benchmark"] == "render" and result["stereo_fps"] > 0
-    assert result["baseline_numpy_reference"]["stereo_fps_640x480_equiv"] > 0
+    ref = result["baseline_numpy_reference"]
+    assert ref["n_volumes"] == ref["numba_n_volumes"] > 0  # both backends rendered the same volumes
+    for value in (ref["stereo_fps_640x480_equiv"], ref["ms_median"], ref["numba_ms_median"],
+                  ref["numba_1_thread_ms_median"], result["speedup_vs_numpy"], result["speedup_vs_numpy_1_thread"]):
+        assert np.isfinite(value) and value > 0
+    cfg = result["baseline_config"]
+    # both sides stop rays at the same opacity: the headline numba configuration's default threshold
+    from echoguide.render import DEFAULT_EARLY_TERMINATION
+
+    assert cfg["early_termination"] == {"baseline": DEFAULT_EARLY_TERMINATION, "echoguide": DEFAULT_EARLY_TERMINATION}
+    assert cfg["arguments"]["early_termination_threshold"] == DEFAULT_EARLY_TERMINATION
+    assert cfg["n_volumes"] == ref["n_volumes"] and cfg["image_per_eye"] == ref["image_per_eye"]
+    assert cfg["threads"]["echoguide_numba"] == result["numba_threads"]
 
 
 def test_render_writes_an_mp4_when_the_encoder_is_installed(tmp_path, capsys):

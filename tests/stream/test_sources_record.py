@@ -256,4 +256,7 @@ def test_bench_stream_quick_smoke():
     r = bench_stream(quick=True)
     assert r["benchmark"] == "stream" and r["sustained"]["received"] > 0 and r["sustained"]["lost"] == 0
     assert r["fuzz"]["failures"] == 0 and r["max_rate"]["received"] > 0
+    cfg = r["baseline_config"]  # both decoders timed as often, on the same bytes
+    assert cfg["same_bytes"] and cfg["repetitions"]["echoguide"] == cfg["repetitions"]["pyigtl"] == 20
+    assert all(r["baseline"][k] > 0 for k in ("echoguide_decode_ms_median", "pyigtl_decode_ms_median"))
     assert json.loads(json.dumps(r)) == r

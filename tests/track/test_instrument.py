@@ -107,10 +107,17 @@ def test_tracking_follows_a_moving_instrument_then_loses_and_reacquires_it():
 
     scene = ServoTankScene(place, seed=4)
     tracker = InstrumentTracker(InstrumentModel.from_instrument(scene.instrument))
+    assert tracker.search_window() is None  # no pose yet: the first update detects
     statuses = []
     for frame in SimulatedSource(scene, n_frames=20):
         pose = tracker.update(frame.volume)
         statuses.append(pose.status)
+        window = tracker.search_window()
+        assert (window is None) == (not pose.found)  # a loss forgets the window: the next update detects
+        if pose.found:  # the next update's window holds the segment just found, with its margin
+            lo, hi = window.box_mm()
+            assert np.all(lo < pose.tip_mm) and np.all(pose.tip_mm < hi)
+            assert window.margin_mm > tracker.model.radius_mm
         if pose.found and frame.truth.instrument_tip_mm[2] > 0:
             ang, tip = _errors(pose, frame.truth)
             assert ang < 1.5 and tip < 1.0, (frame.truth.frame_index, ang, tip)

@@ -149,7 +149,7 @@ def _baseline(n):
         out["pyigtl"] = "not installed"
         return out
     t_py, t_crc = [], []
-    for _ in range(max(3, n // 10)):
+    for _ in range(n):  # as many decodes as echoguide's, of the same bytes
         t0 = time.perf_counter()
         fields = MessageBase.parse_header(data[:58])
         msg = MessageBase.create_message(fields["message_type"])
@@ -183,6 +183,7 @@ def bench_stream(*, quick: bool = False) -> dict:
     maxrate = _run_phase(0.0, 1.0 if quick else 5.0)
     fuzz = fuzz_decoder(2000 if quick else 100_000, seed=0)
     h, e = sustained["handoff"], sustained["e2e"]
+    n_decode = 20 if quick else 200
     rss = sustained["rss"]
     return {
         "benchmark": "stream",
@@ -202,7 +203,17 @@ def bench_stream(*, quick: bool = False) -> dict:
                      "decode_handoff_ms_median": _ms(maxrate["handoff"], 50),
                      "decode_handoff_ms_p99": _ms(maxrate["handoff"], 99)},
         "targets": {"decode_handoff_ms_p99": 2.0, "volumes_per_s": 200.0},
-        "baseline": _baseline(20 if quick else 200),
+        "baseline": _baseline(n_decode),
+        "baseline_config": {
+            "implementation": "pyigtl MessageBase.parse_header + unpack (no CRC check on receipt), and with "
+                              "crcmod's CRC-64 added (pyigtl's own CRC64); echoguide.stream.codec.decode (CRC "
+                              "checked); anycrc (echoguide's CRC) alone",
+            "message": {"type": "IMAGE", "header_version": 1, "shape_xyz": list(THESIS_PROBE.shape_xyz),
+                        "dtype": "uint8"},
+            "same_bytes": True, "repetitions": {"echoguide": n_decode, "pyigtl": n_decode, "anycrc": n_decode},
+            "statistic": "median", "threads": 1,
+            "transport_phases": "echoguide only (no peer transport is timed: pyigtl's server has no newest-value "
+                                "hand-off to compare with)"},
         "fuzz": fuzz,
         "quick": bool(quick),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "numba": numba.__version__},

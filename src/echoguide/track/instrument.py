@@ -68,7 +68,7 @@ from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["InstrumentModel", "InstrumentPose", "InstrumentTracker", "SEARCHES", "GATES"]
+__all__ = ["InstrumentModel", "InstrumentPose", "InstrumentTracker", "SearchWindow", "SEARCHES", "GATES"]
 
 SEARCHES = ("coarse-to-fine", "exhaustive")
 GATES = ("adaptive", "thesis")
@@ -301,6 +301,35 @@ class InstrumentPose:
 
 
 @dataclass(frozen=True)
+class SearchWindow:
+    """The segment an :class:`InstrumentTracker`'s next update searches around, and the box it reads.
+
+    Attributes
+    ----------
+    center_mm, direction : (3,) ndarray
+        Centre and unit direction of the tracker's previous Radon segment (the
+        shaft's leading surface), us frame.
+    length_mm : float
+        Its length (the visible shaft from the tip, at most the model's segment length).
+    margin_mm : float
+        How far beyond the segment's ends, on each axis, the first local search
+        reads: ``0.5 L tan(12 deg) + r + 6 mm`` (the +-12 degree tilt its hill
+        climb may reach, the shaft's radius, and the ridge's flanks).
+    """
+
+    center_mm: np.ndarray
+    direction: np.ndarray
+    length_mm: float
+    margin_mm: float
+
+    def box_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """The axis-aligned us-frame box ``(lo, hi)``, mm, that the first local search reads."""
+        half = 0.5 * self.length_mm * self.direction
+        ends = np.stack([self.center_mm - half, self.center_mm + half])
+        return ends.min(axis=0) - self.margin_mm, ends.max(axis=0) + self.margin_mm
+
+
+@dataclass(frozen=True)
 class _Background:
     """The volume's median grey level (a shaft's line must be brighter)."""
 
@@ -401,6 +430,19 @@ class InstrumentTracker:
     @property
     def last_pose(self) -> InstrumentPose | None:
         return self._last
+
+    def search_window(self) -> SearchWindow | None:
+        """The window the next :meth:`update` searches first, or None (no previous pose: it detects).
+
+        Baselines that track in a region of interest (ROI-RANSAC) can be run on
+        the same window around the same previous pose.
+        """
+        if self._line is None:
+            return None
+        Ls = float(self._line_length_mm)
+        margin = 0.5 * Ls * math.tan(math.radians(12.0)) + self.model.radius_mm + 6.0
+        return SearchWindow(np.array(self._line.center_mm, dtype=float), np.array(self._line.direction, dtype=float),
+                            Ls, float(margin))
 
     def detect(self, volume: Volume) -> InstrumentPose:
         """Search the whole volume. Status ``"tracking"`` if found, else ``"lost"``."""
@@ -521,7 +563,7 @@ class InstrumentTracker:
         Ls = self._line_length_mm
         # Pool only around the last segment (+-window and margin): the coarse level of the
         # tracking window needs nothing else, and pooling the whole volume costs ~1.5 ms.
-        self._restrict(sampler, prev, Ls, 0.5 * Ls * math.tan(math.radians(12.0)) + m.radius_mm + 6.0)
+        sampler.restrict_coarse(*self.search_window().box_mm())
         cand = refine_line(sampler, Line(prev.center_mm, prev.direction, -math.inf), Ls, self._track_levels)
         pose = self._best_pose(sampler, bg, [cand], t_s, "tracking", prev=self._last, **track)
         if pose.found:

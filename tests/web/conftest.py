@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from web_support import CHROMIUM_ARGS, chromium_path, make_test_volume
+from web_support import CHROMIUM_ARGS, WAIT_MS, chromium_path, make_test_volume
 
 
 @pytest.fixture(scope="session")
@@ -41,7 +41,7 @@ def browser():
     if exe is None:
         pytest.skip("no system Chromium (install Debian's 'chromium' package; .ci/run does) - browser tests skipped")
     with pw_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=exe, headless=True, args=CHROMIUM_ARGS)
+        b = p.chromium.launch(executable_path=exe, headless=True, args=CHROMIUM_ARGS, timeout=WAIT_MS)
         try:
             yield b
         finally:
@@ -52,7 +52,7 @@ def browser():
 def page(browser):
     ctx = browser.new_context(viewport={"width": 1100, "height": 760}, device_scale_factor=1)
     pg = ctx.new_page()
-    pg.set_default_timeout(30_000)
+    pg.set_default_timeout(WAIT_MS)  # every wait_for_function, goto, locator action; over once it holds
     errors = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
     pg.errors = errors

@@ -6,7 +6,7 @@ import threading
 
 import pytest
 
-from web_support import capture, save_shot
+from web_support import WAIT_MS, capture, save_shot
 
 
 @pytest.fixture
@@ -26,12 +26,12 @@ def live_demo():
 
     th = threading.Thread(target=run, daemon=True)
     th.start()
-    assert started.wait(120), "the demo did not start"
+    assert started.wait(WAIT_MS / 1000), "the demo did not start"
     try:
         yield box
     finally:
         stop.set()
-        th.join(20)
+        th.join(WAIT_MS / 1000)
     assert not th.is_alive(), "the demo did not stop"
     assert "error" not in box, box.get("error")
 
@@ -40,11 +40,11 @@ def test_demo_page_shows_the_beating_heart_with_overlays(live_demo, page, shots_
     assert live_demo.get("url", "").startswith("http://127.0.0.1:")
     page.set_viewport_size({"width": 1280, "height": 820})
     page.goto(live_demo["url"])
-    page.wait_for_function("window.echoguide && window.echoguide.frames >= 5", timeout=60_000)
+    page.wait_for_function("window.echoguide && window.echoguide.frames >= 5")  # the page fixture's WAIT_MS bound
     # the registration filter converged: the robot's port and tip are drawn too
     page.wait_for_function("window.echoguide.status && window.echoguide.status.metrics"
-                           " && window.echoguide.status.metrics.registered === true", timeout=60_000)
-    page.wait_for_function("window.echoguide.projectTip() !== null", timeout=30_000)
+                           " && window.echoguide.status.metrics.registered === true")
+    page.wait_for_function("window.echoguide.projectTip() !== null")
     img = capture(page)
     grey = img[:, :, :3].astype(float).mean(axis=2)
     assert grey.std() > 10 and (grey > 30).mean() > 0.03  # a real ray-cast image, not a blank canvas

@@ -1,20 +1,30 @@
 """The viewer in a real headless Chromium (system package, software WebGL2), against the CPU reference renderer.
 
-Every wait is on a page condition (frames drawn, mode applied, socket state) with a timeout; nothing sleeps.
-Screenshots go to pytest's tmp dir (``viewer-screenshots*``); representative ones to docs/images/viewer-*.png.
+Every wait is on a page condition that must come to hold (frames drawn, settings or state received and drawn,
+socket state), bounded by the page fixture's generous timeout (web_support.WAIT_MS) and over as soon as it holds;
+nothing sleeps, and nothing depends on rates or durations.
+Screenshots go to pytest's tmp dir (``viewer-screenshots*``); representative ones to docs/images/viewer-*.png with ECHOGUIDE_UPDATE_DOC_IMAGES=1.
 """
 
-import shutil
 
 import numpy as np
 import pytest
 from echoguide.render import Camera, project, render, stereo_cameras, to_uint8
 from echoguide.web import WebServer
 
-from web_support import DOCS_IMAGES, capture, make_test_volume, save_shot, wait_rendered
+from web_support import capture, copy_to_docs, make_test_volume, save_shot, wait_rendered
 
 SIZE = (320, 240)
 FULL_SCALE = 255.0
+# WebGL2 (headless Chromium, SwiftShader) against the CPU reference, measured on every comparison in this file
+# (issue 20; three fresh browsers, identical to the last bit): mean |difference| 0.0004 to 0.0012 grey levels
+# (0.0001 % to 0.0005 % of full scale), 99th percentile 0, max 1 grey level: at most 0.12 % of the pixels
+# (71 of 57 552) one step off, where float32 and the reference's float64 compositing round to neighbouring
+# uint8 levels. The bounds sit just above that: any pixel 2 or more levels off fails, and so does a mean of
+# 0.005 grey levels (0.002 % of full scale, 1 pixel in 200 one step off; about 4x the worst scene), which a
+# systematic error (a sampling offset, a step-size or transfer-function slip) exceeds many times over.
+MAD_MAX_GREY = 0.005
+MAX_DIFF_GREY = 1.0
 OVERLAYS_OFF = {"instrument": False, "target": False, "port": False, "slices": False}
 
 
@@ -27,6 +37,19 @@ def open_viewer(page, server, size=SIZE):
 def cpu_reference(volume, camera, settings):
     r = render(volume, camera, transfer=settings.transfer_lut(), early_termination=True)
     return to_uint8(r.image).astype(np.float64)
+
+
+def assert_matches_reference(gpu, ref, what, mask=None):
+    """The page's pixels ``gpu`` equal the CPU reference ``ref`` (grey levels, 0..255) within the measured bounds."""
+    d = np.abs(gpu - ref)
+    if mask is not None:
+        d = d[mask]
+    mad, p99, worst = d.mean(), np.percentile(d, 99), d.max()
+    print(f"{what}: WebGL2 vs CPU reference MAD {mad:.4f} grey levels ({100 * mad / FULL_SCALE:.5f} % of full "
+          f"scale), 99th percentile {p99:.0f}, max {worst:.0f}, {int((d > 0).sum())} of {d.size} pixels differ")
+    assert worst <= MAX_DIFF_GREY and mad < MAD_MAX_GREY, (
+        f"{what}: MAD {mad:.4f} grey levels (bound {MAD_MAX_GREY}), max {worst:.0f} (bound {MAX_DIFF_GREY:.0f})")
+    return mad
 
 
 def page_camera(page, name="mono"):
@@ -51,28 +74,24 @@ def test_webgl_render_matches_cpu_reference(hub_server, page, test_volume, shots
     ref = cpu_reference(test_volume, cam, hub.settings)
     gpu = img[:, :, 0].astype(np.float64)
     assert np.array_equal(img[:, :, 0], img[:, :, 1]) and np.array_equal(img[:, :, 0], img[:, :, 2])  # grey
-    mad = np.mean(np.abs(gpu - ref)) / FULL_SCALE
-    print(f"over the non-black pixels: {100 * np.mean(np.abs(gpu - ref)[ref > 0]) / 255:.4f} %")
-    print(f"WebGL2 vs CPU reference: MAD {100 * mad:.4f} % of full scale ({np.mean(np.abs(gpu - ref)):.4f} grey levels), max {np.abs(gpu - ref).max():.0f} "
-          f"grey levels, mean image {ref.mean():.1f}")
+    print(f"mean image {ref.mean():.1f}, {(ref > 0).mean():.0%} non-black")
     assert ref.std() > 10 and (ref > 20).mean() > 0.05  # the reference itself is a real picture
-    assert mad < 0.02
+    assert_matches_reference(gpu, ref, "test volume")
     save_shot(page, shots_dir, "cpu-match-webgl")
     # a transfer-function change takes effect live and still matches the reference with the new LUT
     before = page.evaluate("window.echoguide.renderCount")
     hub.update_settings({"tissue_opacity": 0.06, "bright": [0.75, 0.95]})
-    wait_rendered(page, after_render=before)
+    wait_rendered(page, after_render=before, condition="window.echoguide.settings.tissue_opacity === 0.06")
     gpu2 = capture(page)[:, :, 0].astype(np.float64)
     ref2 = cpu_reference(test_volume, cam, hub.settings)
     assert np.mean(np.abs(ref2 - ref)) > 2.0  # the new transfer function changes the picture...
-    assert np.mean(np.abs(gpu2 - ref2)) / FULL_SCALE < 0.02  # ...and the page follows it
+    assert_matches_reference(gpu2, ref2, "test volume, new transfer function")  # ...and the page follows it
     from PIL import Image
 
     side = np.concatenate([gpu, np.full((SIZE[1], 4), 128.0), ref, np.full((SIZE[1], 4), 128.0),
                            np.abs(gpu - ref) * 8], axis=1)
     Image.fromarray(side.clip(0, 255).astype(np.uint8)).save(shots_dir / "cpu-match.png")
-    DOCS_IMAGES.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(shots_dir / "cpu-match.png", DOCS_IMAGES / "viewer-cpu-match.png")  # WebGL2 | CPU | |diff| x 8
+    copy_to_docs(shots_dir / "cpu-match.png", "viewer-cpu-match.png")  # WebGL2 | CPU | |diff| x 8
 
 
 def test_webgl_render_matches_cpu_on_simulated_heart(hub_server, page):
@@ -87,11 +106,9 @@ def test_webgl_render_matches_cpu_on_simulated_heart(hub_server, page):
     gpu = capture(page)[:, :, 0].astype(np.float64)
     ref = cpu_reference(volume, Camera.for_volume(volume, width=SIZE[0], height=SIZE[1]), hub.settings)
     inside = ref > 0
-    mad = np.mean(np.abs(gpu - ref)) / FULL_SCALE
-    print(f"beating heart: MAD {100 * mad:.4f} % of full scale, {100 * np.mean(np.abs(gpu - ref)[inside]) / 255:.4f} % "
-          f"over the {inside.mean():.0%} non-black pixels, max {np.abs(gpu - ref).max():.0f} grey levels")
+    print(f"beating heart: {inside.mean():.0%} non-black pixels")
     assert ref.std() > 10 and inside.mean() > 0.1
-    assert mad < 0.02
+    assert_matches_reference(gpu, ref, "beating heart")
 
 
 def test_anaglyph_shows_red_cyan_disparity(hub_server, page, test_volume, shots_dir):
@@ -106,21 +123,22 @@ def test_anaglyph_shows_red_cyan_disparity(hub_server, page, test_volume, shots_
     base = Camera.for_volume(test_volume, width=SIZE[0], height=SIZE[1])
     left, right = stereo_cameras(base, viewing_distance_m=0.5, eye_separation_mm=63.0)
     ref_l, ref_r = (cpu_reference(test_volume, c, hub.settings) for c in (left, right))
-    assert np.mean(np.abs(red - ref_l)) / FULL_SCALE < 0.02  # red channel = left eye
-    assert np.mean(np.abs(green - ref_r)) / FULL_SCALE < 0.02  # cyan channels = right eye
+    mad_l = assert_matches_reference(red, ref_l, "anaglyph, red = left eye")
+    mad_r = assert_matches_reference(green, ref_r, "anaglyph, cyan = right eye")
     # there is disparity: the two eyes differ far more than the renderers do, with red and cyan fringes
     eye_diff = np.mean(np.abs(red - green))
-    assert eye_diff > 3 * max(np.mean(np.abs(red - ref_l)), np.mean(np.abs(green - ref_r)), 0.3)
+    assert eye_diff > 3 * max(mad_l, mad_r, 0.3)
     assert ((red - green) > 40).sum() > 30 and ((green - red) > 40).sum() > 30
     save_shot(page, shots_dir, "anaglyph", docs=True)
     # eye separation and viewing distance apply live: the red channel follows the new left eye
     before = page.evaluate("window.echoguide.renderCount")
     hub.update_settings({"eye_separation_mm": 20.0, "viewing_distance_m": 1.0})
-    wait_rendered(page, after_render=before)
+    wait_rendered(page, after_render=before, condition="window.echoguide.settings.eye_separation_mm === 20"
+                                                       " && window.echoguide.settings.viewing_distance_m === 1")
     img2 = capture(page).astype(np.float64)
     left2, right2 = stereo_cameras(base, viewing_distance_m=1.0, eye_separation_mm=20.0)
-    assert np.mean(np.abs(img2[:, :, 0] - cpu_reference(test_volume, left2, hub.settings))) / FULL_SCALE < 0.02
-    assert np.mean(np.abs(img2[:, :, 1] - cpu_reference(test_volume, right2, hub.settings))) / FULL_SCALE < 0.02
+    assert_matches_reference(img2[:, :, 0], cpu_reference(test_volume, left2, hub.settings), "anaglyph 2, left")
+    assert_matches_reference(img2[:, :, 1], cpu_reference(test_volume, right2, hub.settings), "anaglyph 2, right")
     assert np.mean(np.abs(img2[:, :, 0] - img2[:, :, 1])) < 0.5 * eye_diff  # less separation, less disparity
     assert not page.errors
 
@@ -142,8 +160,8 @@ def test_tip_overlay_lands_on_projected_tip(hub_server, page, test_volume, shots
     hub.publish_state({"frame_index": 5, "instrument": {"tip_mm": tip.tolist(), "direction": None,
                                                         "status": "tracking"}})
     open_viewer(page, server)
-    wait_rendered(page, frame_index=5, mode="mono")
-    page.wait_for_function("window.echoguide.projectTip() !== null")
+    # the volume and the state may come in either order (two sockets): wait for a draw with both
+    wait_rendered(page, frame_index=5, mode="mono", condition="window.echoguide.projectTip() !== null")
     img = capture(page)
     cam = Camera.for_volume(test_volume, width=SIZE[0], height=SIZE[1])
     (expected,), _ = project(cam, tip)
@@ -154,13 +172,15 @@ def test_tip_overlay_lands_on_projected_tip(hub_server, page, test_volume, shots
     assert np.linalg.norm(centroid - expected) < 2.0  # within a few pixels (disc of radius 4 px)
     # now with the axis, target and port: the tip pixel itself carries the instrument colour
     hub.update_settings({"overlays": {"target": True, "port": True}})
-    before = page.evaluate("window.echoguide.renderCount")
     hub.publish_state({"frame_index": 5,
                        "instrument": {"tip_mm": tip.tolist(), "direction": [-0.6, 0.0, -0.8], "status": "tracking"},
                        "target": {"position_mm": [-6.0, 0.0, 30.0], "normal": [0, 0, -1], "direction1": [1, 0, 0],
                                   "direction2": [0, 1, 0], "status": "tracking"},
                        "robot": {"port_mm": [-20.0, 0.0, 8.0], "error_mm": 1.2, "status": "servo"}})
-    wait_rendered(page, after_render=before)
+    # both reached the page (the robot row shows the new state) and it drew since (idle: a draw follows each)
+    wait_rendered(page, condition="window.echoguide.settings.overlays.target === true"
+                                  " && window.echoguide.settings.overlays.port === true"
+                                  " && document.querySelector('#tracking').textContent.includes('servo')")
     img = capture(page)
     c, r = np.rint(expected).astype(int)
     assert np.abs(img[r, c, :3].astype(int) - [255, 230, 40]).max() <= 40
@@ -182,7 +202,7 @@ def test_switching_stereo_modes(hub_server, page, test_volume, shots_dir):
     hub.publish_volume(test_volume, frame_index=8)
     hub.publish_state({"frame_index": 8, "instrument": {"tip_mm": tip.tolist(), "direction": None}})
     open_viewer(page, server, size=(480, 240))
-    wait_rendered(page, frame_index=8, mode="mono")
+    wait_rendered(page, frame_index=8, mode="mono", condition="window.echoguide.projectTip() !== null")
     mono = capture(page)
     # the page's own control (the radio button) -> POST /api/settings -> broadcast -> applied live
     before = page.evaluate("window.echoguide.renderCount")
@@ -193,14 +213,14 @@ def test_switching_stereo_modes(hub_server, page, test_volume, shots_dir):
     assert np.mean(np.abs(sbs.astype(float) - mono.astype(float))) > 2.0
     # each half is that eye's view, 240 x 240, with the tip where the reference stereo cameras put it
     left, right = stereo_cameras(Camera.for_volume(test_volume, width=240, height=240))
-    for cam, half, dx in ((left, sbs[:, :240], 0), (right, sbs[:, 240:], 240)):
+    for name, cam, half in (("left", left, sbs[:, :240]), ("right", right, sbs[:, 240:])):
         (expected,), _ = project(cam, tip)
         centroid, _ = _blob_centroid(half, (255, 230, 40))
         assert np.linalg.norm(centroid - expected) < 2.0
         vol_only = half[:, :, 0].astype(float)
         ref = cpu_reference(test_volume, cam, hub.settings)
         mask = np.abs(half[:, :, :3].astype(int) - [255, 230, 40]).max(axis=2) > 40  # leave out the overlay
-        assert np.mean(np.abs(vol_only - ref)[mask]) / FULL_SCALE < 0.02
+        assert_matches_reference(vol_only, ref, f"side by side, {name} half without the tip", mask)
     save_shot(page, shots_dir, "side-by-side", docs=True)
     # the server side (e.g. the pipeline or another viewer) switches to the anaglyph: pushed to the page
     before = page.evaluate("window.echoguide.renderCount")
@@ -235,7 +255,7 @@ def test_page_reconnects_after_server_restart(page, test_volume):
     hub2.update_settings({"stereo_mode": "mono", "overlays": OVERLAYS_OFF})
     hub2.publish_volume(make_test_volume(frame_index=0), frame_index=777)
     with WebServer(hub2, port=port):
-        page.wait_for_function("window.echoguide.lastFrameIndex === 777", timeout=30_000)
+        page.wait_for_function("window.echoguide.lastFrameIndex === 777")
         page.wait_for_function("window.echoguide.connected.volumes && window.echoguide.connected.state")
         assert page.locator("#connection").inner_text() == "live"
         assert page.evaluate("window.echoguide.connects.volumes") == 2
@@ -249,15 +269,14 @@ def test_live_simulation_renders_beating_heart(hub_server, page, shots_dir):
     with SimulationFeed(hub, seed=1) as feed:
         page.set_viewport_size({"width": 1280, "height": 820})
         page.goto(server.url)
-        page.wait_for_function("window.echoguide && window.echoguide.frames >= 2", timeout=60_000)
+        page.wait_for_function("window.echoguide && window.echoguide.frames >= 2")
         first = page.evaluate("window.echoguide.lastFrameIndex")
-        page.wait_for_function(f"window.echoguide.frames >= 4 && window.echoguide.lastFrameIndex > {first}",
-                               timeout=60_000)
-        page.wait_for_function("window.echoguide.status && window.echoguide.status.viewer.sent > 0")
+        page.wait_for_function(f"window.echoguide.frames >= 4 && window.echoguide.lastFrameIndex > {first}")
+        page.wait_for_function("window.echoguide.status && window.echoguide.status.viewer.sent > 0"
+                               " && window.echoguide.projectTip() !== null")
         img = capture(page)
         grey = img[:, :, :3].astype(float).mean(axis=2)
         assert grey.std() > 10 and (grey > 30).mean() > 0.03  # a real, non-blank ray-cast image
-        assert page.evaluate("window.echoguide.projectTip()") is not None
         save_shot(page, shots_dir, "demo", docs=True, full_page=True)
         assert feed.error is None and feed.frames_published >= 4
     st = server.status()

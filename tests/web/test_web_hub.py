@@ -94,7 +94,8 @@ def test_concurrent_publishers_keep_sequence_consistent():
     for t in threads:
         t.start()
     for t in threads:
-        t.join(10)
+        t.join(120)
+    assert not any(t.is_alive() for t in threads)
     seq, data = hub.latest("volume")
     assert seq == 200 and decode_volume(data).header["seq"] == 200
 

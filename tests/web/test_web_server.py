@@ -11,7 +11,9 @@ import pytest
 from echoguide import Volume
 from echoguide.web import LiveHub, WebServer, decode_volume
 
-TIMEOUT = aiohttp.ClientTimeout(total=20)
+# Bounds, generous for a loaded 2-core machine; each wait is over as soon as what it waits for arrives.
+WAIT_S = 120.0
+TIMEOUT = aiohttp.ClientTimeout(total=WAIT_S)
 
 
 def _vol(n):
@@ -20,18 +22,18 @@ def _vol(n):
 
 def run(coro):
     """Run a client coroutine to completion in its own thread (the browser tests' sync Playwright keeps
-    an event loop on the main thread), bounded by 30 s."""
+    an event loop on the main thread), bounded by WAIT_S."""
     result = {}
 
     def target():
         try:
-            result["value"] = asyncio.run(asyncio.wait_for(coro, 30))
+            result["value"] = asyncio.run(asyncio.wait_for(coro, WAIT_S))
         except BaseException as exc:  # re-raised in the test's thread
             result["error"] = exc
 
     t = threading.Thread(target=target)
     t.start()
-    t.join(40)
+    t.join(WAIT_S + 10)
     assert not t.is_alive(), "client coroutine did not finish"
     if "error" in result:
         raise result["error"]
@@ -86,13 +88,18 @@ def _newest_first(hub, server):
             first = []
             for n in range(2):  # the client acknowledges nothing: two volumes use up its two credits
                 hub.publish_volume(_vol(n), frame_index=n)
-                first.append(decode_volume(await ws.receive_bytes(timeout=10)))
+                first.append(decode_volume(await ws.receive_bytes(timeout=WAIT_S)))
             for n in range(2, 10):
                 hub.publish_volume(_vol(n), frame_index=n)
+            # nothing more without a credit. (A correct server never sends here, so this short wait cannot fail
+            # on a slow machine; it only gives a credit-ignoring server time to show itself. The deterministic
+            # half is the server's own count: two in flight, two sent.)
             with pytest.raises(asyncio.TimeoutError):
-                await ws.receive(timeout=0.5)  # nothing more without a credit
+                await ws.receive(timeout=0.5)
+            (c,) = [c for c in server.client_stats() if c["kind"] == "volumes"]
+            assert (c["sent"], c["in_flight"]) == (2, 2)
             await ws.send_str(json.dumps({"type": "ack", "seq": first[0].header["seq"]}))
-            newest = decode_volume(await ws.receive_bytes(timeout=10))
+            newest = decode_volume(await ws.receive_bytes(timeout=WAIT_S))
             return first, newest
 
     first, newest = run(go())
@@ -114,18 +121,18 @@ def _count_skipped(hub, server, credits):
     async def go():
         async with aiohttp.ClientSession(timeout=TIMEOUT) as s, s.ws_connect(ws_url) as ws:
             hub.publish_volume(_vol(0), frame_index=0)
-            m = decode_volume(await ws.receive_bytes(timeout=10))
+            m = decode_volume(await ws.receive_bytes(timeout=WAIT_S))
             await ws.send_str(json.dumps({"type": "ack", "seq": m.header["seq"]}))
             hub.publish_volume(_vol(1), frame_index=1)
-            m = decode_volume(await ws.receive_bytes(timeout=10))
+            m = decode_volume(await ws.receive_bytes(timeout=WAIT_S))
             # frame 1 stays unacknowledged: frames 2..5 are published while it is in flight (with 2
             # credits, one of them may go out at once; with 1, none until the ack)
             for n in range(2, 6):
                 hub.publish_volume(_vol(n), frame_index=n)
-            got = [decode_volume(await ws.receive_bytes(timeout=10)).frame_index] if credits == 2 else []
+            got = [decode_volume(await ws.receive_bytes(timeout=WAIT_S)).frame_index] if credits == 2 else []
             while not got or got[-1] != 5:
                 await ws.send_str(json.dumps({"type": "ack", "seq": 0}))
-                got.append(decode_volume(await ws.receive_bytes(timeout=10)).frame_index)
+                got.append(decode_volume(await ws.receive_bytes(timeout=WAIT_S)).frame_index)
             stats = [c for c in server.client_stats() if c["kind"] == "volumes"]
             return got, stats
 
@@ -143,7 +150,7 @@ def test_state_stream_hello_settings_state_pong_and_errors(hub_server):
 
     async def until(ws, kind):
         while True:
-            m = json.loads(await ws.receive_str(timeout=10))
+            m = json.loads(await ws.receive_str(timeout=WAIT_S))
             if m["type"] == kind:
                 return m
 

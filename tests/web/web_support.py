@@ -12,6 +12,19 @@ import numpy as np
 from echoguide import Volume
 
 DOCS_IMAGES = Path(__file__).resolve().parents[2] / "docs" / "images"
+# A test run leaves the checkout as it found it: the README's screenshots are refreshed only on request,
+# ECHOGUIDE_UPDATE_DOC_IMAGES=1 pytest tests/web
+UPDATE_DOC_IMAGES = os.environ.get("ECHOGUIDE_UPDATE_DOC_IMAGES") == "1"
+
+
+def copy_to_docs(path, name) -> None:
+    """Copy a screenshot to docs/images/NAME when ECHOGUIDE_UPDATE_DOC_IMAGES=1 (else nothing)."""
+    if UPDATE_DOC_IMAGES:
+        DOCS_IMAGES.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, DOCS_IMAGES / name)
+# The bound of every wait on the browser or the server: generous, for a loaded 2-core machine (each wait is over as
+# soon as its condition holds, so a healthy run never waits for it).
+WAIT_MS = 120_000
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
                  "--use-gl=angle", "--disable-gpu-sandbox", "--no-sandbox"]
 
@@ -62,9 +75,17 @@ def capture(page):
     return np.frombuffer(base64.b64decode(d["rgba"]), dtype=np.uint8).reshape(d["height"], d["width"], 4)
 
 
-def wait_rendered(page, *, frame_index=None, min_frames=1, mode=None, after_render=None, timeout=40_000):
-    """Wait until the page drew the wanted frame (and mode) and has nothing pending."""
+def wait_rendered(page, *, frame_index=None, min_frames=1, mode=None, after_render=None, condition=None,
+                  timeout=WAIT_MS):
+    """Wait until the page drew the wanted frame (and mode) and has nothing pending.
+
+    ``condition`` (a JS expression) must hold too. Every settings message, and every state message for the
+    shown frame, that reaches the page marks it for a redraw, so "received them (``condition``) and idle"
+    means it drew since it received them.
+    """
     cond = ["window.echoguide", f"window.echoguide.frames >= {min_frames}", "window.echoguide.idle"]
+    if condition is not None:
+        cond.append(f"({condition})")
     if frame_index is not None:
         cond.append(f"window.echoguide.lastFrameIndex === {frame_index}")
     if mode is not None:
@@ -81,6 +102,5 @@ def save_shot(page, shots_dir, name, *, docs=False, full_page=False, locator="#v
     else:
         page.locator(locator).screenshot(path=str(path))
     if docs:
-        DOCS_IMAGES.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, DOCS_IMAGES / f"viewer-{name}.png")
+        copy_to_docs(path, f"viewer-{name}.png")
     return path

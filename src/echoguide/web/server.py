@@ -479,7 +479,8 @@ class WebServer:
         if kind == "display":
             lat = data.get("latency_s")
             if isinstance(lat, (int, float)) and not isinstance(lat, bool) and -10.0 < lat < 60.0:
-                client.display_latency_s.append(float(lat))
+                with self._stats_lock:  # status() and client_stats() iterate it from other threads
+                    client.display_latency_s.append(float(lat))
             fps = data.get("fps")
             if isinstance(fps, (int, float)) and not isinstance(fps, bool) and 0 <= fps < 1e4:
                 client.fps = float(fps)

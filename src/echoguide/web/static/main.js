@@ -289,14 +289,20 @@ function showSettingsError(text) {
   if (text) setTimeout(() => { if (e.textContent === text) e.hidden = true; }, 6000);
 }
 
+let postsSent = 0;
+
 async function postSettings(changes) {
+  const n = ++postsSent;
   try {
     const r = await fetch("/api/settings", { method: "POST", headers: { "Content-Type": "application/json" },
                                              body: JSON.stringify(changes) });
     const body = await r.json();
     if (!r.ok) { showSettingsError(body.error || `HTTP ${r.status}`); if (app.settings) applySettings(app.settings); return null; }
     showSettingsError("");
-    applySettings(body);
+    // The reply holds the settings just after this change. While /ws/state is up it pushes every change in
+    // order, newest last, and is the one source: a reply comes on another connection and can land after a
+    // newer push (two quick changes, or another viewer's), and applying it then would leave the page stale.
+    if (!state.connected && n === postsSent) applySettings(body);
     return body;
   } catch (err) {
     showSettingsError(`settings not sent: ${err}`);
@@ -304,23 +310,30 @@ async function postSettings(changes) {
   }
 }
 
-let debounce = null;
+// Changes from the panel accumulate in `unsent` until the timer sends them all in one POST (a slider waits
+// 60 ms for its next step, anything else goes at once): a control changed before an earlier one's change
+// went out is sent with it, never instead of it.
+let unsent = {};
+let sendTimer = null;
 form.addEventListener("input", (ev) => {
   const el = ev.target;
   if (!el.name || !app.settings) return;
-  let changes;
-  if (el.type === "radio") changes = { [el.name]: el.value };
-  else if (el.type === "checkbox") { const [a, b] = el.name.split("."); changes = { [a]: { [b]: el.checked } }; }
-  else if (el.name.includes(".")) {
-    const [a, b] = el.name.split(".");
-    const pair = app.settings[a].slice();
+  const [a, b] = el.name.split(".");
+  if (el.type === "radio") unsent[el.name] = el.value;
+  else if (el.type === "checkbox") unsent[a] = { ...unsent[a], [b]: el.checked };
+  else if (b !== undefined) {
+    const pair = (unsent[a] || app.settings[a]).slice();
     pair[+b] = +el.value;
-    changes = { [a]: pair };
-  } else changes = { [el.name]: +el.value };
+    unsent[a] = pair;
+  } else unsent[el.name] = +el.value;
   const out = form.querySelector(`output[data-for="${el.name}"]`);
   if (out) out.textContent = el.value;
-  clearTimeout(debounce);
-  debounce = setTimeout(() => postSettings(changes), el.type === "range" ? 60 : 0);
+  clearTimeout(sendTimer);
+  sendTimer = setTimeout(() => {
+    const changes = unsent;
+    unsent = {};
+    postSettings(changes);
+  }, el.type === "range" ? 60 : 0);
 });
 
 $("#reset-view").addEventListener("click", () => setView({ azimuthDeg: 20, elevationDeg: 10, zoom: 1 }));

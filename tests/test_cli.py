@@ -45,6 +45,7 @@ def test_demo_runs(tmp_path, capsys):
     assert all(f["cardiac_phase"] is not None for f in rec.frames)
 
 
+@pytest.mark.slow
 def test_bench_sim_quick_prints_one_json_object(capsys):
     rc = main(["bench", "sim", "--json", "--quick"])
     assert rc == 0
@@ -62,6 +63,7 @@ def test_bench_sim_quick_prints_one_json_object(capsys):
     assert cfg["repetitions_per_volume"] == 1 and cfg["threads"]["echoguide_numba"] == result["numba_threads"]
 
 
+@pytest.mark.slow
 def test_bench_track_quick_prints_one_json_object(capsys):
     pytest.importorskip("skimage")
     rc = main(["bench", "track", "--json", "--quick"])
@@ -102,6 +104,7 @@ def test_bench_track_quick_prints_one_json_object(capsys):
         assert physics["baseline_config"]["function"] == "echoguide.track.ransac.ransac_line"
 
 
+@pytest.mark.slow
 def test_bench_target_quick_prints_one_json_object(capsys):
     rc = main(["bench", "target", "--json", "--quick"])
     assert rc == 0
@@ -137,6 +140,7 @@ def test_render_rejects_mismatched_overlays(tmp_path, capsys):
     assert "--overlays" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_render_quick_prints_one_json_object(capsys):
     rc = main(["bench", "render", "--json", "--quick"])
     assert rc == 0

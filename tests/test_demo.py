@@ -18,6 +18,7 @@ from echoguide.demo import run_demo
 WAIT_S = 240.0  # the bound on a real-time run; each stops as soon as its condition holds
 
 
+@pytest.mark.slow
 @pytest.mark.realtime
 def test_headless_tank_demo_reports(tmp_path):
     """The loop registers and follows; the report is written. How fast or how well it follows in real

@@ -38,6 +38,7 @@ def run60():
     return _run()
 
 
+@pytest.mark.slow
 def test_simulated_time_is_deterministic(run60):
     _, _, a = run60
     _, _, b = _run()

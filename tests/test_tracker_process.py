@@ -127,7 +127,9 @@ def test_a_hung_tracker_times_out():
     with TrackerProcess(_Echo("hang"), _Echo(), reply_timeout_s=0.5) as proc:
         with pytest.raises(TrackerProcessError, match="did not answer"):
             list(proc.track(_volume()))
-    assert not proc.running  # close() terminated it
+        proc._children[0][0].join(HANG_S)  # terminated at the timeout: its late answer must never be read
+        assert not proc.running
+    assert not proc.running
 
 
 @pytest.mark.parametrize("parallel", [False, True])

@@ -36,9 +36,14 @@ def send(conn, msg, error: type[Exception]) -> None:
 
 
 def receive(proc, conn, timeout_s: float, what: str, error: type[Exception]) -> tuple:
-    """The child's next message, waiting at most ``timeout_s``; its ``("error", text)`` raises ``error``."""
+    """The child's next message, waiting at most ``timeout_s``; its ``("error", text)`` raises ``error``.
+
+    A child that does not answer in time is terminated before ``error`` is raised: its late answer would
+    otherwise be read as the answer to the next request, and a graceful stop would wait for it in vain.
+    """
     try:
         if not conn.poll(timeout_s):
+            proc.terminate()
             raise error(f"{proc.name} did not answer ({what}) within {timeout_s:g} s")
         msg = conn.recv()
     except (EOFError, OSError) as exc:

@@ -214,11 +214,6 @@ def _rms(values) -> float | None:
     return round(float(np.sqrt(np.mean(v * v))), 3) if v.size else None
 
 
-def _search_window(tracker):
-    """The window ``tracker.update`` will search next (:meth:`InstrumentTracker.search_window`), or None."""
-    return tracker.search_window()
-
-
 def _crop_to_box(volume, lo_mm, hi_mm):
     """The part of ``volume`` covering the us-frame box ``[lo_mm, hi_mm]``, as a Volume in the same us frame.
 
@@ -320,7 +315,7 @@ def _warm_up_detectors(volume, model) -> None:
 
     tracker = InstrumentTracker(model)
     tracker.detect(volume)
-    window = _search_window(tracker)
+    window = tracker.search_window()
     tracker.update(volume)
     ransac_line(volume, seed=0)
     exhaustive_grid_search(RadonSampler(volume), model.segment_length_mm, spatial_step_voxels=20)
@@ -374,7 +369,7 @@ def _tank_sweep(quick: bool) -> tuple[dict, list[dict]]:
     """Fig. 3.5 protocol for tape-coated steel and the marker anchor driver: tracker vs RANSAC peer, and timings.
 
     Each sweep volume is detected by echoguide and by the RANSAC peer (both
-    timed); an evenly spaced subset (2 volumes with ``quick``, else 10) is also
+    timed); an evenly spaced subset (1 volume with ``quick``, else 10) is also
     searched by the thesis' exhaustive grid. An untimed warm-up on each
     instrument's first volume comes first.
 
@@ -395,7 +390,7 @@ def _tank_sweep(quick: bool) -> tuple[dict, list[dict]]:
     from echoguide.track import InstrumentModel
 
     phis, n_pos, trials = _sweep_trials(quick)
-    exhaustive_at = set(np.linspace(0, len(trials) - 1, 2 if quick else 10).round().astype(int).tolist())
+    exhaustive_at = set(np.linspace(0, len(trials) - 1, 1 if quick else 10).round().astype(int).tolist())
     models = {}
     acc: dict = {}
     timings = []
@@ -471,7 +466,7 @@ def _tracking_sequence(scene, n_frames: int, model, window_baselines=()) -> tupl
     tracker = InstrumentTracker(model)
     angs, tips, statuses, false_locks, windowed = [], [], [], 0, []
     for frame in SimulatedSource(scene, n_frames=n_frames):
-        window = _search_window(tracker)
+        window = tracker.search_window()
         ms, pose = _timed_ms(tracker.update, frame.volume)
         statuses.append(pose.status)
         if window is not None and pose.status == "tracking":
@@ -708,7 +703,7 @@ def bench_track(*, quick: bool = False) -> dict:
     servo = ServoTankScene(moving, seed=5)
     servo_model = InstrumentModel.from_instrument(servo.instrument)
     n_servo = 40 if quick else 250
-    exhaustive_every = 4 if quick else 1
+    exhaustive_every = 10 if quick else 1
     exhaustive = functools.partial(_exhaustive_in_window, length_mm=servo_model.segment_length_mm)
     window_baselines = (("ransac", _ransac_in_window, 1), ("exhaustive", exhaustive, exhaustive_every))
     servo_res, windowed = _tracking_sequence(servo, n_servo, servo_model, window_baselines)

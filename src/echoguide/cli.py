@@ -356,11 +356,13 @@ def _cmd_experiment(args) -> int:
     else:
         from echoguide.experiments.mitral_pca import run_mitral_pca_experiment
 
-        result = run_mitral_pca_experiment(out, seed=args.seed)
+        result = run_mitral_pca_experiment(out, seed=args.seed, progress=not (args.quiet or args.json))
         s = result.summary
-        payload = {"experiment": "mitral-pca", **{k: s[k] for k in ("eigenvalues_mm2", "pc1_explained",
-                                                                    "pc1_rms_error_mm", "pc1_max_error_mm", "thesis")},
-                   "paths": result.paths}
+        payload = {"experiment": "mitral-pca", **{k: s[k] for k in (
+            "volumes", "n_lost", "eigenvalues_mm2", "eigenvalues_truth_mm2", "pc1_explained", "pc1_explained_truth",
+            "pc1_rms_error_mm", "pc1_max_error_mm", "pc1_rms_error_truth_mm", "pc1_max_error_truth_mm",
+            "tracking_rms_error_mm", "tracking_max_error_mm", "tracking_error_spread_mm", "eigenvalue_bound_mm2",
+            "thesis")}, "paths": result.paths}
     if args.json:
         print(json.dumps(payload, allow_nan=False, default=_json_default))
     else:
@@ -416,7 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="heart: the beating heart (default); tank: the thesis' chapter 4 servo tank")
     d.add_argument("--source", help="igtl://HOST:PORT (or igtl://:PORT?listen): track volumes from an "
                                     "OpenIGTLink sender instead of the simulator")
-    d.add_argument("--bpm", type=_positive_float, default=60.0)
+    d.add_argument("--bpm", type=_positive_float, default=60.0,
+                   help="heart rate, or the tank's cam rate, per minute (default 60)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--predictor", default="ekg-fourier", choices=("none", "fourier-ekf", "ekg-fourier"),
                    help="motion predictor (default ekg-fourier)")
@@ -464,8 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("experiment", help="reproduce a thesis experiment (JSON, PNG plots, markdown table)",
                        description="tank: Figs. 3.6-3.8 (materials x phi x positions, anchor driver); servo: Figs. "
                                    "4.6-4.7 (robot keeps the tip at an offset from the cam-driven X target); bode: "
-                                   "Fig. 4.4 (closed-loop frequency response); mitral-pca: Fig. 4.3 (annulus motion "
-                                   "principal components).")
+                                   "Fig. 4.4 (closed-loop frequency response); mitral-pca: Fig. 4.3 (PCA of the X "
+                                   "fiducial tracked on the annulus, against the ground truth).")
     e.add_argument("name", choices=("tank", "servo", "bode", "mitral-pca"))
     e.add_argument("--out", help="output folder (default: ./echoguide-out/NAME)")
     e.add_argument("--quick", action="store_true", help="a short version (smoke test)")

@@ -101,6 +101,7 @@ def irregular_run():
     return case.metrics["rhythm"]
 
 
+@pytest.mark.slow
 def test_closed_loop_ekg_fourier_recovers_within_two_beats_of_a_premature_beat(irregular_run):
     # Measured: the premature beat (with its compensatory pause) stays within the regular beats'
     # envelope (recovery 0 beats; 1.19 mm max against an envelope of 1.37 mm)
@@ -110,6 +111,7 @@ def test_closed_loop_ekg_fourier_recovers_within_two_beats_of_a_premature_beat(i
     assert r["rms_mm"] < 1.0
 
 
+@pytest.mark.slow
 def test_closed_loop_ekg_fourier_error_never_exceeds_3_mm(irregular_run):
     # Measured: 2.40 mm, in the coupling beat before the premature R-peak (its diastole, cut short
     # by the early R-peak, runs faster than any causal predictor expects); systole follows the

@@ -1,4 +1,4 @@
-"""Chapter 4 experiments: servo (short run), bode and mitral-pca; their files and their numbers."""
+"""Chapter 4 experiments: servo (short run) and bode; their files and their numbers (mitral-pca: its own file)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import json
 import pytest
 
 from echoguide.cli import main
-from echoguide.experiments.mitral_pca import run_mitral_pca_experiment
 from echoguide.experiments.servo import run_servo_experiment
 
 
+@pytest.mark.slow
 def test_servo_experiment_writes_its_outputs_and_follows_the_target(tmp_path):
     res = run_servo_experiment(tmp_path / "servo", bpms=(60.0,), duration_s=5.0, progress=False)
     m = res.figures["none"]["60"]
@@ -29,20 +29,11 @@ def test_servo_experiment_writes_its_outputs_and_follows_the_target(tmp_path):
 def test_bode_reports_the_thesis_bandwidth(tmp_path, capsys):
     assert main(["experiment", "bode", "--quick", "--json", "--out", str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert 6.0 <= out["bandwidth_hz"] <= 8.0  # thesis Fig. 4.4: 7 Hz
+    # README and thesis Fig. 4.4: -3 dB at 7 Hz, i.e. 6.5-7.5 Hz at the README's rounding (7.10 Hz measured
+    # with --quick, 7.08 Hz without, 2026-12-18); the sweep is simulated time, so deterministic
+    assert out["bandwidth_hz"] == pytest.approx(7.0, abs=0.5)
     assert out["peak_db"] > 1.0  # underdamped
     assert (tmp_path / "fig4_4_bode.png").stat().st_size > 1000
-
-
-def test_mitral_pca_matches_the_thesis_eigenvalues(tmp_path):
-    res = run_mitral_pca_experiment(tmp_path)
-    s = res.summary
-    assert s["volumes"] == 20  # 75 bpm at 25 volumes/s, as the thesis' one beat
-    assert s["pc1_explained"] == pytest.approx(0.70, abs=0.05)
-    # the residual of a PCA is fixed by its eigenvalues: sqrt(l2 + l3) (n-1 normalised)
-    l2, l3 = s["eigenvalues_mm2"][1:]
-    assert s["pc1_rms_error_mm"] == pytest.approx(((l2 + l3) * 19 / 20) ** 0.5, rel=0.02)
-    assert (tmp_path / "fig4_3_mitral_pca.png").stat().st_size > 1000
 
 
 def test_servo_cli_rejects_unknown_predictors(tmp_path, capsys):

@@ -33,6 +33,7 @@ def _strict_json(path: Path):
     return json.loads(path.read_text("utf-8"), parse_constant=reject)
 
 
+@pytest.mark.slow
 def test_writes_every_file_atomically(quick_run):
     result, out = quick_run
     for name in FILES:
@@ -43,6 +44,7 @@ def test_writes_every_file_atomically(quick_run):
     assert sorted(p.name for p in out.iterdir()) == sorted(FILES)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [f for f in FILES if f.endswith(".png")])
 def test_pngs_are_real_figures(quick_run, name):
     _, out = quick_run
@@ -56,6 +58,7 @@ def test_pngs_are_real_figures(quick_run, name):
         assert len(im.convert("RGB").getcolors(maxcolors=1 << 20)) > 20
 
 
+@pytest.mark.slow
 def test_json_records_and_summary(quick_run):
     result, out = quick_run
     doc = _strict_json(out / "tank.json")  # NaN is written as null, never as a bare NaN
@@ -91,6 +94,7 @@ def test_json_records_and_summary(quick_run):
     assert doc["thesis"]["angle_rms_deg_anchor_driver"] == 1.07
 
 
+@pytest.mark.slow
 def test_records_match_the_file(quick_run):
     result, out = quick_run
     doc = _strict_json(out / "tank.json")
@@ -102,6 +106,7 @@ def test_records_match_the_file(quick_run):
         result.elapsed_s = 0.0  # type: ignore[misc]
 
 
+@pytest.mark.slow
 def test_tape_coated_steel_at_phi_0_is_tracked(quick_run):
     result, _ = quick_run
     recs = [r for r in result.records if r.instrument == "tape_steel" and r.phi_deg == 0.0]
@@ -113,6 +118,7 @@ def test_tape_coated_steel_at_phi_0_is_tracked(quick_run):
     assert 0.0 in result.summary["materials"]["tape_steel"]["tracked_phis_deg"]
 
 
+@pytest.mark.slow
 def test_bare_steel_at_phi_60_is_not_tracked(quick_run):
     # Uncoated steel is an almost perfect specular reflector (MATERIALS["bare_steel"]: a 4 degree
     # specular lobe, a tiny diffuse part and strong comet-tail reverberation). Tilted 60 degrees,
@@ -132,6 +138,7 @@ def test_bare_steel_at_phi_60_is_not_tracked(quick_run):
     assert m["in_thesis_figure"] is False and m["thesis_limit_deg"] is None
 
 
+@pytest.mark.slow
 def test_anchor_driver_uses_markers(quick_run):
     result, _ = quick_run
     recs = [r for r in result.records if r.instrument == ANCHOR_DRIVER]
@@ -150,6 +157,7 @@ def test_anchor_driver_uses_markers(quick_run):
             assert r.misidentified is None and math.isnan(r.roll_error_deg)
 
 
+@pytest.mark.slow
 def test_markdown_has_the_thesis_numbers(quick_run):
     result, out = quick_run
     text = (out / "tank.md").read_text("utf-8")

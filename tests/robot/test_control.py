@@ -72,7 +72,8 @@ def test_closed_loop_bandwidth_is_7_hz_and_underdamped_as_fig_4_4():
     freqs = np.array([0.5, 2.0, 4.0, 5.0, 6.0, 6.5, 7.0, 7.5, 8.0, 10.0])
     r = closed_loop_response(freqs)
     assert abs(r.gain_db[0]) < 0.5  # follows slow targets
-    assert 6.0 <= r.bandwidth_hz() <= 8.0, r.gain_db
+    # README / thesis: 7 Hz, so 6.5-7.5 Hz at that rounding (7.08 Hz measured, 2026-12-18; deterministic)
+    assert r.bandwidth_hz() == pytest.approx(7.0, abs=0.5), r.gain_db
     assert r.peak_db > 1.0  # resonance peak: underdamped
 
 

@@ -199,7 +199,8 @@ def test_trajectory_registration_is_free_of_the_roll_bias_that_biases_eq_4_2():
     assert deg_thesis > 7.0  # the thesis' estimate inherits the roll bias (about the shaft axis)
     # 200 samples of 0.15 mm tip noise on a +-2.5 mm stroke 25 degrees off the shaft: ~0.3 degrees expected
     assert deg < 1.0 and mm < 0.5
-    assert e_traj.cluster_sizes == (200, 0) and len(traj) == 200  # the 8 s window
+    assert traj.window_s == 8.0  # README: "over an 8 s window" (the default the servo experiment uses)
+    assert e_traj.cluster_sizes == (200, 0) and len(traj) == 200  # the 8 s window: 200 samples at 25 Hz
     assert geometry.is_rigid(e_traj.robot_from_us)
 
 

@@ -289,6 +289,15 @@ def test_pca_with_variable_rhythm_is_still_dominated_by_pc1():
     assert abs(axes[0, 0]) > 0.98
 
 
+def test_thesis_eigenvalues_are_the_packaged_thesis_figures():
+    """README: principal components 21.75, 5.49, 2.97 mm^2 (thesis Fig. 4.3); the constant the motion is
+    built from is the packaged thesis figure, exactly."""
+    from echoguide.experiments._output import thesis_figures
+
+    assert THESIS_EIGENVALUES_MM2 == (21.75, 5.49, 2.97)
+    assert list(THESIS_EIGENVALUES_MM2) == thesis_figures("mitral_motion")["eigenvalues_mm2"]
+
+
 def test_template_is_zero_mean_uncorrelated_with_thesis_variances():
     tpl = mitral_template()
     assert tpl.n_components == 3 and tpl.n_harmonics == 10

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from echoguide.experiments.tank import load_thesis_figures
 from echoguide.sim import (Acoustics, BeatingHeartScene, Instrument, InstrumentPlacement, MarkerLayout, ProbeGeometry,
                            SceneFrame, ServoTankScene, SimulatedSource, Simulator, TankScene, TissuePrimitive,
                            XTarget, tank_protocol)
@@ -113,17 +114,32 @@ def _surface_line_profile(volume, pose, radius_mm, offset_mm=(0.0, 0.0), s_range
     return float(volume.voxels[ijk[:, 2], ijk[:, 1], ijk[:, 0]].astype(float).mean())
 
 
+# Thesis Fig. 3.6 / section 3.3: the angle beyond which each material was no longer tracked
+# (echoguide/data/thesis_figures.json, instrument_tracking.material_limits_deg: tape 50, acetyl 45,
+# wood 30, acrylic-coated steel 20), and uncoated metal (Huang et al., quoted there) ~20 degrees.
+THESIS_LIMIT_DEG = {m: load_thesis_figures()["material_limits_deg"][m] for m in ("acrylic_steel", "wood", "acetyl")}
+TANK_PHIS = {"tape_steel": (0, 30, 50, 60), "bare_steel": (0, 20, 30, 50),
+             **{m: (0, lim - 10, lim + 10) for m, lim in THESIS_LIMIT_DEG.items()}}
+
+
 @pytest.fixture(scope="module")
 def tank_volumes():
-    """Tank volumes of a tape-coated and a bare steel rod at phi 0, 30, 50 degrees (centre position)."""
+    """Tank volumes of a rod of each material at the angles of TANK_PHIS (centre position)."""
     out = {}
-    trials = {t.phi_deg: t for t in tank_protocol(phis_deg=(0, 30, 50), n_positions=1)}
-    for material in ("tape_steel", "bare_steel"):
+    trials = {t.phi_deg: t for t in tank_protocol(phis_deg=sorted({p for ps in TANK_PHIS.values() for p in ps}),
+                                                  n_positions=1)}
+    for material, phis in TANK_PHIS.items():
         inst = Instrument(diameter_mm=5.2, material=material)
-        for phi, trial in trials.items():
-            scene = TankScene(inst, trial.pose, seed=5)
-            out[material, phi] = (scene.simulate(0.0, 0), trial.pose)
+        for phi in phis:
+            scene = TankScene(inst, trials[phi].pose, seed=5)
+            out[material, phi] = (scene.simulate(0.0, 0), trials[phi].pose)
     return out
+
+
+def _contrast(tank_volumes, material, phi):
+    """Grey level on the shaft's leading surface minus 6 mm beside it."""
+    sim, pose = tank_volumes[material, phi]
+    return _surface_line_profile(sim.volume, pose, 2.6) - _surface_line_profile(sim.volume, pose, 2.6, (6.0, 0.0))
 
 
 def test_instrument_appears_where_ground_truth_says(tank_volumes):
@@ -139,15 +155,30 @@ def test_instrument_appears_where_ground_truth_says(tank_volumes):
 
 
 def test_bare_steel_loses_contrast_with_angle_while_tape_keeps_it(tank_volumes):
-    def contrast(material, phi):
-        sim, pose = tank_volumes[material, phi]
-        return _surface_line_profile(sim.volume, pose, 2.6) - _surface_line_profile(sim.volume, pose, 2.6, (6.0, 0.0))
-
-    bare = [contrast("bare_steel", p) for p in (0, 30, 50)]
-    tape = [contrast("tape_steel", p) for p in (0, 30, 50)]
+    """README: bare steel specular and invisible beyond ~20 degrees, tape-coated steel diffuse to 60."""
+    bare = {p: _contrast(tank_volumes, "bare_steel", p) for p in TANK_PHIS["bare_steel"]}
+    tape = {p: _contrast(tank_volumes, "tape_steel", p) for p in TANK_PHIS["tape_steel"]}
     assert bare[0] > 80
-    assert bare[1] < 0.25 * bare[0] and bare[2] < 0.25 * bare[0], bare
-    assert tape[2] > 0.6 * tape[0] and tape[2] > 60, tape
+    # invisible: under 5 % of its normal-incidence contrast, i.e. within the speckle (1-2 % measured)
+    assert all(bare[p] < 0.05 * bare[0] for p in (20, 30, 50)), bare
+    assert tape[50] > 0.6 * tape[0] and tape[50] > 60, tape
+    # a Lambertian surface keeps cos 60 = 0.5 of its normal-incidence echo at 60 degrees
+    assert tape[60] > 0.5 * tape[0] and tape[60] > 60, tape
+
+
+@pytest.mark.parametrize("material", sorted(THESIS_LIMIT_DEG))
+def test_coated_and_non_metal_rods_fade_near_the_thesis_limit(tank_volumes, material):
+    """README: acrylic, wood and acetyl lie in between bare steel (gone by 20 degrees) and tape (kept to 60):
+    each keeps over a quarter of its normal-incidence contrast 10 degrees below the angle where the thesis
+    lost it and under a quarter 10 degrees above it, where tape still keeps over half its echo."""
+    lim = THESIS_LIMIT_DEG[material]
+    c = {p: _contrast(tank_volumes, material, p) for p in TANK_PHIS[material]}
+    assert c[0] > 80, c
+    assert c[lim - 10] > 0.25 * c[0], c
+    assert c[lim + 10] < 0.25 * c[0], c
+    tape0 = _contrast(tank_volumes, "tape_steel", 0)
+    tape_at = _contrast(tank_volumes, "tape_steel", min((p for p in TANK_PHIS["tape_steel"] if p >= lim + 10)))
+    assert tape_at > 0.5 * tape0
 
 
 def test_acoustic_shadow_below_the_shaft(tank_volumes):
@@ -236,6 +267,26 @@ def test_servo_tank_uses_pose_callback_and_cam():
     np.testing.assert_allclose(s1.truth.instrument_tip_mm, [0.0, 0.0, 40.3])
     moved = s1.truth.target_position_mm - s0.truth.target_position_mm
     assert abs(moved[0]) > 1.0 and np.allclose(moved[1:], 0.0)  # 1-D cam along x
+
+
+def test_tank_protocol_is_the_thesis_fig_3_5_sweep():
+    """README: ``echoguide simulate --scene tank`` steps the stage through phi 0-60 degrees x 5 positions
+    (thesis Fig. 3.5: 7 angles 10 degrees apart, 5 positions each), one position per volume."""
+    figs = load_thesis_figures()
+    trials = tank_protocol()
+    assert len(trials) == 35
+    assert sorted({t.phi_deg for t in trials}) == [0, 10, 20, 30, 40, 50, 60] == figs["tank_phi_deg"]
+    assert {t.position_index for t in trials} == set(range(5)) and figs["tank_positions_per_angle"] == 5
+    for t in trials:  # the shaft's elevation out of the x-y plane is phi (Eq. 3.10)
+        assert math.degrees(math.asin(abs(t.pose.direction[2]))) == pytest.approx(t.phi_deg, abs=1e-9)
+    scene = TankScene.protocol_sweep(seed=0)
+    assert len(scene.trials) == 35
+    rate = scene.probe.rate_hz
+    assert rate == 25.0
+    for n in (0, 7, 34, 35):  # volume n depicts trial n (and the sweep repeats)
+        frame = scene.frame_at(n / rate)
+        np.testing.assert_array_equal(frame.instrument_pose.tip_mm, trials[n % 35].pose.tip_mm)
+        np.testing.assert_array_equal(frame.instrument_pose.direction, trials[n % 35].pose.direction)
 
 
 def test_bad_inputs_raise_clear_errors():

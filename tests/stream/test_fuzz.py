@@ -5,6 +5,7 @@ from __future__ import annotations
 import tracemalloc
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -25,6 +26,7 @@ def test_random_bytes(data, seed):
 @given(st.integers(0, len(CORPUS) - 1), st.integers(0, 2**32 - 1),
        st.lists(st.tuples(st.integers(0, 4000), st.integers(0, 255)), max_size=8),
        st.integers(0, 5000))
+@pytest.mark.slow
 def test_mutated_messages(index, seed, edits, cut):
     rng = np.random.default_rng(seed)
     data = bytearray(mutate(CORPUS[index], rng, CORPUS))

@@ -153,21 +153,21 @@ def test_live_record_then_playback(tmp_path):
     path = tmp_path / "live.seq.nrrd"
     src = open_source("igtl://127.0.0.1:0?listen")
     result = {}
+    recorded = threading.Semaphore(0)  # released once per volume the recorder has written
 
     def record():
-        result.update(record_source(src, path, n_frames=5))
+        result.update(record_source(src, path, n_frames=5, progress=lambda n: recorded.release()))
 
     t = threading.Thread(target=record)
     t.start()
     cl = IgtlClient("127.0.0.1", src.port)
     try:
         assert cl.wait_connected(TIMEOUT)
-        for v in vols:  # wait for each to be recorded so the newest-value slot drops nothing
-            n = src.received
+        # each volume is recorded before the next is sent, so the newest-value slot drops nothing (waiting
+        # only for its arrival was not enough: on a loaded machine the next one replaced it in the slot)
+        for v in vols:
             cl.send(c.volume_to_image(v))
-            deadline = time.monotonic() + TIMEOUT
-            while src.received == n and time.monotonic() < deadline:
-                threading.Event().wait(0.005)
+            assert recorded.acquire(timeout=TIMEOUT)
         t.join(TIMEOUT)
     finally:
         cl.close()
@@ -250,6 +250,7 @@ def test_cli_serve_playback_and_record_errors(tmp_path, capsys):
     assert main(["serve", "--port", "0", "--source", "ftp://x", "--max-volumes", "1"]) == 2
 
 
+@pytest.mark.slow
 def test_bench_stream_quick_smoke():
     from echoguide.stream.bench import bench_stream
 

@@ -46,6 +46,7 @@ def test_detect_recovers_known_tank_poses(instrument):
     assert math.sqrt(np.mean(np.square(tips))) <= 1.0, tips
 
 
+@pytest.mark.slow
 def test_roll_recovered_from_the_helical_marker():
     model = InstrumentModel.from_instrument(ANCHOR)
     errs = []
@@ -164,6 +165,7 @@ def test_bad_inputs_raise():
         tracker.detect(Volume(np.linspace(0, 1000, 1000, dtype=np.float32).reshape(10, 10, 10), np.eye(4)))
 
 
+@pytest.mark.slow
 def test_never_locks_onto_beating_heart_tissue_without_an_instrument():
     """Myocardium, papillary muscles, annulus and leaflets move through the field; no pose may be reported."""
     from echoguide.sim import BeatingHeartScene

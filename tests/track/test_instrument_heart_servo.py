@@ -71,6 +71,7 @@ def _replay(bpm: float, seed: int, duration_s: float, tracking_s: float) -> list
 
 @pytest.mark.parametrize("bpm, seed, tracking_s", [(90.0, 0, 0.030), (60.0, 1, 0.070)],
                          ids=["90bpm-every-volume", "60bpm-every-second-volume"])
+@pytest.mark.slow
 def test_local_tracking_holds_the_instrument_in_the_closed_loop_heart(bpm, seed, tracking_s):
     log = _replay(bpm, seed, 6.0, tracking_s)
     local = [(pose, truth) for had_line, pose, truth in log if had_line]

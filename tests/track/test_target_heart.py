@@ -59,6 +59,7 @@ def _run(scene: BeatingHeartScene, n: int, tracker: TargetTracker | None = None)
     return np.array(found), np.array(errors)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bpm, seed, pose", [(60.0, 0, "default"), (120.0, 1, "near")])
 def test_tracks_the_x_on_the_annuloplasty_ring_through_heart_beats(bpm, seed, pose):
     """100 consecutive volumes (4 s); found >= 95 % after the first detection, median <= 0.5 mm, max <= 2 mm."""
@@ -73,6 +74,7 @@ def test_tracks_the_x_on_the_annuloplasty_ring_through_heart_beats(bpm, seed, po
     assert errors.max() <= 2.0, errors.max()
 
 
+@pytest.mark.slow
 def test_no_pose_without_an_x_in_the_beating_heart():
     """Myocardium, annulus, leaflets and the atrial wall make crossing ridges: none may be reported
     (the instrument tracker loses the instrument held by the ring in most of these volumes, so the
@@ -89,6 +91,7 @@ class _VanishingX(BeatingHeartScene):
         return None if t_s >= 1.0 else super().target_at(t_s)
 
 
+@pytest.mark.slow
 def test_no_false_pose_when_the_tracked_x_vanishes():
     """A tracker locked on the X must not move to tissue nearby when the X disappears: every pose after
     the X has gone is false (its error counts as infinite)."""
@@ -101,6 +104,7 @@ def test_no_false_pose_when_the_tracked_x_vanishes():
     assert errors.max() <= 2.0
 
 
+@pytest.mark.slow
 def test_region_of_interest_restricts_detection():
     """Detection around a point given by the caller (a surgeon pointing at the fiducial): found when the X
     lies within the region, not found when the region is elsewhere; bad regions raise."""

@@ -9,7 +9,12 @@ that it is promoted to a plain assertion then.
 
 from __future__ import annotations
 
+import collections
+import importlib.util
+import json
 import math
+import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +23,7 @@ import pytest
 from echoguide.validation import evaluate, load_labelled_folder, summarize, summarize_by_field_of_view
 
 SET = Path(__file__).resolve().parents[2] / "validation" / "physics" / "volumes"
+GENERATE = SET.parent / "generate.py"
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +71,154 @@ def test_the_set_spans_what_the_issue_asks_for(volumes):
     assert size < 20e6
 
 
+@pytest.fixture(scope="module")
+def generate():
+    """validation/physics/generate.py as a module (it imports pymust only inside its imaging functions)."""
+    spec = importlib.util.spec_from_file_location("echoguide_physics_generate", GENERATE)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    try:
+        spec.loader.exec_module(mod)
+        yield mod
+    finally:
+        sys.modules.pop(spec.name, None)
+
+
+def test_the_sidecars_record_the_readme_parameters(generate):
+    """README "Validation on independent physics volumes", figure by figure, against the committed
+    sidecars (written by generate.py from its literals: exact equality) and generate.py's scene list."""
+    sides = {p.stem: json.loads(p.read_text()) for p in sorted(SET.glob("*.json"))}
+    # "Scenes (37 volumes, each with a fixed seed)": the committed set is generate.py's scene list
+    assert len(sides) == 37 and len(list(SET.glob("*.nrrd"))) == 37
+    scenes = {s.name: s for s in generate._scenes()}
+    assert set(sides) == set(scenes)
+    assert len({s.seed for s in scenes.values()}) == 37
+    assert all(side["imaging"]["seed"] == scenes[name].seed for name, side in sides.items())
+    im = [side["imaging"] for side in sides.values()]
+    # "Two matrix-array probes, 24 x 24 elements each": probe A at 3 MHz (70 % bandwidth), pitch 0.32 mm,
+    # receive f-number 0.5; probe B at 4.5 MHz (55 %), 0.22 mm, f-number 0.8
+    probes = {i["probe"]["name"]: i["probe"] for i in im}
+    assert probes == {"A": {"name": "A", "fc_hz": 3.0e6, "bandwidth_pct": 70.0, "n_side": 24, "pitch_mm": 0.32,
+                            "fnumber": 0.5},
+                      "B": {"name": "B", "fc_hz": 4.5e6, "bandwidth_pct": 55.0, "n_side": 24, "pitch_mm": 0.22,
+                            "fnumber": 0.8}}
+    assert {k: asdict(v) for k, v in generate.PROBES.items()} == probes
+    # derived, at the README's rounding: 7.7 / 5.3 mm apertures, 0.62 / 0.64 wavelength at c = 1540 m/s
+    for name, aperture, pitch_wl in (("A", 7.7, 0.62), ("B", 5.3, 0.64)):
+        p = probes[name]
+        assert p["n_side"] * p["pitch_mm"] == pytest.approx(aperture, abs=0.05)
+        assert p["pitch_mm"] / (1540.0e3 / p["fc_hz"]) == pytest.approx(pitch_wl, abs=0.005)
+    # "One diverging-wave transmit per volume ... static Hann receive apodization"
+    assert {(i["transmit"], i["receive_apodization"]) for i in im} == {("one diverging wave", "Hann")}
+    # "Voxel spacings from 0.4 to 0.8 mm, never the same on all three axes, varying from volume to volume"
+    spacings = [tuple(i["spacing_mm"]) for i in im]
+    assert min(map(min, spacings)) == 0.4 and max(map(max, spacings)) == 0.8
+    assert all(len(set(sp)) >= 2 for sp in spacings) and len(set(spacings)) >= 2
+    # "Attenuation 0.3 dB/cm/MHz, RF noise 60 dB (one volume 50 dB) below the strongest element signal"
+    assert {i["attenuation_db_cm_mhz"] for i in im} == {0.3}
+    assert collections.Counter(i["noise_db"] for i in im) == {-60.0: 36, -50.0: 1}
+    # "some volumes with 2-3 dB of display gain"
+    assert collections.Counter(i["gain_db"] for i in im) == {0.0: 33, 2.0: 2, 3.0: 2}
+    # "boxes (42 x 24 mm, 10-58 mm deep) and pyramidal sectors (26 x 20 degree half angles from the array's
+    # centre)"
+    linear = [s for s in sides.values() if s["scene"]["fov"] == "linear"]
+    pyramids = [s for s in sides.values() if s["scene"]["fov"] == "pyramid"]
+    assert len(linear) + len(pyramids) == 37 and len(pyramids) >= 4
+    assert all(s["scene"]["extent_mm"] == [42.0, 24.0] and s["scene"]["z_range_mm"] == [10.0, 58.0] for s in linear)
+    assert all(s["field_of_view"]["half_angles_deg"] is None for s in linear)  # the box: beams diverge over it all
+    assert all(s["field_of_view"] == {"kind": "sector", "apex_mm": [0.0, 0.0, 0.0], "half_angles_deg": [26.0, 20.0]}
+               for s in pyramids)
+    # "the 2.1 mm anchor driver with its foam markers (two rings and a helix, thesis Fig. 3.3)"
+    anchors = [s["instrument"] for s in sides.values()
+               if s["instrument"] and s["instrument"]["kind"] == "anchor_driver"]
+    assert anchors and all(a["diameter_mm"] == 2.1 for a in anchors)
+    assert all(a["markers"] == {"ring_offsets_mm": [3.0, 8.0], "helix_start_mm": 11.0, "helix_pitch_mm": 10.0,
+                                "band_width_mm": 1.2, "height_mm": 0.8} for a in anchors)
+    assert generate.ANCHOR_MARKERS == anchors[0]["markers"]
+    # "the X fiducial (two crossed 14 mm suture strings)"
+    targets = [s["target"] for s in sides.values() if s["target"]]
+    assert len(targets) == 5 and all(t["string_length_mm"] == 14.0 and len(t["directions"]) == 2 for t in targets)
+    assert {s["scene"]["wall"] for s in sides.values()} == {None, "crossed", "beside"}
+
+
+def test_generate_py_builds_the_readme_walls_and_strings(generate):
+    """README figures that only generate.py's code holds (no sidecar records them): c = 1540 m/s, the
+    6 mm walls, "beside" 3 mm from the shaft's rim, the 14 mm strings. Plain numpy: no pymust needed."""
+    assert generate.C_M_S == 1540.0
+    scenes = {s.name: s for s in generate._scenes()}
+
+    # walls: 6 mm thick; "beside": parallel to the shaft, near face 3 mm from its rim (rod r 2.5, anchor 1.05).
+    # The scatterers are uniform in the wall (~13000), so the extremes reach the faces to well under 0.01 mm.
+    for name in ("rod_B_phi00_beside", "anchor_A_phi30_roll045_beside", "rod_B_phi15_crossed"):
+        sc = scenes[name]
+        pts, _ = generate._tissue_scatterers(sc, np.random.default_rng(sc.seed))[-1]  # the wall is added last
+        d = generate.shaft_direction(sc)
+        if sc.wall == "beside":
+            n = np.cross(d, [0.0, 0.0, 1.0])
+            n /= np.linalg.norm(n)
+            rim = 2.5 if sc.instrument == "rod" else 1.05
+            off = (pts - np.asarray(sc.tip_mm)) @ n  # distance from the shaft's axis across the wall
+            assert off.min() - rim == pytest.approx(3.0, abs=0.01), name
+            # 6 mm across n, a direction perpendicular to the shaft: the wall is a slab parallel to it
+            assert np.ptp(off) == pytest.approx(6.0, abs=0.01), name
+        else:
+            centred = pts - pts.mean(axis=0)
+            thickness = np.linalg.svd(centred, full_matrices=False)[2][-1]  # the wall's thinnest axis
+            assert np.ptp(centred @ thickness) == pytest.approx(6.0, abs=0.01), name
+
+    # the X: two strings 14 mm long (+-0.1 mm scatterer jitter; the README's rounding, 0.5 mm)
+    sc = scenes["xtarget_A_0"]
+    parts, truth = generate._target_scatterers(sc, np.random.default_rng(0))
+    assert truth["string_length_mm"] == 14.0
+    for (pts, _), direction in zip(parts, truth["directions"]):
+        assert np.ptp((pts - truth["position_mm"]) @ np.asarray(direction)) == pytest.approx(14.0, abs=0.5)
+
+
+
+def test_generate_py_images_with_the_readme_probe_settings_and_shadow(generate):
+    """The rest of those figures, in pymust's Param and in simulate(): c, element width 0.9 x pitch,
+    sampling at 4 x the centre frequency, 0.3 dB/cm/MHz, and the -40 dB two-way shadow behind the shaft."""
+    pymust = pytest.importorskip("pymust")
+    for probe in generate.PROBES.values():
+        p = generate._param(probe)
+        assert p.c == 1540.0 and p.attenuation == 0.3  # m/s; dB/cm/MHz
+        assert p.width == p.height == pytest.approx(0.9 * probe.pitch_mm * 1e-3, rel=1e-12)  # 0.9 x pitch
+        assert p.fs == 4 * probe.fc_hz  # sampling at 4 x the centre frequency
+    scenes = {s.name: s for s in generate._scenes()}
+
+    # the shadow: a scatterer behind the shaft keeps 10 ** (-40 / 20) of its amplitude (-40 dB two-way).
+    # simulate() is stopped at SIMUS3, where its scatterers are compared with the same seed's unshadowed ones.
+    class _Stop(Exception):
+        pass
+
+    seen = {}
+
+    def simus3(x, y, z, amp, *args, **kw):
+        seen["xyz"], seen["amp"] = np.concatenate([x, y, z]).T, amp.ravel()
+        raise _Stop
+
+    sc = scenes["rod_A_phi10"]  # above a tissue slab, which the 5 mm rod shadows
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pymust, "simus3", simus3)
+        with pytest.raises(_Stop):
+            generate.simulate(sc, "/nonexistent-never-written")
+    rng = np.random.default_rng(sc.seed)
+    src = generate._virtual_source_mm(generate.PROBES[sc.probe], 30.0)
+    _, _, _, shaft = generate._instrument_scatterers(sc, rng, src)
+    (slab, amp0), = generate._tissue_scatterers(sc, rng)
+    shadowed = generate._shadowed(slab, src, shaft)
+    index = {tuple(p): a for p, a in zip(seen["xyz"], seen["amp"])}
+    ratio, behind = [], []
+    for p, a, s in zip(slab * 1e-3, amp0, shadowed):
+        if tuple(p) in index:  # kept inside the field
+            ratio.append(index[tuple(p)] / a)
+            behind.append(s)
+    ratio, behind = np.array(ratio), np.array(behind)
+    assert behind.sum() > 100 and (~behind).sum() > 1000
+    np.testing.assert_allclose(ratio[behind], 10 ** (-40 / 20), rtol=1e-12)
+    np.testing.assert_allclose(ratio[~behind], 1.0, rtol=1e-12)
+
+
 def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
     for lv in volumes:
         assert lv.volume.voxels.dtype == np.uint8
@@ -75,17 +229,20 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
             assert np.all(ijk >= 0) and np.all(ijk <= np.array(lv.volume.shape_xyz) - 1), lv.name
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 0.621 of the 29 instrument volumes (box 0.56, pyramidal 1.0); 11 missed, most anchors with probe B, rods crossing a wall, rod_A_phi10/30/50; the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 4 false poses (empty_A_4, empty_B_1, empty_B_3, xtarget_A_0): tissue edges and a blurred X string pass the gate through a wide PSF')
 def test_no_pose_on_volumes_without_an_instrument(results):
     false = [r.name for r in results if not r.has_instrument and r.instrument_found]
     assert false == []
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured 2026-12-18: angle RMS 3.42 deg, max 7.18 deg, centreline offset max 2.65 mm (speckle of the coating and the diverging wave's curved PSF at 4-5 mm lateral resolution)")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
@@ -93,11 +250,13 @@ def test_axis_accuracy(summary):
     assert summary["axis_offset_max_mm"] <= 1.0
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason='measured 2026-12-18: tip RMS 2.15 mm on the marker volumes found; markers found on 1 of the 12 marker volumes')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason='measured 2026-12-18: the X is found in 0 of 5 volumes (its 14 mm strings blurred to ~22 mm)')
 def test_x_target(summary):
     assert summary["target_detected_fraction"] >= 0.95
@@ -105,6 +264,7 @@ def test_x_target(summary):
     assert summary["target_false_poses"] == 0
 
 
+@pytest.mark.slow
 def test_the_ransac_peer_is_measured_on_the_same_volumes(results, summary):
     peer = summary["ransac"]
     assert peer["detected_fraction"] == 1.0  # no gate: a line on every volume
@@ -112,6 +272,7 @@ def test_the_ransac_peer_is_measured_on_the_same_volumes(results, summary):
     assert sum(r.ransac is not None for r in results if r.has_instrument) == summary["instrument_volumes"]
 
 
+@pytest.mark.slow
 def test_pyramidal_volumes_are_reported_apart(results):
     by = summarize_by_field_of_view(results)
     assert set(by) == {"all", "box", "pyramidal"}
@@ -139,6 +300,7 @@ def _display_variants(lv):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason='measured 2026-12-18 on 5 volumes x 6 variants: found in one display and not the other 3 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range, anchor_B_phi20_roll330_crossed at 1.3 x spacing); up to 9.0 deg and 5.3 mm apart (pyr_rod_B_phi40, 20 % narrower range)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
@@ -162,6 +324,7 @@ def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     assert max(w[1] for w in worst) <= 0.3, max(worst, key=lambda w: w[1])
 
 
+@pytest.mark.slow
 def test_the_thesis_gate_stays_available_and_shows_the_difference(volumes, summary):
     """The thesis' fixed template and 0.85 (InstrumentModel(gate="thesis")) on the same volumes: the
     adaptive gate exists because this one rejects instruments imaged by another system."""

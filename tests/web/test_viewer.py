@@ -261,6 +261,7 @@ def test_page_reconnects_after_server_restart(page, test_volume):
         assert page.evaluate("window.echoguide.connects.volumes") == 2
 
 
+@pytest.mark.slow
 def test_live_simulation_renders_beating_heart(hub_server, page, shots_dir):
     from echoguide.web import SimulationFeed
 

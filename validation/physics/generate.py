@@ -102,7 +102,7 @@ class Scene:
     roll_deg: float = 0.0
     slab: bool = False  # tissue slab behind (deeper than) the instrument
     slab_depth_mm: float = 50.0
-    wall: str | None = None  # None, "crossed" (the shaft pierces it), "beside" (parallel, 4 mm off)
+    wall: str | None = None  # None, "crossed" (the shaft pierces it), "beside" (parallel, near face 3 mm from the rim)
     leaflet: bool = False  # a thin bright tissue sheet (hard negative)
     target: bool = False
     target_mm: tuple = (0.0, 0.0, 42.0)

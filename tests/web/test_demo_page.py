@@ -37,6 +37,7 @@ def live_demo():
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_demo_page_shows_the_beating_heart_with_overlays(live_demo, page, shots_dir):
     assert live_demo.get("url", "").startswith("http://127.0.0.1:")
     page.set_viewport_size({"width": 1280, "height": 820})

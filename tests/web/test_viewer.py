@@ -262,6 +262,7 @@ def test_page_reconnects_after_server_restart(page, test_volume):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_live_simulation_renders_beating_heart(hub_server, page, shots_dir):
     from echoguide.web import SimulationFeed
 

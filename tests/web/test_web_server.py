@@ -214,6 +214,7 @@ def test_bad_arguments(kw, exc):
         WebServer(object())
 
 
+@pytest.mark.realtime
 def test_module_entry_point_serves_the_simulation(capsys):
     from echoguide.web.__main__ import main
 

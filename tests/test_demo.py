@@ -71,29 +71,37 @@ def test_demo_tracks_volumes_from_an_openigtlink_sender():
     """A sender streams a simulated heart volume; the demo connects, tracks both objects, and stops.
 
     The sender repeats one volume, so every volume the trackers take (however many a loaded machine
-    lets them see) shows the same scene, and the found fraction does not depend on timing."""
+    lets them see) shows the same scene, and the found fraction does not depend on timing. Every
+    other message is a 2-D image, as PLUS sends B-mode slices: counted untrackable and skipped."""
+    import numpy as np
+
     from echoguide.sim import BeatingHeartScene
-    from echoguide.stream.codec import volume_to_image
+    from echoguide.stream.codec import ImageMessage, volume_to_image
     from echoguide.stream.transport import IgtlServer
 
     volume = BeatingHeartScene(bpm=60, seed=3, duration_s=30.0).simulate(0.2, 0).volume
+    slice_2d = np.zeros((1, 64, 64), np.uint8)
     stop = threading.Event()
     with IgtlServer("127.0.0.1", 0) as sender:
         def send():
             k = 0
             while not stop.is_set():
-                sender.broadcast(volume_to_image(volume.with_voxels(volume.voxels, timestamp_s=0.04 * k)))
+                if k % 2:
+                    sender.broadcast(ImageMessage(voxels=slice_2d, ijk_to_world=np.eye(4), device_name="Image",
+                                                  timestamp_s=0.04 * k))
+                else:
+                    sender.broadcast(volume_to_image(volume.with_voxels(volume.voxels, timestamp_s=0.04 * k)))
                 k += 1
                 stop.wait(0.04)
         th = threading.Thread(target=send, daemon=True)
         th.start()
         try:
             m = run_demo(source=f"igtl://127.0.0.1:{sender.port}", headless=True, duration_s=WAIT_S,
-                         until=lambda m: m["frames"] >= 20, print_metrics=False)
+                         until=lambda m: m["frames"] >= 20 and m["frames_untrackable"] >= 5, print_metrics=False)
         finally:
             stop.set()
             th.join(WAIT_S)
-    assert m["frames"] >= 20  # stopped on the condition, not on the bound
+    assert m["frames"] >= 20 and m["frames_untrackable"] >= 5  # stopped on the condition, not on the bound
     assert m["found_fraction"]["instrument"] > 0.8 and m["found_fraction"]["target"] > 0.8
     assert m["latency_ms_median"] is not None and m["imaging_delay_ms"] is None
     assert m["tip_error_rms_mm"] is None  # no robot in an outside source's images

@@ -111,7 +111,8 @@ def _line(m: dict, t_s: float) -> str:
     return (f"t {t_s:6.1f} s | volumes {m['frames']:5d} ({f(m.get('volume_rate_hz'), '.1f')}/s) | "
             f"acquisition->pose {f(m['latency_ms_median'], '.0f')} ms median, {f(m['latency_ms_p99'], '.0f')} p99"
             f" | received->pose {f(recv.get('median'), '.1f')} / {f(recv.get('p99'), '.1f')} ms"
-            f"{tip} | skipped {max(m['dropped_volumes'].values(), default=0)}")
+            f"{tip} | skipped {max(m['dropped_volumes'].values(), default=0)}"
+            + (f" | untrackable {m['frames_untrackable']}" if m.get("frames_untrackable") else ""))
 
 
 def _real_time_hint(m: dict) -> str | None:

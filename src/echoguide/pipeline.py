@@ -1188,6 +1188,7 @@ class RealtimeTracking(_ThreadedLoop):
         self._lock = threading.Lock()
         self._results: collections.deque = collections.deque(maxlen=max_results)
         self.frames = 0
+        self.frames_untrackable = 0  # received volumes the trackers cannot search (2-D, tiny, bad grey scale)
         self._perf0 = time.perf_counter()
         self._unix0 = time.time()
 
@@ -1208,9 +1209,17 @@ class RealtimeTracking(_ThreadedLoop):
         self._close_tracker_process()
 
     def _receive(self) -> None:
+        from echoguide.track.radon import tracking_problem
+
         for item in self.source.received_volumes():
             if self._stop.is_set():
                 break
+            problem = tracking_problem(item.volume)
+            if problem is not None:  # e.g. a 2-D B-mode image from PLUS: counted and skipped, never fatal
+                self.frames_untrackable += 1
+                (logger.warning if self.frames_untrackable == 1 else logger.debug)(
+                    "volume %d not tracked: %s", int(item.volume.frame_index), problem)
+                continue
             t = float(item.received_s) - self._perf0
             for slot in self._volumes.values():
                 slot.put((item.volume, t))
@@ -1259,14 +1268,19 @@ class RealtimeTracking(_ThreadedLoop):
     def metrics(self, *, settle_s: float = 0.0) -> dict:
         """Volume count, skipped volumes, receive-to-pose latency percentiles (ms), found fractions.
 
-        ``settle_s`` is accepted for symmetry with :meth:`RealtimeServo.metrics` (no robot: unused).
+        ``frames`` counts the volumes handed to the trackers; ``frames_untrackable`` the received ones
+        they cannot search (:func:`echoguide.track.tracking_problem`: 2-D images, volumes under 4 voxels
+        on an axis, grey scales with no 0-255 mapping) or that are no Volume at all (the source's
+        ``invalid``: int32, several components), which are skipped. ``settle_s`` is accepted for symmetry with :meth:`RealtimeServo.metrics` (no robot: unused).
         """
         with self._lock:
             results = list(self._results)
         lat = _percentiles([1e3 * (r[3] - r[2]) for r in results if r[4]])
         by = {name: _percentiles([1e3 * (r[3] - r[2]) for r in results if r[0] == name and r[4]])
               for name in ("instrument", "target")}
-        return {"frames": self.frames, "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
+        untrackable = self.frames_untrackable + int(getattr(self.source, "invalid", 0))  # + not even a Volume
+        return {"frames": self.frames, "frames_untrackable": untrackable,
+                "dropped_volumes": {k: v.overwritten for k, v in self._volumes.items()},
                 "latency_ms_median": lat["median"], "latency_ms_p99": lat["p99"], "receive_to_pose_ms": lat,
                 "latency_by_tracker_ms": by, "imaging_delay_ms": None, "found_fraction": _found_fractions(results),
                 "tip_error_rms_mm": None, "tracker_compute_ms": self._compute_percentiles()}

@@ -268,6 +268,8 @@ def record_source(source, path, *, n_frames: int | None = None, duration_s: floa
 
     itrack = ttrack = None
     if track:
+        from echoguide.track.radon import tracking_problem
+
         itrack, ttrack = _trackers()
     t0 = time.monotonic()
     interrupted = False
@@ -283,9 +285,13 @@ def record_source(source, path, *, n_frames: int | None = None, duration_s: floa
                 if item.transforms:
                     frame["transforms"] = {k: m.matrix.tolist() for k, m in item.transforms.items()}
             if track:
-                ip = itrack.update(vol)
-                tp = ttrack.update(vol, exclude=ip)
-                frame.update(pose_frame(ip, tp))
+                problem = tracking_problem(vol)
+                if problem is None:
+                    ip = itrack.update(vol)
+                    tp = ttrack.update(vol, exclude=ip)
+                    frame.update(pose_frame(ip, tp))
+                else:  # a 2-D slice or an unmappable grey scale: recorded, not tracked, and said so
+                    frame["not_tracked"] = problem
             rec.add(vol, frame)
             if progress is not None:
                 progress(len(rec))

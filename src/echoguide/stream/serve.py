@@ -25,6 +25,18 @@ with ``RTS_<type>`` (status 0; 1 for a type this server does not send).
 
 A sender that is faster than tracking loses stale volumes (counted), never
 the link; a misbehaving client is dropped without disturbing the others.
+
+Every IMAGE gets a STATUS. One echoguide cannot track gets a STATUS of its
+own, code 12 (``UNKNOWN_INSTRUCTION``: a request this server cannot carry
+out), error name ``UntrackableImage`` and the reason as its message, and no
+TRANSFORMs; the connection goes on as before. That covers 2-D images (PLUS
+streams B-mode slices as 1-slice images: they are refused, not tracked as
+degenerate volumes, since a line search needs depth on every axis), volumes
+under 4 voxels on an axis, scalar types or component counts a Volume does
+not hold (int8, int32, float64 with 3 components...), and grey scales the
+trackers cannot map to 0-255 (negative values). A tracker failing on a
+volume answers code 2 (``UNKNOWN_ERROR``) and is logged; the next volume is
+tracked again.
 """
 
 from __future__ import annotations
@@ -36,9 +48,9 @@ import time
 
 import numpy as np
 
-from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, ImageMessage, QueryMessage,
-                                    image_to_volume, volume_to_image)
-from echoguide.stream.sinks import pose_messages
+from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, ImageMessage, QueryMessage, StatusCode,
+                                    StatusMessage, image_to_volume, volume_to_image)
+from echoguide.stream.sinks import STATUS_DEVICE, pose_messages
 from echoguide.stream.transport import IgtlClient, IgtlServer, LatestSlot
 
 logger = logging.getLogger(__name__)
@@ -54,6 +66,8 @@ class ServeStats:
     volumes_tracked: int = 0
     volumes_dropped: int = 0
     invalid_images: int = 0
+    untrackable_images: int = 0
+    tracker_errors: int = 0
     instrument_found: int = 0
     target_found: int = 0
     replies: int = 0
@@ -64,6 +78,7 @@ class ServeStats:
         lat = self.latency_ms[-1000:]
         return {"volumes_received": self.volumes_received, "volumes_tracked": self.volumes_tracked,
                 "volumes_dropped": self.volumes_dropped, "invalid_images": self.invalid_images,
+                "untrackable_images": self.untrackable_images, "tracker_errors": self.tracker_errors,
                 "instrument_found": self.instrument_found, "target_found": self.target_found,
                 "replies": self.replies, "queries": self.queries,
                 "receive_to_reply_ms_median": round(float(np.median(lat)), 2) if lat else None,
@@ -96,13 +111,23 @@ class _Peer:
         self.thread.start()
 
     def _run(self):
+        from echoguide.track.radon import tracking_problem  # here: importing serve loads no numba
+
         srv = self.server
         while not self.slot.closed:
             item = self.slot.get(0.25)
             if item is None:
                 continue
             vol, t_rx, header_version = item
-            msgs = srv.track(vol, self.trackers, header_version=header_version)
+            problem = tracking_problem(vol)
+            if problem is not None:
+                msgs = [srv.untrackable(problem, vol.timestamp_s, header_version)]
+            else:
+                try:
+                    msgs = srv.track(vol, self.trackers, header_version=header_version)
+                except Exception as exc:  # noqa: BLE001 - a tracker's failure must not end this stream's replies
+                    logger.exception("tracking failed on a volume from %s", self.name)
+                    msgs = [srv.tracker_failed(exc, vol.timestamp_s, header_version)]
             self.last_messages = msgs
             for m in msgs:
                 self.reply(m)
@@ -190,6 +215,22 @@ class TrackingServer:
         return pose_messages(ip, tp, timestamp_s=volume.timestamp_s, coordinates=self.coordinates,
                              header_version=header_version, frame_index=volume.frame_index)
 
+    def untrackable(self, reason: str, timestamp_s: float, header_version: int = 1) -> StatusMessage:
+        """The STATUS answering an IMAGE echoguide cannot track (counted in ``untrackable_images``)."""
+        with self._lock:
+            self.stats.untrackable_images += 1
+        return StatusMessage(code=StatusCode.UNKNOWN_INSTRUCTION, error_name="UntrackableImage",
+                             status_message=f"not tracked: {reason}"[:1000], device_name=STATUS_DEVICE,
+                             timestamp_s=timestamp_s, header_version=header_version)
+
+    def tracker_failed(self, exc: BaseException, timestamp_s: float, header_version: int = 1) -> StatusMessage:
+        """The STATUS answering an IMAGE whose tracking raised (counted in ``tracker_errors``)."""
+        with self._lock:
+            self.stats.tracker_errors += 1
+        return StatusMessage(code=StatusCode.UNKNOWN_ERROR, error_name="TrackerError",
+                             status_message=f"tracking failed: {type(exc).__name__}: {exc}"[:1000],
+                             device_name=STATUS_DEVICE, timestamp_s=timestamp_s, header_version=header_version)
+
     def _replied(self, t_rx):
         with self._lock:
             self.stats.replies += 1
@@ -232,6 +273,7 @@ class TrackingServer:
             with self._lock:
                 self.stats.invalid_images += 1
             logger.warning("IMAGE %r from %s not usable: %s", msg.device_name, conn.peer, exc)
+            peer.reply(self.untrackable(str(exc), msg.timestamp_s, msg.header_version))
             return
         before = peer.slot.overwritten
         peer.slot.put((vol, t_rx, msg.header_version))

@@ -8,8 +8,8 @@ shaft for a string.
 """
 
 from echoguide.track.instrument import InstrumentModel, InstrumentPose, InstrumentTracker
-from echoguide.track.radon import RadonSampler, line_integral
+from echoguide.track.radon import RadonSampler, line_integral, tracking_problem
 from echoguide.track.target import TargetModel, TargetPose, TargetTracker
 
 __all__ = ["InstrumentModel", "InstrumentPose", "InstrumentTracker", "RadonSampler", "line_integral",
-           "TargetModel", "TargetPose", "TargetTracker"]
+           "TargetModel", "TargetPose", "TargetTracker", "tracking_problem"]

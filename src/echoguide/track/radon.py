@@ -18,7 +18,7 @@ import numpy as np
 from echoguide.track import _radon_kernels as _k
 from echoguide.volume import LINEAR, Volume
 
-__all__ = ["RadonSampler", "line_integral", "BACKENDS", "check_tracking_volume"]
+__all__ = ["RadonSampler", "line_integral", "BACKENDS", "check_tracking_volume", "tracking_problem"]
 
 BACKENDS = ("numba", "numpy")
 # Batches smaller than these run single-threaded (see _radon_kernels.segment_means_serial): a
@@ -89,6 +89,25 @@ def check_tracking_volume(volume) -> None:
         raise ValueError(f"volume.voxels must be uint8, uint16, int16 or float32, got {volume.voxels.dtype}")
     if min(volume.voxels.shape) < 4:
         raise ValueError(f"volume too small for tracking: shape {volume.voxels.shape}")
+
+
+def tracking_problem(volume) -> str | None:
+    """Why the trackers cannot search ``volume``, in one line, or None if they can.
+
+    The checks the trackers make at their boundary (type, at least 4 voxels on
+    every axis, a grey scale :func:`~echoguide.track.intensity.tracking_voxels`
+    can put on 0-255), without raising: a stream of images, some of them 2-D
+    or of another scalar type, can skip or answer the ones it cannot track.
+    """
+    from echoguide.track.intensity import tracking_voxels
+
+    try:
+        check_tracking_volume(volume)
+        if volume.voxels.dtype != np.uint8:
+            tracking_voxels(volume)
+    except (TypeError, ValueError) as exc:
+        return str(exc)
+    return None
 
 
 

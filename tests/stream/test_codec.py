@@ -138,6 +138,81 @@ def test_v2_reads_extended_header_size_from_field():
     np.testing.assert_array_equal(msg.matrix[:3, 3], [5, 6, 7])
 
 
+# Header version 2 STATUS without metadata, written field by field from the protocol's header document
+# (Documents/Protocol/header.md in github.com/openigtlink/OpenIGTLink, "Extended Header Fields" and
+# "Metadata Fields") and its STATUS document: the metadata starts with INDEX_COUNT (uint16), and
+# META_HEADER_SIZE, the "Length of Metadata Header", includes it, also with 0 entries -- the reference
+# library writes entries * 8 + 2 (igtlMessageBase.cxx, GetMetaDataHeaderSize) and always reads the
+# count (UnpackMetaData), so a message without it makes its Unpack read 2 bytes past the body.
+V2_STATUS_NO_METADATA = "".join([
+    "0002",                                          # V: header version 2
+    "535441545553" "000000000000",                   # TYPE "STATUS", NUL-padded to 12 bytes
+    "547261636b696e67537461747573" "000000000000",   # DEVICE_NAME "TrackingStatus", NUL-padded to 20
+    "00000003" "40000000",                           # TIME_STAMP: 3 s + 2**30 / 2**32 s = 3.25 s
+    "0000000000000040",                              # BODY_SIZE 64 = 12 (ext. header) + 50 (content) + 2
+    "e4804f800aadd388",                              # CRC-64/ECMA-182 of the 64 body bytes
+    "000c" "0002" "00000000" "00000005",             # EXT_HEADER_SIZE 12, META_HEADER_SIZE 2, META_SIZE 0,
+                                                     # MSG_ID 5
+    "0001" "0000000000000003",                       # STATUS: C = 1 (OK), SUB_CODE = 3
+    "4f4b" "000000000000000000000000000000000000",   # ERROR_NAME "OK", NUL-padded to 20 bytes
+    "696e737472756d656e743d747261636b696e67" "00",   # MESSAGE "instrument=tracking", NUL-terminated
+    "0000",                                          # metadata: INDEX_COUNT 0, no entries
+])
+
+
+def _v2_status_no_metadata():
+    return c.StatusMessage(code=1, subcode=3, error_name="OK", status_message="instrument=tracking",
+                           device_name="TrackingStatus", timestamp_s=3.25, header_version=2, message_id=5)
+
+
+def test_v2_status_without_metadata_matches_the_hand_written_spec_vector():
+    vector = bytes.fromhex(V2_STATUS_NO_METADATA)
+    assert len(vector) == 58 + 64
+    assert c.crc64(vector[58:]) == 0xE4804F800AADD388
+    assert c.encode(_v2_status_no_metadata()) == vector
+    back = c.decode(vector)
+    assert back == _v2_status_no_metadata() and dict(back.metadata) == {}
+
+
+@pytest.mark.parametrize("msg", [
+    c.TransformMessage(matrix=M, header_version=2), c.StringMessage(text="x", header_version=2),
+    c.QueryMessage(prefix="GET", data_type="STATUS", header_version=2),
+    c.QueryMessage(prefix="RTS", data_type="TRANSFORM", body=b"\x00", header_version=2),
+    c.EmptyMessage(data_type="TRANSFORM", header_version=2),
+], ids=lambda m: m.type_name)
+def test_v2_without_metadata_always_ends_with_the_entry_count(msg):
+    """META_HEADER_SIZE is 2 and the body ends with INDEX_COUNT 0, whatever the type (header.md)."""
+    b = c.encode(msg)
+    ext_size, meta_head, meta_body, _ = struct.unpack(">HHII", b[58:70])
+    content = b"".join(bytes(x) for x in msg._content())
+    assert (ext_size, meta_head, meta_body) == (12, 2, 0)
+    assert b[-2:] == b"\0\0" and c.decode_header(b).body_size == 12 + len(content) + 2
+    assert c.decode(b) == msg
+
+
+def test_v2_reads_a_metadata_header_without_entry_count_as_no_metadata():
+    """The layout echoguide wrote before (META_HEADER_SIZE 0, META_SIZE 0, nothing after the content)."""
+    vector = bytes.fromhex(V2_STATUS_NO_METADATA)
+    body = vector[58:60] + b"\0\0" + vector[62:-2]  # META_HEADER_SIZE 0 and the count removed
+    head = vector[:42] + struct.pack(">QQ", len(body), c.crc64(body))
+    assert c.decode(head + body) == _v2_status_no_metadata()
+
+
+@pytest.mark.parametrize("meta_head, meta_size, tail", [
+    (0, 3, b"abc"),                            # metadata values without a metadata header
+    (1, 0, b"\0"),                            # a metadata header too short for its count
+    (2, 0, b"\0\1"),                          # count 1, no room for its entry
+    (10, 0, b"\0\1" + struct.pack(">HHI", 2, 3, 0)),  # an entry whose key is not there
+    (2, 5, b"\0\0" + b"extra"),               # count 0 but metadata bytes declared
+])
+def test_v2_inconsistent_metadata_is_malformed(meta_head, meta_size, tail):
+    content = bytes.fromhex(V2_STATUS_NO_METADATA)[70:-2]
+    body = struct.pack(">HHII", 12, meta_head, meta_size, 0) + content + tail
+    head = struct.pack(">H12s20sIIQQ", 2, b"STATUS", b"S", 0, 0, len(body), c.crc64(body))
+    with pytest.raises(c.MalformedMessage):
+        c.decode(head + body)
+
+
 def test_v2_utf8_metadata_round_trip():
     msg = c.StatusMessage(code=1, device_name="S", header_version=2, metadata={"ключ": "värde", "a": ""})
     back = c.decode(c.encode(msg))

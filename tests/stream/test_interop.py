@@ -110,6 +110,39 @@ def test_golden_vectors_match_pyigtl_bytes():
     assert pyigtl.StringMessage("hello", timestamp=0, device_name="Cmd").pack() == bytes.fromhex(GOLDEN["string"][1])
 
 
+class _ContentOf(MessageBase):
+    """pyigtl's generic reading of any message: header, extended header and metadata; the content kept raw."""
+
+    def _unpack_content(self, content):
+        self.content = bytes(content)
+
+
+def test_pyigtl_reads_the_hand_written_v2_status_vector():
+    """pyigtl has no STATUS class; its MessageBase splits off the extended header and metadata by their sizes."""
+    from test_codec import V2_STATUS_NO_METADATA
+
+    vector = bytes.fromhex(V2_STATUS_NO_METADATA)
+    msg = _ContentOf()
+    msg.unpack(MessageBase.parse_header(vector[:58]), vector[58:])
+    assert (msg.header_version, msg.message_id, msg.metadata) == (2, 5, {})
+    assert msg.device_name == "TrackingStatus" and msg.timestamp == pytest.approx(3.25)
+    assert msg.content == vector[70:-2]  # the 50 STATUS bytes, without the 2-byte entry count
+
+
+def test_v2_without_metadata_is_byte_identical_to_pyigtl():
+    """pyigtl, written independently, also writes INDEX_COUNT 0 and META_HEADER_SIZE 2 for no metadata."""
+    p = pyigtl.StringMessage("hello Slicer", timestamp=1.0, device_name="Cmd")
+    p.header_version = 2
+    ours = c.StringMessage(text="hello Slicer", device_name="Cmd", timestamp_s=1.0, header_version=2)
+    assert c.encode(ours) == p.pack()
+    assert c.decode(p.pack()) == ours
+    t = pyigtl.TransformMessage(np.eye(4), timestamp=2.0, device_name="InstrumentToUS")
+    t.header_version = 2
+    assert c.encode(c.TransformMessage(matrix=np.eye(4), device_name="InstrumentToUS", timestamp_s=2.0,
+                                       header_version=2)) == t.pack()
+    assert _pyigtl_decode(t.pack()).metadata == {}
+
+
 def test_pyigtl_client_receives_live_poses_from_tracking_server():
     """pyigtl streams simulated volumes to the tracking server and receives TRANSFORMs back."""
     from echoguide.sim import BeatingHeartScene

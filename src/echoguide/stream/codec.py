@@ -14,13 +14,28 @@ The timestamp is seconds (u32) and a binary fraction of a second (u32,
 Header version 2 bodies start with an extended header (``size u16`` -- read
 from the field, at least 12 --, ``metadata header size u16``, ``metadata size
 u32``, ``message id u32``), then the content, then the metadata at the very
-end: ``count u16`` and per entry ``key size u16, value encoding u16, value size
-u32``, followed by the keys and values.
+end: the metadata header -- ``INDEX_COUNT u16`` and per entry ``key size u16,
+value encoding u16, value size u32`` -- followed by the keys and values.
+The metadata header size covers the 2-byte entry count, so a message without
+metadata still ends with ``00 00`` and declares a metadata header size of 2:
+the protocol's header document lists ``INDEX_COUNT`` as the first field of the
+metadata, and the reference library (``igtlMessageBase.cxx``:
+``GetMetaDataHeaderSize`` returns ``entries * 8 + 2``, ``PackMetaData``
+always writes the count, ``UnpackMetaData`` always reads it) writes and reads
+it unconditionally. That is the layout written here; on receipt, a metadata
+header size of 0 with a metadata size of 0 (no table at all, as echoguide
+wrote before) is read as no metadata too.
+
+A message may have a null body (no content: body size 0 in header version 1;
+in version 2 only the extended header and the metadata). The query document
+requires it as the answer to a ``GET_`` when no data is available; it
+decodes to :class:`EmptyMessage` for the types implemented here.
 
 Content formats implemented here: IMAGE (72-byte image header, then the voxels
 of the (sub)volume, i fastest), TRANSFORM (12 float32: the upper 3x4 matrix
 column by column), POSITION (position and quaternion ``ox oy oz w``), STATUS,
-STRING, and the query messages ``GET_``/``STT_``/``STP_``/``RTS_``. Any other
+STRING, the query messages ``GET_``/``STT_``/``STP_``/``RTS_``, and a null
+body of any type (:class:`EmptyMessage`). Any other
 type decodes to :class:`UnknownMessage` (raw body kept) and is skipped by
 :class:`MessageReader` without losing the framing.
 
@@ -72,7 +87,7 @@ __all__ = [
     "HEADER_SIZE", "IMAGE_HEADER_SIZE", "DEFAULT_PORT", "DEFAULT_MAX_BODY_BYTES", "SCALAR_TYPES",
     "IgtlError", "ProtocolError", "MessageTooLarge", "CrcError", "MalformedMessage",
     "StatusCode", "Header", "Message", "ImageMessage", "TransformMessage", "PositionMessage",
-    "StatusMessage", "StringMessage", "QueryMessage", "UnknownMessage",
+    "StatusMessage", "StringMessage", "QueryMessage", "EmptyMessage", "UnknownMessage",
     "encode", "encode_buffers", "decode", "decode_header", "decode_body", "MessageReader", "ReaderStats",
     "crc64", "volume_to_image", "image_to_volume", "LPS_FROM_RAS",
 ]
@@ -100,6 +115,7 @@ _HEADER = struct.Struct(">H12s20sIIQQ")
 _HEADER_NOCRC = struct.Struct(">H12s20sIIQ")
 _EXT = struct.Struct(">HHII")
 _META_ENTRY = struct.Struct(">HHI")
+_MAX_META_ENTRIES = (0xFFFF - 2) // _META_ENTRY.size
 _IMAGE = struct.Struct(">HBBBBHHH12fHHHHHH")
 _TRANSFORM = struct.Struct(">12f")
 _STATUS_HEAD = struct.Struct(">Hq20s")
@@ -263,8 +279,9 @@ def _freeze_metadata(metadata):
         if len(k.encode("utf-8")) > 0xFFFF:
             raise ValueError(f"metadata key {k[:20]!r}... is longer than 65535 bytes")
         out[k] = v
-    if len(out) > 0xFFFF:
-        raise ValueError("metadata has more than 65535 entries")
+    if len(out) > _MAX_META_ENTRIES:
+        raise ValueError(f"metadata has more than {_MAX_META_ENTRIES} entries (the metadata header size, "
+                         "2 + 8 per entry, is a u16)")
     return types.MappingProxyType(out)
 
 
@@ -624,6 +641,41 @@ class QueryMessage(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
+class EmptyMessage(Message):
+    """A message of type ``data_type`` with a null body: no content.
+
+    The protocol's query document: "If data is not available, a returned
+    message must be null body (data size = 0)" -- the reply to a
+    ``GET_<data_type>`` with nothing to return. In header version 1 the body
+    is empty; in version 2 it is the extended header and the metadata (an
+    empty table: 14 bytes), which is what the reference library writes for a
+    message without content. Decoding gives an EmptyMessage for any type this
+    codec implements (IMAGE, TRANSFORM, POSITION, STATUS, STRING) whose
+    content is empty.
+
+    Parameters
+    ----------
+    data_type : str
+        The wire type name, printable ASCII, at most 12 characters
+        (``"TRANSFORM"``); not a query type (``GET_...``).
+    """
+
+    data_type: str
+
+    def __post_init__(self):
+        super().__post_init__()
+        t = self.data_type
+        if not isinstance(t, str) or not 1 <= len(t) <= 12 or not all(0x21 <= ord(ch) <= 0x7E for ch in t):
+            raise ValueError(f"data_type must be 1 to 12 printable ASCII characters, got {t!r}")
+        if t[:3] in _QUERY_PREFIXES and t[3:4] == "_":
+            raise ValueError(f"data_type {t!r} is a query type; use QueryMessage")
+
+    @property
+    def type_name(self) -> str:
+        return self.data_type
+
+
+@dataclass(frozen=True, kw_only=True)
 class UnknownMessage(Message):
     """A message of a type this codec does not implement; ``body`` is its content, raw."""
 
@@ -685,8 +737,11 @@ def encode(message: Message) -> bytes:
 
 
 def _pack_metadata(metadata):
-    if not metadata:
-        return b"", b""
+    """The metadata header (entry count, then one entry per key) and the keys and values.
+
+    The count is written even for no entries (the header is then ``00 00``), as
+    the reference library writes and expects it (see the module docstring).
+    """
     entries, values = [struct.pack(">H", len(metadata))], []
     for key, value in metadata.items():
         k = key.encode("utf-8")
@@ -767,6 +822,12 @@ def decode_body(header: Header, body, *, accept_zero_crc=False, verify_crc=True)
 
 
 def _split_v2(mv):
+    """Content, message id and metadata of a header-version-2 body.
+
+    Reads both layouts of "no metadata": a metadata header of 2 bytes holding
+    the count 0 (the reference library's) and no metadata header at all
+    (metadata header size 0 and metadata size 0).
+    """
     n = len(mv)
     if n < EXT_HEADER_SIZE:
         raise MalformedMessage(f"header version 2 body of {n} bytes has no room for the extended header")
@@ -817,6 +878,8 @@ def _resolve_data_type(name):
 
 
 def _decode_content(type_name, c, common):
+    if not len(c) and type_name in _DECODERS:  # a null body: the answer to a GET_ with nothing to return
+        return EmptyMessage(data_type=type_name, **common)
     if type_name == "IMAGE":
         return _decode_image(c, common)
     if type_name == "TRANSFORM":

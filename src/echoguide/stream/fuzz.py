@@ -46,7 +46,9 @@ def seed_corpus() -> list:
             c.QueryMessage(prefix="GET", data_type="TRANSFORM", **kw),
             c.QueryMessage(prefix="RTS", data_type="TDATA", body=b"\x01", **kw),
             c.UnknownMessage(wire_type="OTHER", body=b"abc", **kw),
+            c.EmptyMessage(data_type="TRANSFORM", **kw),
         ]
+    msgs.append(c.StatusMessage(code=1, status_message="ok", header_version=2))  # v2, empty metadata table
     return [c.encode(msg) for msg in msgs]
 
 

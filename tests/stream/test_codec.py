@@ -213,6 +213,49 @@ def test_v2_inconsistent_metadata_is_malformed(meta_head, meta_size, tail):
         c.decode(head + body)
 
 
+# A null body (the protocol's query document: "If data is not available, a returned message must be null
+# body (data size = 0)"), header version 1: the 58-byte header alone, BODY_SIZE 0 and the CRC of no bytes, 0.
+V1_NULL_TRANSFORM = "".join([
+    "0001",                                          # V: header version 1
+    "5452414e53464f524d000000",                      # TYPE "TRANSFORM", NUL-padded to 12 bytes
+    "546f6f6c" "00000000000000000000000000000000",   # DEVICE_NAME "Tool", NUL-padded to 20 bytes
+    "0000000000000000",                              # TIME_STAMP 0: unused
+    "0000000000000000",                              # BODY_SIZE 0
+    "0000000000000000",                              # CRC-64 of an empty body
+])
+
+
+def test_null_body_v1_hand_written_vector():
+    vector = bytes.fromhex(V1_NULL_TRANSFORM)
+    msg = c.EmptyMessage(data_type="TRANSFORM", device_name="Tool")
+    assert len(vector) == 58 and c.encode(msg) == vector
+    assert c.decode(vector) == msg
+
+
+def test_null_body_v2_is_the_extended_header_and_an_empty_metadata_table():
+    """The content size is BODY_SIZE - (EXT_HEADER_SIZE + metadata) = 0 (header.md, "Body size")."""
+    msg = c.EmptyMessage(data_type="STATUS", device_name="TrackingStatus", header_version=2, message_id=9)
+    b = c.encode(msg)
+    assert b[58:] == struct.pack(">HHII", 12, 2, 0, 9) + b"\0\0"
+    assert c.decode_header(b).body_size == 14 and c.decode(b) == msg
+
+
+@pytest.mark.parametrize("type_name", ["IMAGE", "TRANSFORM", "POSITION", "STATUS", "STRING"])
+@pytest.mark.parametrize("version", [1, 2])
+def test_every_implemented_type_with_no_content_decodes_to_a_null_body(type_name, version):
+    msg = c.EmptyMessage(data_type=type_name, device_name="D", timestamp_s=1.5, header_version=version)
+    back = c.decode(c.encode(msg))
+    assert isinstance(back, c.EmptyMessage) and back == msg and back.type_name == type_name
+    reader = c.MessageReader()
+    assert reader.feed(c.encode(msg)) == [msg] and reader.stats.malformed == 0
+
+
+@pytest.mark.parametrize("bad", ["", "GET_STATUS", "STP_IMAGE", "A" * 13, "TRANS FORM", "TRANSFORM\0"])
+def test_null_body_type_name_validated(bad):
+    with pytest.raises(ValueError):
+        c.EmptyMessage(data_type=bad)
+
+
 def test_v2_utf8_metadata_round_trip():
     msg = c.StatusMessage(code=1, device_name="S", header_version=2, metadata={"ключ": "värde", "a": ""})
     back = c.decode(c.encode(msg))

@@ -8,20 +8,13 @@ listen (default)
     worker thread fed through a newest-value slot; each IMAGE it sends is
     answered on the same connection with the ``InstrumentToUS`` and
     ``TargetToUS`` TRANSFORMs and a ``TrackingStatus`` STATUS
-    (:mod:`echoguide.stream.sinks`). ``GET_TRANSFORM`` (also ``GET_TRANS``)
-    and ``GET_STATUS`` are answered with the newest ones.
+    (:mod:`echoguide.stream.sinks`).
 connect (``source="igtl://HOST:PORT"``)
     The same, as a client of a sender, reconnecting with backoff.
 playback (``source="FILE.seq.nrrd"``)
     Volumes come from the recording (at its rate); the server broadcasts
     each IMAGE (``Image``) and its poses to every connected client, e.g.
     3D Slicer.
-
-Every connection receives TRANSFORMs and STATUS (and, in playback, IMAGEs)
-from the start. ``STP_TRANSFORM`` / ``STP_STATUS`` / ``STP_IMAGE`` (also
-``STP_TDATA`` for the transforms) stop that kind of message to that
-connection and ``STT_`` of the same type starts it again; each is answered
-with ``RTS_<type>`` (status 0; 1 for a type this server does not send).
 
 A sender that is faster than tracking loses stale volumes (counted), never
 the link; a misbehaving client is dropped without disturbing the others.
@@ -37,6 +30,32 @@ not hold (int8, int32, float64 with 3 components...), and grey scales the
 trackers cannot map to 0-255 (negative values). A tracker failing on a
 volume answers code 2 (``UNKNOWN_ERROR``) and is logged; the next volume is
 tracked again.
+
+Queries
+-------
+As the protocol's query document (``Documents/Protocol/query.md`` of the
+reference library) has it. ``GET_<type>`` is answered with the newest
+message(s) of that type sent on that stream -- with the query's device name
+only that device's, without one all of them -- and, when there is none
+(before the first IMAGE, an unknown device name, ``GET_POSITION``,
+``GET_IMAGE`` in listen and connect modes, any other type), with one message
+of that type with a null body (:class:`~echoguide.stream.codec.EmptyMessage`)
+and the query's device name: "If data is not available, a returned message
+must be null body (data size = 0)".
+``GET_TRANSFOR`` and ``GET_TRANS`` both mean TRANSFORM.
+
+Every connection receives TRANSFORMs and STATUS (and, in playback, IMAGEs)
+from the start. ``STP_TRANSFORM`` / ``STP_STATUS`` / ``STP_IMAGE`` stop
+that type to that connection -- with a device name (``InstrumentToUS``,
+``TargetToUS``, ``TrackingStatus``, ``Image``) only that device -- and
+``STT_`` starts it again the same way. ``STT_TDATA`` / ``STP_TDATA`` are
+accepted as the same control of the TRANSFORMs: this server sends no TDATA
+messages; its poses stream as TRANSFORMs, one per device and volume (the
+STT_TDATA resolution and coordinate name are ignored). Each is answered
+with ``RTS_<type>`` with the query's device name and header version, body
+status 0, or 1 for a type (or device) this server does not stream.
+
+Replies to queries have the query's header version.
 """
 
 from __future__ import annotations
@@ -48,9 +67,9 @@ import time
 
 import numpy as np
 
-from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, ImageMessage, QueryMessage, StatusCode,
-                                    StatusMessage, image_to_volume, volume_to_image)
-from echoguide.stream.sinks import STATUS_DEVICE, pose_messages
+from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, EmptyMessage, ImageMessage, QueryMessage,
+                                    StatusCode, StatusMessage, image_to_volume, volume_to_image)
+from echoguide.stream.sinks import INSTRUMENT_DEVICE, STATUS_DEVICE, TARGET_DEVICE, pose_messages
 from echoguide.stream.transport import IgtlClient, IgtlServer, LatestSlot
 
 logger = logging.getLogger(__name__)
@@ -93,7 +112,51 @@ def _default_trackers():
 
 
 _STREAMED = {"TRANSFORM": "TRANSFORM", "TDATA": "TRANSFORM", "STATUS": "STATUS", "IMAGE": "IMAGE"}
-"""Data types an ``STT_``/``STP_`` may name -> the message type it starts or stops."""
+"""Data types an ``STT_``/``STP_`` may name -> the message type it starts or stops.
+
+``TDATA`` is an alias of ``TRANSFORM``: this server never sends TDATA; the
+poses it would carry stream as one TRANSFORM per tracked device and volume.
+"""
+
+IMAGE_DEVICE = "Image"
+"""Device name of the IMAGEs a playback server broadcasts."""
+
+_DEVICES = {"TRANSFORM": (INSTRUMENT_DEVICE, TARGET_DEVICE), "STATUS": (STATUS_DEVICE,), "IMAGE": (IMAGE_DEVICE,)}
+"""Device names this server sends, per streamed message type."""
+
+
+class _Flow:
+    """Which devices of one streamed message type a connection receives, after its ``STT_``/``STP_``.
+
+    Everything streams until stopped. An ``STP_`` without a device name stops
+    every device of the type, one with a name stops that device; ``STT_``
+    likewise starts them again (an ``STT_`` naming one device after an
+    unnamed ``STP_`` starts only that one).
+    """
+
+    def __init__(self):
+        self.default_on = True
+        self.exceptions: set = set()  # devices whose state differs from default_on
+
+    def set(self, device: str, on: bool) -> None:
+        """Start (``on``) or stop ``device``; ``""`` means every device."""
+        if not device:
+            self.default_on, self.exceptions = on, set()
+        elif on == self.default_on:
+            self.exceptions.discard(device)
+        else:
+            self.exceptions.add(device)
+
+    def allows(self, device: str) -> bool:
+        return self.default_on != (device in self.exceptions)
+
+
+def _in_version(message, header_version):
+    """``message`` with the header version of the query it answers (metadata kept only in version 2)."""
+    if message.header_version == header_version:
+        return message
+    return dataclasses.replace(message, header_version=header_version,
+                               metadata=message.metadata if header_version == 2 else {})
 
 
 class _Peer:
@@ -173,7 +236,7 @@ class TrackingServer:
         self.stats = ServeStats()
         self._lock = threading.Lock()
         self._peers: dict = {}
-        self._muted: dict = {}  # connection -> set of message types it asked to stop (STP_)
+        self._flows: dict = {}  # connection key -> {message type: _Flow} (STT_/STP_)
         self._stop = threading.Event()
         self._playback = None
         self.source = source
@@ -192,7 +255,8 @@ class TrackingServer:
                                            max_clients=max_clients, **kw)
             else:
                 self.mode = "connect"
-                self.endpoint = IgtlClient(h, p, on_message=self._on_message, **kw)
+                self.endpoint = IgtlClient(h, p, on_message=self._on_message, on_disconnect=self._on_disconnect,
+                                           **kw)
         else:
             from echoguide.stream.sources import open_source
 
@@ -237,21 +301,26 @@ class TrackingServer:
             self.stats.latency_ms.append(1e3 * (time.perf_counter() - t_rx))
             del self.stats.latency_ms[:-5000]
 
+    def _key(self, conn):
+        """Whose trackers and STT_/STP_ state a connection uses: its own, or in connect mode the one sender's."""
+        return "client" if self.mode == "connect" else conn
+
     def _peer_for(self, conn):
-        key = "client" if self.mode == "connect" else conn
+        key = self._key(conn)
         with self._lock:
             peer = self._peers.get(key)
             if peer is None and not self._stop.is_set():
                 post = self.endpoint.post if self.mode == "connect" else conn.post
-                peer = self._peers[key] = _Peer(self, lambda m: self._send(conn, m, post), conn.peer)
+                peer = self._peers[key] = _Peer(self, lambda m: self._send(key, m, post), conn.peer)
             return peer
 
-    def _send(self, conn, message, post=None) -> None:
-        """Post ``message`` on ``conn`` unless it asked (STP_) not to receive its type."""
+    def _send(self, key, message, post) -> None:
+        """``post(message)`` unless connection ``key`` stopped (STP_) that type, or that device of it."""
         with self._lock:
-            muted = message.TYPE in self._muted.get(conn, ())
-        if not muted:
-            (post or conn.post)(message)
+            flow = self._flows.get(key, {}).get(message.type_name)
+            allowed = flow is None or flow.allows(message.device_name)
+        if allowed:
+            post(message)
 
     def _on_message(self, conn, msg):
         if isinstance(msg, QueryMessage):
@@ -285,30 +354,73 @@ class TrackingServer:
         with self._lock:
             self.stats.queries += 1
         if msg.prefix in ("STT", "STP"):
-            kind = _STREAMED.get(msg.data_type)
-            ok = kind is not None and (kind != "IMAGE" or self.mode == "playback")
-            if ok:
-                with self._lock:
-                    muted = self._muted.setdefault(conn, set())
-                    (muted.add if msg.prefix == "STP" else muted.discard)(kind)
-            conn.post(QueryMessage(device_name=msg.device_name, prefix="RTS", data_type=msg.data_type,
-                                   body=b"\x00" if ok else b"\x01"))
-            return
-        if msg.prefix != "GET":
-            return
-        key = "client" if self.mode == "connect" else conn
-        with self._lock:
-            peer = self._peers.get(key)
-        last = peer.last_messages if peer is not None else []
-        wanted = {"TRANSFORM": "TRANSFORM", "STATUS": "STATUS"}.get(msg.data_type)
-        for m in last:
-            if m.TYPE == wanted and (not msg.device_name or msg.device_name == m.device_name):
+            conn.post(self._control_flow(self._key(conn), msg))
+        elif msg.prefix == "GET":
+            for m in self.query_replies(self._latest(conn), msg):
                 conn.post(m)
 
-    def _on_disconnect(self, conn):
+    def _control_flow(self, key, msg) -> QueryMessage:
+        """Apply an ``STT_``/``STP_`` for connection ``key``; return its ``RTS_`` (0 done, 1 not streamed here).
+
+        The RTS_ has the query's device name ("the same name as the query
+        message", the protocol's query document) and header version.
+        """
+        kind = _STREAMED.get(msg.data_type)
+        ok = (kind is not None and (kind != "IMAGE" or self.mode == "playback")
+              and (not msg.device_name or msg.device_name in _DEVICES[kind]))
+        if ok:
+            with self._lock:
+                self._flows.setdefault(key, {}).setdefault(kind, _Flow()).set(msg.device_name, msg.prefix == "STT")
+        return QueryMessage(device_name=msg.device_name, prefix="RTS", data_type=msg.data_type,
+                            body=b"\x00" if ok else b"\x01", header_version=msg.header_version)
+
+    def _latest(self, conn) -> list:
+        """The newest messages sent to ``conn``'s stream (the replies to its newest tracked volume)."""
         with self._lock:
-            peer = self._peers.pop(conn, None)
-            self._muted.pop(conn, None)
+            peer = self._peers.get(self._key(conn))
+        return list(peer.last_messages) if peer is not None else []
+
+    @staticmethod
+    def query_replies(latest, query) -> list:
+        """The reply to a ``GET_``: the newest messages of its type (and device name, if it has one).
+
+        Per the protocol's query document, the receiver of a ``GET_<datatype>``
+        "must return a message with type <datatype> and the same name as the
+        query message", a query without a device name "requests any available
+        data", and "if data is not available, a returned message must be null
+        body (data size = 0)": one :class:`EmptyMessage` of the type, with the
+        query's device name. Replies have the query's header version.
+
+        Parameters
+        ----------
+        latest : list of Message
+            The newest messages available to the querying connection.
+        query : QueryMessage
+            A ``GET_`` query.
+
+        Returns
+        -------
+        list of Message
+            Empty only for a data type no message can be named after: one
+            that is itself a query name (``GET_GET_X``) or longer than the
+            12-character type field.
+        """
+        found = [m for m in latest if m.type_name == query.data_type
+                 and (not query.device_name or m.device_name == query.device_name)]
+        if found:
+            return [_in_version(m, query.header_version) for m in found]
+        try:
+            return [EmptyMessage(data_type=query.data_type, device_name=query.device_name,
+                                 header_version=query.header_version)]
+        except ValueError:
+            logger.warning("GET_%s: no message type can carry that name; not answered", query.data_type)
+            return []
+
+    def _on_disconnect(self, conn):
+        key = self._key(conn)
+        with self._lock:
+            self._flows.pop(key, None)  # a new connection (or reconnection) starts with everything streaming
+            peer = self._peers.pop(key, None) if key is conn else None
         if peer is not None:
             threading.Thread(target=peer.close, daemon=True).start()
 
@@ -340,11 +452,11 @@ class TrackingServer:
             t_rx = time.perf_counter()
             with self._lock:
                 self.stats.volumes_received += 1
-            image = volume_to_image(vol, device_name="Image", coordinates=self.coordinates)
+            image = volume_to_image(vol, device_name=IMAGE_DEVICE, coordinates=self.coordinates)
             msgs = self.track(vol, trackers)
             for conn in self.endpoint.connections:
                 for m in [image, *msgs]:
-                    self._send(conn, m)
+                    self._send(conn, m, conn.post)
             self._replied(t_rx)
             if max_volumes is not None and self.stats.volumes_tracked >= max_volumes:
                 break

@@ -241,8 +241,8 @@ def test_cli_serve_playback_and_record_errors(tmp_path, capsys):
 
     path = tmp_path / "p.seq.nrrd"
     io.write_sequence(path, _volumes(2, shape=(THESIS_PROBE.shape_xyz[2], 8, 16)))
-    assert main(["serve", "--port", "0", "--source", str(path), "--fast", "--max-volumes", "2", "--json",
-                 "--quiet"]) == 0
+    assert main(["serve", "--port", "0", "--source", str(path), "--fast", "--no-wait-client", "--max-volumes", "2",
+                 "--json", "--quiet"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert json.loads(out[-1])["volumes_tracked"] == 2
     assert main(["record", "--source", "igtl://127.0.0.1:0?listen", "--out", str(tmp_path / "bad.nrrd")]) == 2

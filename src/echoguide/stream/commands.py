@@ -58,13 +58,16 @@ def _cmd_serve(args) -> int:
 
     _logging(args.quiet)
     server = TrackingServer(args.host, args.port, source=args.source, coordinates=args.coordinates,
-                            realtime=not args.fast, max_body_bytes=int(args.max_body_mb * 2**20),
+                            realtime=not args.fast, wait_client=args.wait_client, loop=args.loop,
+                            max_body_bytes=int(args.max_body_mb * 2**20),
                             accept_zero_crc=args.accept_zero_crc, max_clients=args.max_clients)
     if server.mode == "connect":
         print(f"echoguide serve: connecting to {args.source} (reconnecting with backoff)", flush=True)
     else:
-        print(f"echoguide serve: listening on {server.host}:{server.port}"
-              + (f", playing {args.source}" if server.mode == "playback" else ""), flush=True)
+        playing = ""
+        if server.mode == "playback":
+            playing = f", playing {args.source}" + (" once a client is connected" if args.wait_client else "")
+        print(f"echoguide serve: listening on {server.host}:{server.port}{playing}", flush=True)
     stats = server.run(max_volumes=args.max_volumes, duration_s=args.seconds)
     result = stats.as_dict()
     print(json.dumps(result) if args.json else "echoguide serve: " + json.dumps(result, indent=2), flush=True)
@@ -105,7 +108,8 @@ def add_commands(subparsers) -> None:
         description="Listen for OpenIGTLink senders (PLUS, a scanner, pyigtl) and answer each IMAGE with the "
                     "InstrumentToUS and TargetToUS TRANSFORMs and a TrackingStatus STATUS. --source igtl://HOST:PORT "
                     "connects out to a sender instead; --source FILE.seq.nrrd plays a recording back and "
-                    "broadcasts its IMAGEs and poses to every connected client (e.g. 3D Slicer).")
+                    "broadcasts its IMAGEs and poses to every connected client (e.g. 3D Slicer), stamped with "
+                    "absolute times. GET_, STT_ and STP_ queries are answered in every mode.")
     s.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1; 0.0.0.0 exposes "
                                                         "the server to the network)")
     s.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"listen port (default {DEFAULT_PORT}; 0: any)")
@@ -122,6 +126,9 @@ def add_commands(subparsers) -> None:
     s.add_argument("--accept-zero-crc", action="store_true",
                    help="accept messages whose CRC field is 0 (senders that do not compute it)")
     s.add_argument("--fast", action="store_true", help="playback: as fast as possible instead of the recorded rate")
+    s.add_argument("--wait-client", action=argparse.BooleanOptionalAction, default=True,
+                   help="playback: start playing when a first client connects (default; --no-wait-client: at once)")
+    s.add_argument("--loop", action="store_true", help="playback: start over at the end instead of exiting")
     s.add_argument("--json", action="store_true", help="print the final statistics as one JSON line")
     s.add_argument("--quiet", action="store_true", help="log warnings only")
     s.set_defaults(func=_cmd_serve)

@@ -14,7 +14,15 @@ connect (``source="igtl://HOST:PORT"``)
 playback (``source="FILE.seq.nrrd"``)
     Volumes come from the recording (at its rate); the server broadcasts
     each IMAGE (``Image``) and its poses to every connected client, e.g.
-    3D Slicer.
+    3D Slicer. It starts once a first client is connected (``wait_client``,
+    default on; ``serve --no-wait-client`` starts at once) and stamps the
+    messages with absolute times: the first frame with the time it is played,
+    the others at their recorded offsets from it (a recording's own times
+    start near 0, which OpenIGTLink reads as "unused"). With ``loop`` it
+    starts over at the end, the times going on increasing; without, it
+    returns once the last frame's messages were sent. Clients' queries are
+    answered (``GET_IMAGE`` with the newest IMAGE played); IMAGEs clients
+    send are not tracked.
 
 A sender that is faster than tracking loses stale volumes (counted), never
 the link; a misbehaving client is dropped without disturbing the others.
@@ -219,6 +227,12 @@ class TrackingServer:
         their own coordinate field (``image_to_volume(coordinates="header")``).
     realtime : bool
         Playback pacing (recordings only).
+    wait_client : bool
+        Playback: start playing only once a first client is connected
+        (default True), so that it receives the recording from its first frame.
+    loop : bool
+        Playback: start over at the end (default False: :meth:`run` returns
+        once the last frame was sent).
     tracker_factory : callable() -> (instrument_tracker, target_tracker), optional
         Default: the anchor-driver instrument model and the X target.
     max_body_bytes, accept_zero_crc, stall_timeout_s, max_clients
@@ -226,8 +240,8 @@ class TrackingServer:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, source: str | None = None,
-                 coordinates: str = "ras", realtime: bool = True, tracker_factory=None,
-                 max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, accept_zero_crc: bool = False,
+                 coordinates: str = "ras", realtime: bool = True, wait_client: bool = True, loop: bool = False,
+                 tracker_factory=None, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, accept_zero_crc: bool = False,
                  stall_timeout_s: float = 5.0, max_clients: int = 8):
         if coordinates not in ("ras", "lps"):
             raise ValueError(f"coordinates must be 'ras' or 'lps', got {coordinates!r}")
@@ -239,6 +253,10 @@ class TrackingServer:
         self._flows: dict = {}  # connection key -> {message type: _Flow} (STT_/STP_)
         self._stop = threading.Event()
         self._playback = None
+        self._played: list = []  # playback: the newest frame's IMAGE and replies, for GET_
+        self._client_seen = threading.Event()
+        self.waiting_for_client = threading.Event()  # set while playback waits for its first client
+        self.wait_client = bool(wait_client)
         self.source = source
         kw = dict(max_body_bytes=max_body_bytes, accept_zero_crc=accept_zero_crc, stall_timeout_s=stall_timeout_s)
         if source is None:
@@ -261,8 +279,10 @@ class TrackingServer:
             from echoguide.stream.sources import open_source
 
             self.mode = "playback"
-            self._playback = open_source(source, realtime=realtime)
-            self.endpoint = IgtlServer(host, port, max_clients=max_clients, **kw)
+            self._playback = open_source(source, realtime=realtime, loop=loop)
+            self.endpoint = IgtlServer(host, port, on_message=self._on_message, on_disconnect=self._on_disconnect,
+                                       on_connect=lambda conn: self._client_seen.set(), max_clients=max_clients,
+                                       **kw)
         self.port = self.endpoint.port
         self.host = getattr(self.endpoint, "host", host)
 
@@ -326,7 +346,7 @@ class TrackingServer:
         if isinstance(msg, QueryMessage):
             self._answer_query(conn, msg)
             return
-        if not isinstance(msg, ImageMessage):
+        if not isinstance(msg, ImageMessage) or self.mode == "playback":  # playback tracks its recording only
             return
         t_rx = conn.last_bytes_s or time.perf_counter()
         peer = self._peer_for(conn)
@@ -375,8 +395,10 @@ class TrackingServer:
                             body=b"\x00" if ok else b"\x01", header_version=msg.header_version)
 
     def _latest(self, conn) -> list:
-        """The newest messages sent to ``conn``'s stream (the replies to its newest tracked volume)."""
+        """The newest messages of ``conn``'s stream: the replies to its newest volume, or the newest played frame."""
         with self._lock:
+            if self.mode == "playback":
+                return list(self._played)
             peer = self._peers.get(self._key(conn))
         return list(peer.last_messages) if peer is not None else []
 
@@ -444,24 +466,49 @@ class TrackingServer:
         return self.stats
 
     def _run_playback(self, max_volumes, duration_s, t0):
+        if self.wait_client and not self._wait_first_client(duration_s, t0):
+            return
         trackers = self.tracker_factory()
+        epoch = None
         for frame in self._playback:
             if self._stop.is_set():
                 break
-            vol = frame.volume
-            t_rx = time.perf_counter()
-            with self._lock:
-                self.stats.volumes_received += 1
-            image = volume_to_image(vol, device_name=IMAGE_DEVICE, coordinates=self.coordinates)
-            msgs = self.track(vol, trackers)
-            for conn in self.endpoint.connections:
-                for m in [image, *msgs]:
-                    self._send(conn, m, conn.post)
-            self._replied(t_rx)
+            if epoch is None:  # absolute time: the recording's first frame is stamped now
+                epoch = time.time() - float(frame.volume.timestamp_s)
+            vol = frame.volume.with_voxels(frame.volume.voxels, timestamp_s=epoch + frame.volume.timestamp_s)
+            self._play(vol, trackers)
             if max_volumes is not None and self.stats.volumes_tracked >= max_volumes:
                 break
             if duration_s is not None and time.monotonic() - t0 >= duration_s:
                 break
+        for conn in self.endpoint.connections:  # what was played reaches the clients before they are closed
+            conn.flush(5.0)
+
+    def _wait_first_client(self, duration_s, t0) -> bool:
+        """Wait until a client connects; False when stopped or ``duration_s`` ran out first."""
+        logger.info("playback: waiting for a first client on %s:%d", self.host, self.port)
+        self.waiting_for_client.set()
+        try:
+            while not self._client_seen.wait(0.1):
+                if self._stop.is_set() or (duration_s is not None and time.monotonic() - t0 >= duration_s):
+                    return False
+            return not self._stop.is_set()
+        finally:
+            self.waiting_for_client.clear()
+
+    def _play(self, vol, trackers) -> None:
+        """Track one recorded volume and broadcast its IMAGE and replies (honouring each client's STP_)."""
+        t_rx = time.perf_counter()
+        with self._lock:
+            self.stats.volumes_received += 1
+        image = volume_to_image(vol, device_name=IMAGE_DEVICE, coordinates=self.coordinates)
+        msgs = [image, *self.track(vol, trackers)]
+        with self._lock:
+            self._played = msgs
+        for conn in self.endpoint.connections:
+            for m in msgs:
+                self._send(conn, m, conn.post)
+        self._replied(t_rx)
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (thread-safe)."""

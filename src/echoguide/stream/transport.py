@@ -130,6 +130,7 @@ class Connection:
         self._send_lock = threading.Lock()
         self._out_cond = threading.Condition()
         self._outbox: collections.OrderedDict = collections.OrderedDict()
+        self._sending = False  # the send loop holds a message taken from the outbox
         self._closed = threading.Event()
         self.last_bytes_s = 0.0
         self._close_lock = threading.Lock()
@@ -191,7 +192,22 @@ class Connection:
                 self._outbox.popitem(last=False)
                 self.stats.outbox_replaced += 1
             self._outbox[key] = buffers
-            self._out_cond.notify()
+            self._out_cond.notify_all()  # the send loop, and any flush() waiting
+
+    def flush(self, timeout: float) -> bool:
+        """Wait (bounded by ``timeout`` seconds) until every posted message was handed to the kernel.
+
+        Returns True when the outbox is empty and nothing is being sent, False
+        on timeout or when the connection closed first.
+        """
+        deadline = time.monotonic() + float(timeout)
+        with self._out_cond:
+            while self._outbox or self._sending:
+                left = deadline - time.monotonic()
+                if self.closed or left <= 0:
+                    return False
+                self._out_cond.wait(min(left, _POLL_S))
+        return not self.closed
 
     def _send_loop(self):
         while not self.closed:
@@ -200,10 +216,15 @@ class Connection:
                     self._out_cond.wait(_POLL_S)
                     continue
                 _, buffers = self._outbox.popitem(last=False)
+                self._sending = True
             try:
                 self.send(buffers)
             except ConnectionError:
                 return
+            finally:
+                with self._out_cond:
+                    self._sending = False
+                    self._out_cond.notify_all()
 
     # -------------------------------------------------------------- receiving
     def _receive_loop(self):

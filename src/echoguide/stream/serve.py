@@ -42,9 +42,10 @@ tracked again.
 Queries
 -------
 As the protocol's query document (``Documents/Protocol/query.md`` of the
-reference library) has it. ``GET_<type>`` is answered with the newest
-message(s) of that type sent on that stream -- with the query's device name
-only that device's, without one all of them -- and, when there is none
+reference library) has it. ``GET_<type>`` is answered with the message(s)
+of that type among the replies to the stream's newest volume (in playback:
+the newest frame's IMAGE and replies) -- with the query's device name only
+that device's, without one all of them -- and, when there is none
 (before the first IMAGE, an unknown device name, ``GET_POSITION``,
 ``GET_IMAGE`` in listen and connect modes, any other type), with one message
 of that type with a null body (:class:`~echoguide.stream.codec.EmptyMessage`)
@@ -362,7 +363,9 @@ class TrackingServer:
             with self._lock:
                 self.stats.invalid_images += 1
             logger.warning("IMAGE %r from %s not usable: %s", msg.device_name, conn.peer, exc)
-            peer.reply(self.untrackable(str(exc), msg.timestamp_s, msg.header_version))
+            status = self.untrackable(str(exc), msg.timestamp_s, msg.header_version)
+            peer.last_messages = [status]  # what a GET_ returns now: this answer, no poses
+            peer.reply(status)
             return
         before = peer.slot.overwritten
         peer.slot.put((vol, t_rx, msg.header_version))

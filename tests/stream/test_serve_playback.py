@@ -131,8 +131,8 @@ def test_playback_answers_queries_and_honours_stp_and_stt(tmp_path):
             # A frame whose STATUS arrived after the RTS_ was posted after the STP_ was applied (one ordered
             # connection), so the next frame was played after it too: it must come without its IMAGE.
             k = _after(inbox, _position(inbox, rts), _status)
-            nxt = inbox.wait_for(lambda m: _status(m) and m.timestamp_s > k.timestamp_s)
-            assert k is not None and nxt is not None
+            assert k is not None
+            assert inbox.wait_for(lambda m: _status(m) and m.timestamp_s > k.timestamp_s) is not None
             assert not [m for m in inbox.messages if _image(m) and m.timestamp_s > k.timestamp_s]
 
             # GET_IMAGE is answered although the IMAGE stream is stopped: the newest frame played

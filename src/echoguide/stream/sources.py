@@ -35,7 +35,8 @@ from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ReceivedVolume", "IgtlVolumeSource", "PlaybackSource", "open_source", "parse_igtl_spec"]
+__all__ = ["ReceivedVolume", "IgtlVolumeSource", "PlaybackSource", "open_source", "parse_igtl_spec",
+           "connection_status", "waiting_line"]
 
 _WAIT_S = 0.25
 
@@ -297,6 +298,54 @@ def parse_igtl_spec(spec: str) -> tuple[str, int, bool]:
     if port == 0 and not listen:
         raise ValueError(f"{spec!r}: port 0 is only valid with ?listen")
     return host, port, listen
+
+
+def _failure_reason(exc: BaseException) -> str:
+    import socket
+
+    if isinstance(exc, ConnectionRefusedError):
+        return "refused"
+    if isinstance(exc, (socket.timeout, TimeoutError)):
+        return "timed out"
+    if isinstance(exc, socket.gaierror):
+        return f"host not found ({exc.strerror or exc})"
+    return getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+
+
+def connection_status(spec: str, status, *, min_interval_s: float = 2.0) -> dict:
+    """Keyword arguments for :func:`open_source` that report an ``igtl://`` source's connection on ``status(text)``.
+
+    Client: ``connecting to HOST:PORT (OpenIGTLink)...`` at once, then ``connecting to HOST:PORT...
+    refused, retrying in 2.0 s`` after failed attempts (at most one such line every ``min_interval_s``
+    unless the reason changes) and ``connected to HOST:PORT``. Server: ``sender connected from PEER``
+    (the caller prints the ``waiting for a sender`` line once it knows the port, see
+    :func:`waiting_line`). ``{}`` for a recording.
+    """
+    if not spec.startswith("igtl://"):
+        return {}
+    host, port, listen = parse_igtl_spec(spec)
+    if listen:
+        return {"on_connect": lambda conn: status(f"sender connected from {conn.peer}")}
+    status(f"connecting to {host}:{port} (OpenIGTLink)...")
+    last = [-math.inf, None]
+
+    def failed(exc, retry_in_s):
+        reason = _failure_reason(exc)
+        now = time.monotonic()
+        if now - last[0] < min_interval_s and reason == last[1]:
+            return
+        last[0], last[1] = now, reason
+        retry = "" if retry_in_s is None else f", retrying in {retry_in_s:.1f} s"
+        status(f"connecting to {host}:{port}... {reason}{retry}")
+
+    return {"on_connect_failed": failed, "on_connect": lambda conn: status(f"connected to {host}:{port}")}
+
+
+def waiting_line(source) -> str | None:
+    """A listening source's first status line, once its port is known (None: not listening)."""
+    if not isinstance(source, IgtlVolumeSource) or not source.listen:
+        return None
+    return f"waiting for a sender on {source.host}:{source.port} (OpenIGTLink)..."
 
 
 def open_source(spec: str, *, realtime: bool = True, **kw) -> VolumeSource:

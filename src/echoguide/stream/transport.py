@@ -429,6 +429,9 @@ class IgtlClient(_Endpoint):
     backoff : Backoff, optional
         Delays between attempts (default 0.1 s doubling to 5 s).
     connect_timeout_s : float
+    on_connect_failed : callable(exception, retry_in_s), optional
+        Called from the client's thread after each failed attempt, with the
+        delay before the next one (None: no retry), e.g. to show a status line.
     other keyword arguments
         See :class:`Connection`.
     """
@@ -437,7 +440,7 @@ class IgtlClient(_Endpoint):
                  on_disconnect=None, reconnect: bool = True, backoff: Backoff | None = None,
                  connect_timeout_s: float = 2.0, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
                  accept_zero_crc: bool = False, stall_timeout_s: float = 5.0, message_timeout_s: float = 30.0,
-                 send_timeout_s: float = 5.0):
+                 send_timeout_s: float = 5.0, on_connect_failed=None):
         if not isinstance(port, int) or not 1 <= port <= 65535:
             raise ValueError(f"port must be an int in [1, 65535], got {port!r}")
         super().__init__(on_message, on_connect, on_disconnect,
@@ -450,6 +453,7 @@ class IgtlClient(_Endpoint):
         self.connect_timeout_s = float(connect_timeout_s)
         self.connects = 0
         self.failed_attempts = 0
+        self._on_connect_failed = on_connect_failed
         self._conn: Connection | None = None
         self._connected = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"igtl-client {host}:{port}", daemon=True)
@@ -506,6 +510,11 @@ class IgtlClient(_Endpoint):
                 self.failed_attempts += 1
                 delay = self.backoff.next_delay()
                 logger.debug("connect to %s:%d failed (%s); retrying in %.2f s", self.host, self.port, exc, delay)
+                if self._on_connect_failed is not None and not self._stop.is_set():
+                    try:
+                        self._on_connect_failed(exc, delay if self.reconnect else None)
+                    except Exception:
+                        logger.exception("connect-failed handler failed")
                 if not self.reconnect or self._stop.wait(delay):
                     if not self.reconnect:
                         logger.warning("connect to %s:%d failed: %s", self.host, self.port, exc)

@@ -470,10 +470,14 @@ SCENES: dict[str, type[Scene]] = {"tank": TankScene, "beating-heart": BeatingHea
                                    "servo-tank": ServoTankScene}
 
 
+SCENE_ALIASES = {"heart": "beating-heart"}
+"""Older spellings :func:`make_scene` accepts."""
+
+
 def make_scene(name: str, **kw) -> Scene:
-    """Construct a scene by name (``tank``, ``beating-heart``, ``servo-tank``)."""
+    """Construct a scene by name (``tank``, ``beating-heart``, ``servo-tank``; ``heart``: ``beating-heart``)."""
     try:
-        cls = SCENES[name]
+        cls = SCENES[SCENE_ALIASES.get(name, name)]
     except KeyError:
         raise ValueError(f"unknown scene {name!r}; choose from {sorted(SCENES)}") from None
     return cls(**kw)

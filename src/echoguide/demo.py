@@ -4,8 +4,10 @@ The default scene is the simulated beating heart
 (:func:`echoguide.pipeline.servo_heart_rig`): the probe on the apex, the
 mitral annulus moving with the human valve motion, the X fiducial on the
 annuloplasty ring, and a robot-held anchor driver entering through the
-left-atrial wall that keeps its tip 5 mm from the fiducial. ``scene="tank"``
-runs the thesis' chapter 4 tank instead (:func:`echoguide.pipeline.servo_tank_rig`).
+left-atrial wall that keeps its tip 5 mm from the fiducial.
+``scene="servo-tank"`` runs the thesis' chapter 4 tank instead
+(:func:`echoguide.pipeline.servo_tank_rig`); ``"heart"`` and ``"tank"`` are
+the older spellings of the two.
 Volumes come at 25 Hz with the 30 ms imaging delay; both trackers run in
 their own threads, then the registration filter, the EKG-aided motion
 predictor with feed-forward and the 1 kHz controller driving the simulated
@@ -22,8 +24,10 @@ those images, so the loop is open.
 from __future__ import annotations
 
 import functools
+import importlib
 import logging
 import math
+import os
 import threading
 import time
 
@@ -31,15 +35,21 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SCENES", "build_demo", "run_demo"]
+__all__ = ["SCENES", "SCENE_ALIASES", "build_demo", "run_demo", "kernels_cached"]
 
-SCENES = ("heart", "tank")
+SCENES = ("beating-heart", "servo-tank")
+"""The demo's scenes, named as everywhere else (:data:`echoguide.sim.SCENES`)."""
+
+SCENE_ALIASES = {"heart": "beating-heart", "tank": "servo-tank"}
+"""The demo's older spellings, still accepted (``tank`` here is the chapter 4 servo tank)."""
+
+_KERNEL_MODULES = ("echoguide.sim._kernels", "echoguide.track._radon_kernels", "echoguide.track._search_kernels")
 
 SETTLE_S = 5.0
 """Registration and the robot's first approach: not counted in the run's tip error figures."""
 
 
-def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier",
+def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier",
                imaging_delay_s: float = 0.030, on_volume=None, on_state=None, tracker_process: bool = True,
                simulator_process: bool = True):
     """The real-time servo of the demo (not started); kernels are compiled before it returns.
@@ -58,13 +68,14 @@ def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predic
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
 
-    if scene == "heart":
+    scene = SCENE_ALIASES.get(scene, scene)
+    if scene == "beating-heart":
         rig_factory = functools.partial(servo_heart_rig, bpm=bpm, seed=seed)
-    elif scene == "tank":
+    elif scene == "servo-tank":
         rig_factory = functools.partial(servo_tank_rig, bpm=bpm, seed=seed, cam_stroke_mm=THESIS_CAM_STROKE_MM,
                                         tip_offset_us_mm=TIP_OFFSET_US_MM)
     else:
-        raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
+        raise ValueError(f"unknown scene {scene!r}; choose from {', '.join(SCENES)} (or {', '.join(SCENE_ALIASES)})")
     rig = rig_factory()
     pred = None if predictor == "none" else make_predictor(predictor)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
@@ -79,6 +90,26 @@ def build_demo(*, scene: str = "heart", bpm: float = 60.0, seed: int = 0, predic
                          rig_factory=rig_factory if simulator_process else None)
 
 
+def kernels_cached() -> bool:
+    """Whether numba has compiled the simulator's and the trackers' kernels before (its on-disk cache).
+
+    A first run compiles them (30-60 s); later runs load them. Each kernel module counts as cached
+    when any of its kernels has an on-disk index. Unknown (another numba layout): True.
+    """
+    try:
+        from numba.core.registry import CPUDispatcher
+
+        for name in _KERNEL_MODULES:
+            mod = importlib.import_module(name)
+            paths = [d._cache._cache_file._index_path for d in vars(mod).values()
+                     if isinstance(d, CPUDispatcher) and hasattr(getattr(d, "_cache", None), "_cache_file")]
+            if paths and not any(os.path.exists(p) for p in paths):
+                return False
+    except Exception:  # pragma: no cover - numba internals moved: say nothing rather than something wrong
+        return True
+    return True
+
+
 def _warm_up(itrack, ttrack, volume) -> None:
     """Compile / load the numba kernels before the clock starts."""
     itrack.update(volume)
@@ -87,16 +118,18 @@ def _warm_up(itrack, ttrack, volume) -> None:
     ttrack.reset()
 
 
-def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True):
+def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True, status=None):
     from echoguide.pipeline import RealtimeTracking
     from echoguide.sim import Instrument
-    from echoguide.stream.sources import open_source
+    from echoguide.stream.sources import connection_status, open_source, waiting_line
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
 
     if not source_spec.startswith("igtl://"):
         raise ValueError(f"--source must be igtl://HOST:PORT or igtl://:PORT?listen, got {source_spec!r}")
-    source = open_source(source_spec)
+    source = open_source(source_spec, **({} if status is None else connection_status(source_spec, status)))
+    if status is not None and waiting_line(source):
+        status(waiting_line(source))
     itrack = InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver()))
     ttrack = TargetTracker()
     return RealtimeTracking(source, instrument_tracker=itrack, target_tracker=ttrack, on_volume=on_volume,
@@ -123,12 +156,12 @@ def _real_time_hint(m: dict) -> str | None:
             "CAP_SYS_NICE or raise `ulimit -r` to 10 for real-time scheduling")
 
 
-def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "127.0.0.1", port: int = 8000,
+def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: str = "127.0.0.1", port: int = 8000,
              bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier", imaging_delay_s: float = 0.030,
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
              on_started=None, tracker_process: bool = True, simulator_process: bool = True,
-             until=None) -> dict:
+             until=None, status=None) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set, ``until`` holds or Ctrl-C; returns the final metrics.
 
     ``until(metrics) -> bool``: checked once a second on the live metrics (the dict the status line
@@ -140,9 +173,12 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
 
     ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
     ``on_started(url)``: called once the viewer serves (url None when headless).
+    ``status(text)``: status lines for the waits (compiling the kernels on a first run, connecting to
+    or waiting for an OpenIGTLink sender); None: none.
     """
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration must be positive, got {duration_s}")
+    scene = SCENE_ALIASES.get(scene, scene)
     hub = server = None
     if not headless:
         from echoguide.web.hub import LiveHub
@@ -159,8 +195,11 @@ def run_demo(*, scene: str = "heart", source: str | None = None, host: str = "12
         if hub is not None:
             hub.publish_state(state)
 
+    if status is not None and not kernels_cached():
+        status("compiling kernels (first run only; 30-60 s)...")
     if source is not None:
-        loop = _build_tracking(source, on_volume=on_volume, on_state=on_state, tracker_process=tracker_process)
+        loop = _build_tracking(source, on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,
+                               status=status)
     else:
         loop = build_demo(scene=scene, bpm=bpm, seed=seed, predictor=predictor, imaging_delay_s=imaging_delay_s,
                           on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,

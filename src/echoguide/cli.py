@@ -1,33 +1,34 @@
-"""The ``echoguide`` command: demo, simulate, bench."""
+"""The ``echoguide`` command: demo, simulate, experiment, render, validate, bench, serve, record.
+
+Every argument is checked before a command starts its work (:mod:`echoguide._cli_args`): a bad
+one exits with status 2 and one line in the user's terms. Ctrl-C (SIGINT) and SIGTERM stop every
+command with one line and exit status 130 / 143, after the same clean-up (child processes stopped,
+shared memory freed); the live ``demo``, ``serve`` and ``record`` still print and write what they
+have.
+"""
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
-from echoguide.stream.commands import _positive_float  # one definition for every command's arguments
+from echoguide import _cli_args as cli_args
+from echoguide._cli_args import UsageError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["main"]
+__all__ = ["main", "Interrupted"]
 
-
-def _positive_int(text: str) -> int:
-    v = int(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return v
-
-
-def _seq_path(text: str) -> Path:
-    p = Path(text)
-    if not p.name.endswith(".seq.nrrd"):
-        raise argparse.ArgumentTypeError(f"output must end in .seq.nrrd, got {text}")
-    return p
+# canonical scene names per command (echoguide._cli_args.SCENE_NAMES); the demo's old "heart" and "tank"
+# (the chapter 4 servo tank: the demo has no chapter 3 tank) still work
+_DEMO_SCENES = ("beating-heart", "servo-tank")
+_DEMO_SCENE_ALIASES = {"heart": "beating-heart", "tank": "servo-tank"}
+_OFFLINE_FILES = ("demo.seq.nrrd", "demo.seq.json", "demo-preview.png", "demo-tracking.json")
 
 
 def _scene_kwargs(args) -> dict:
@@ -54,7 +55,6 @@ def simulate_to_file(scene, n_frames: int, out: Path, *, preview: bool, progress
     from echoguide import io
     from echoguide.sim import SimulatedSource
 
-    out.parent.mkdir(parents=True, exist_ok=True)
     volumes, truths = [], []
     t0 = time.perf_counter()
     source = SimulatedSource(scene, n_frames=n_frames)
@@ -65,6 +65,7 @@ def simulate_to_file(scene, n_frames: int, out: Path, *, preview: bool, progress
     elapsed = time.perf_counter() - t0
     meta = {"scene": scene.name, "seed": scene.seed, "probe": _probe_dict(scene.probe),
             "rate_hz": scene.probe.rate_hz, **(metadata or {})}
+    out.parent.mkdir(parents=True, exist_ok=True)  # only now: an interrupted run leaves no empty folder
     io.write_sequence(out, volumes, frames=truths, metadata=meta)
     result = {"recording": str(out), "sidecar": str(io.sidecar_path(out)), "frames": n_frames,
               "shape_xyz": list(scene.probe.shape_xyz), "simulate_s": round(elapsed, 3)}
@@ -114,6 +115,11 @@ def _instrument(name: str | None, material: str | None):
 
 
 def _cmd_simulate(args) -> int:
+    from echoguide import io
+
+    cli_args.check_new_file("--out", args.out, args.force)
+    cli_args.check_new_file("--out", io.sidecar_path(args.out), args.force)  # its ground truth beside it
+
     from echoguide.sim import TankScene, make_scene
 
     kw = _scene_kwargs(args)
@@ -135,32 +141,58 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    if not args.offline:
-        from echoguide.demo import run_demo
-        from echoguide.scanner_process import ScannerProcessError
-        from echoguide.tracker_process import TrackerProcessError
+    if args.offline:
+        live = [o for o, v in (("--source", args.source), ("--report", args.report), ("--duration", args.duration))
+                if v is not None]
+        if live:
+            raise UsageError(f"{', '.join(live)}: not with --offline (the recording demo)")
+        return _offline_demo(args)
+    if args.report is not None:
+        cli_args.check_out_dir("--report", args.report, args.force)
+    if not args.headless and args.port != 0:
+        cli_args.check_listen_address(args.host, args.port)  # before the kernels compile
+    from echoguide.demo import run_demo
+    from echoguide.scanner_process import ScannerProcessError
+    from echoguide.tracker_process import TrackerProcessError
 
-        try:
-            m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,
-                         seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
-                         duration_s=args.duration, headless=args.headless, report_dir=args.report,
-                         print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process",
-                         simulator_process=args.simulator == "process")
-        except (ValueError, OSError, TrackerProcessError, ScannerProcessError) as exc:
-            print(f"echoguide demo: {exc}", file=sys.stderr)
-            return 2
-        if args.report and not args.json:
-            print(f"echoguide demo: report at {Path(m['report']).resolve()}")
-        if args.json:
-            print(json.dumps(m, allow_nan=False, default=_json_default))
-        return 0
-    return _offline_demo(args)
+    try:
+        m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,
+                     seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
+                     duration_s=args.duration, headless=args.headless, report_dir=args.report,
+                     print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process",
+                     simulator_process=args.simulator == "process",
+                     status=None if args.quiet else _status_line("demo"))
+    except (ValueError, OSError, TrackerProcessError, ScannerProcessError) as exc:
+        print(f"echoguide demo: {exc}", file=sys.stderr)
+        return 2
+    if args.report and not args.json:
+        print(f"echoguide demo: report at {Path(m['report']).resolve()}")
+    if args.json:
+        print(json.dumps(m, allow_nan=False, default=_json_default))
+    return 0
+
+
+def _out_dir(args, name: str, *, files=None) -> Path:
+    """``--out`` (refused if it holds files, or ``files``, unless ``--force``), else a free default folder."""
+    if args.out is not None:
+        cli_args.check_out_dir("--out", args.out, args.force, files=files)
+        return args.out
+    out = cli_args.default_out_dir(name, files=files)
+    cli_args.check_out_dir(f"the default output folder (--out {out})", out, True)  # writable
+    return out
+
+
+def _status_line(command: str):
+    """A one-line status printer on stderr (connecting, waiting, compiling), for long silent waits."""
+    def status(text: str) -> None:
+        print(f"echoguide {command}: {text}", file=sys.stderr, flush=True)
+    return status
 
 
 def _offline_demo(args) -> int:
     from echoguide.sim import BeatingHeartScene
 
-    out_dir = Path(args.out)
+    out_dir = _out_dir(args, "demo", files=_OFFLINE_FILES)
     n = max(1, int(round(args.seconds * 25)))
     scene = BeatingHeartScene(seed=args.seed, bpm=args.bpm, duration_s=args.seconds + 5.0)
     print(f"echoguide demo: simulating {args.seconds:g} s of a beating heart at {args.bpm:g} bpm "
@@ -229,15 +261,17 @@ def _cmd_render(args) -> int:
     from echoguide.render import (Camera, Overlays, compose, draw_overlays, render, render_stereo, to_rgb,
                                   ultrasound_transfer)
 
+    out = Path(args.out)
+    cli_args.check_out_dir("--out", out, args.force)
     rec = io.read_sequence(args.file)
     frames = None
     if args.overlays is not None:
-        doc = json.loads(Path(args.overlays).read_text())
+        doc = json.loads(Path(args.overlays).read_text(encoding="utf-8"))
         frames = doc.get("frames") if isinstance(doc, dict) else doc
         if not isinstance(frames, list) or len(frames) != len(rec.volumes):
-            raise ValueError(f"--overlays: expected a list of {len(rec.volumes)} frames (or a sidecar with "
-                             f"'frames'), got {type(frames).__name__} of length {len(frames or [])}")
-    out = Path(args.out)
+            raise UsageError(f"--overlays {args.overlays}: expected a list of {len(rec.volumes)} frames (or a "
+                             f"sidecar with 'frames'), got {type(frames).__name__} of length "
+                             f"{len(frames) if isinstance(frames, list) else 0}")
     out.mkdir(parents=True, exist_ok=True)
     cam = Camera.for_volume(rec.volumes[0], width=args.width, height=args.height,
                             azimuth_deg=args.azimuth, elevation_deg=args.elevation)
@@ -295,10 +329,10 @@ def _cmd_validate(args) -> int:
     from echoguide.validation import evaluate, load_labelled_folder, summarize_by_field_of_view
     from echoguide.validation.report import markdown_table, write_montages
 
+    out = _out_dir(args, "validate")
     volumes = load_labelled_folder(args.folder)
     results = evaluate(volumes, ransac=not args.no_ransac, progress=not (args.quiet or args.json), gate=args.gate)
     summary = summarize_by_field_of_view(results)
-    out = Path(args.out) if args.out else Path("echoguide-out") / "validate"
     out.mkdir(parents=True, exist_ok=True)
     (out / "validate.md").write_text(markdown_table(results, summary), encoding="utf-8")
     pages = [] if args.no_montages else write_montages(out, volumes, results)
@@ -328,7 +362,7 @@ def _cmd_validate(args) -> int:
 
 
 def _cmd_experiment(args) -> int:
-    out = Path(args.out) if args.out else Path("echoguide-out") / args.name
+    out = _out_dir(args, args.name)
     if args.name == "tank":
         from echoguide.experiments.tank import run_tank_experiment
 
@@ -337,7 +371,7 @@ def _cmd_experiment(args) -> int:
     elif args.name == "servo":
         from echoguide.experiments.servo import THESIS_CAM_STROKE_MM, run_servo_experiment
 
-        predictors = _predictor_names(args.predictor)
+        predictors = _predictor_names(args.predictor)  # names checked by argparse
         result = run_servo_experiment(out, bpms=args.bpm or (20.0, 40.0, 60.0), predictors=predictors, seed=args.seed,
                                       quick=args.quick, stroke_mm=args.stroke_mm or THESIS_CAM_STROKE_MM,
                                       variability=args.variability, premature_beat_rate=args.premature,
@@ -373,14 +407,15 @@ def _cmd_experiment(args) -> int:
 
 
 def _predictor_names(names) -> list[str]:
+    """The predictors to run, in order, each once ("all": every one, "none" first)."""
     from echoguide.robot.predict import PREDICTORS
 
     names = list(names or ["none"])
     if "all" in names:
         return list(dict.fromkeys(["none", *PREDICTORS]))
-    unknown = [n for n in names if n != "none" and n not in PREDICTORS]
+    unknown = [n for n in names if n not in PREDICTORS]
     if unknown:
-        raise ValueError(f"unknown predictor(s) {unknown}; choose from none, all, {', '.join(PREDICTORS)}")
+        raise UsageError(f"--predictor: unknown {', '.join(unknown)}; choose from {', '.join(PREDICTORS)} or all")
     return list(dict.fromkeys(names))
 
 
@@ -396,34 +431,58 @@ def _json_default(v):
     raise TypeError(f"not JSON-serialisable: {type(v).__name__}")
 
 
-def build_parser() -> argparse.ArgumentParser:
+_BENCH_HELP = {
+    "sim": "simulator volumes/s at the thesis size and the modern preset, numba vs the numpy reference",
+    "track": "instrument tracking speed and accuracy vs the thesis' exhaustive search and RANSAC, on the same "
+             "volumes (about 70 s; --quick: a few seconds)",
+    "target": "X-target tracking on the servo tank, with the instrument present",
+    "render": "stereo pairs per second at 640 x 480, numba vs the numpy reference",
+    "stream": "OpenIGTLink decode latency, sustained and maximum rate, fuzzing (about 90 s; --quick: a few seconds)",
+}
+
+
+def _output_options(p, *, out_help: str, out_required: bool = False) -> None:
+    p.add_argument("--out", type=cli_args.writable_dir, required=out_required, metavar="DIR", help=out_help)
+    p.add_argument("--force", action="store_true",
+                   help="write into --out even if it already holds files (which may be replaced)")
+
+
+def build_parser() -> cli_args.ArgumentParser:
     from echoguide import __version__
     from echoguide.benchmarks import BENCHMARKS
-    from echoguide.sim import MATERIALS, SCENES
+    from echoguide.experiments.servo import SETTLE_S as SERVO_SETTLE_S
+    from echoguide.robot.predict import PREDICTORS
+    from echoguide.sim import MATERIALS
 
-    p = argparse.ArgumentParser(prog="echoguide", description="Real-time 3D ultrasound guidance toolkit.")
+    A = cli_args
+    bpm = A.number("per minute", ge=20, le=200)
+    fraction = A.number("fraction", ge=0, le=1)
+    p = A.ArgumentParser(prog="echoguide", description="Real-time 3D ultrasound guidance toolkit. Ctrl-C or "
+                                                       "SIGTERM stops any command (exit status 130 / 143).")
     p.add_argument("--version", action="version", version=f"echoguide {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     d = sub.add_parser("demo", help="the closed loop in real time on the simulator, with the browser viewer",
                        description="Runs the simulated beating-heart servo in real time (25 volumes/s, both "
                                    "trackers, registration, EKG-aided prediction, 1 kHz control of a simulated "
-                                   "robot), serves the stereo viewer and prints live metrics; Ctrl-C stops. "
+                                   "robot), serves the stereo viewer and prints live metrics; Ctrl-C stops (the "
+                                   "metrics and the report are still written; exit status 130). "
                                    "--source igtl://HOST:PORT tracks volumes from an OpenIGTLink sender instead "
                                    "(open loop). --offline simulates a short beating-heart recording, tracks it "
                                    "and writes the files.")
-    d.add_argument("--host", default="127.0.0.1", help="viewer address (default 127.0.0.1)")
-    d.add_argument("--port", type=int, default=8000, help="viewer port (default 8000; 0 picks a free one)")
-    d.add_argument("--scene", choices=("heart", "tank"), default="heart",
-                   help="heart: the beating heart (default); tank: the thesis' chapter 4 servo tank")
-    d.add_argument("--source", help="igtl://HOST:PORT (or igtl://:PORT?listen): track volumes from an "
-                                    "OpenIGTLink sender instead of the simulator")
-    d.add_argument("--bpm", type=_positive_float, default=60.0,
-                   help="heart rate, or the tank's cam rate, per minute (default 60)")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--host", default="127.0.0.1", help="viewer address")
+    d.add_argument("--port", type=A.port, default=8000, help="viewer port (default 8000; 0 picks a free one)")
+    d.add_argument("--scene", type=A.scene(_DEMO_SCENES, _DEMO_SCENE_ALIASES), default="beating-heart",
+                   help="beating-heart: the beating heart (default); servo-tank: the thesis' chapter 4 servo "
+                        "tank (old spellings: heart, tank)")
+    d.add_argument("--source", type=A.igtl_source(playback=False),
+                   help="igtl://HOST:PORT (or igtl://:PORT?listen): track volumes from an OpenIGTLink sender "
+                        "instead of the simulator (default: the simulator)")
+    d.add_argument("--bpm", type=bpm, default=60.0, help="heart rate, or the tank's cam rate, per minute (20-200)")
+    d.add_argument("--seed", type=A.seed, default=0, help="scene and speckle seed")
     d.add_argument("--predictor", default="ekg-fourier", choices=("none", "fourier-ekf", "ekg-fourier"),
-                   help="motion predictor (default ekg-fourier)")
-    d.add_argument("--imaging-delay-ms", type=float, default=30.0,
+                   help="motion predictor")
+    d.add_argument("--imaging-delay-ms", type=A.non_negative_float("ms"), default=30.0, metavar="MS",
                    help="modelled scanner-to-PC delay of each volume (default 30 ms, the thesis')")
     d.add_argument("--trackers", choices=("process", "thread"), default="process",
                    help="run the trackers in child processes, one each (default: their own GIL, away from "
@@ -432,15 +491,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render the built-in simulator (the stand-in for the scanner) in a child process "
                         "(default: its low priority and its GIL kept away from the control loop) or in a "
                         "thread of this one")
-    d.add_argument("--duration", type=_positive_float,
+    d.add_argument("--duration", type=A.positive_float("s"), metavar="S",
                    help="stop after this many seconds (default: run until Ctrl-C)")
-    d.add_argument("--report", metavar="DIR", help="write an HTML report of the run (plots, tables) into DIR")
+    d.add_argument("--report", metavar="DIR", type=A.writable_dir,
+                   help="write an HTML report of the run (plots, tables) into DIR (checked writable at the "
+                        "start; refused if it holds files, unless --force)")
     d.add_argument("--headless", action="store_true", help="no viewer")
     d.add_argument("--json", action="store_true", help="print the final metrics as one JSON object")
     d.add_argument("--offline", action="store_true", help="the recording demo (files, no viewer)")
-    d.add_argument("--out", default="echoguide-out", help="--offline: output folder (default: ./echoguide-out)")
-    d.add_argument("--seconds", type=float, default=2.0, help="--offline: length of the sequence (default 2 s)")
-    d.add_argument("--quiet", action="store_true", help="no progress bar / metrics lines")
+    d.add_argument("--out", type=A.writable_dir, metavar="DIR",
+                   help="--offline: output folder (default: ./echoguide-out/demo, or demo-2, demo-3 ... "
+                        "if taken)")
+    d.add_argument("--seconds", type=A.number("s", gt=0, le=60), default=2.0, metavar="S",
+                   help="--offline: length of the sequence (default 2 s, at most 60 s)")
+    d.add_argument("--force", action="store_true",
+                   help="replace the files of an earlier run in --out / --report")
+    d.add_argument("--quiet", action="store_true", help="no progress bar / metrics / status lines")
     d.set_defaults(func=_cmd_demo)
 
     s = sub.add_parser("simulate", help="simulate a scene into a Slicer .seq.nrrd recording",
@@ -448,59 +514,91 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(phi 0-60 deg x 5 positions), one position per volume; beating-heart: "
                                    "instrument and X target in a beating left heart; servo-tank: the X "
                                    "target on a 1-D cam with the chapter 4 anchor driver.")
-    s.add_argument("--scene", choices=sorted(SCENES), required=True)
-    s.add_argument("--frames", type=_positive_int, required=True)
-    s.add_argument("--out", type=_seq_path, required=True, help="FILE.seq.nrrd")
+    s.add_argument("--scene", type=A.scene(), required=True,
+                   help=f"{', '.join(A.SCENE_NAMES)} (heart: old spelling of beating-heart)")
+    s.add_argument("--frames", type=A.positive_int("volumes"), required=True, metavar="N", help="number of volumes")
+    s.add_argument("--out", type=A.writable_file(".seq.nrrd"), required=True, metavar="FILE",
+                   help="FILE.seq.nrrd (refused if it exists, unless --force)")
+    s.add_argument("--force", action="store_true", help="replace an existing --out file and its sidecar")
     s.add_argument("--preview", action="store_true", help="also write FILE-preview.png (slices + MIPs)")
-    s.add_argument("--probe", choices=("thesis", "modern"), default="thesis")
+    s.add_argument("--probe", choices=("thesis", "modern"), default="thesis",
+                   help="probe preset: thesis (the thesis' probe, 128 x 48 x 204) or modern (256^3, pyramidal)")
     s.add_argument("--pyramidal", action="store_true", help="zero voxels outside the scanned pyramid")
-    s.add_argument("--bpm", type=float, default=60.0)
-    s.add_argument("--variability", type=float, default=0.0, help="beat-to-beat RR variability (fraction)")
+    s.add_argument("--bpm", type=bpm, default=60.0,
+                   help="beating-heart and servo-tank: heart or cam rate, per minute (20-200)")
+    s.add_argument("--variability", type=fraction, default=0.0,
+                   help="beating-heart: beat-to-beat RR variability (fraction, 0-1)")
     s.add_argument("--instrument", choices=("rod", "anchor-driver", "servo-anchor-driver"),
                    help="instrument (default: the scene's; tank: 5.2 mm tape-coated rod)")
-    s.add_argument("--material", choices=sorted(MATERIALS), help="instrument surface material")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--material", choices=sorted(MATERIALS),
+                   help="instrument surface material (default: the instrument's)")
+    s.add_argument("--seed", type=A.seed, default=0, help="scene and speckle seed")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
 
     e = sub.add_parser("experiment", help="reproduce a thesis experiment (JSON, PNG plots, markdown table)",
-                       description="tank: Figs. 3.6-3.8 (materials x phi x positions, anchor driver); servo: Figs. "
-                                   "4.6-4.7 (robot keeps the tip at an offset from the cam-driven X target); bode: "
-                                   "Fig. 4.4 (closed-loop frequency response); mitral-pca: Fig. 4.3 (PCA of the X "
-                                   "fiducial tracked on the annulus, against the ground truth).")
-    e.add_argument("name", choices=("tank", "servo", "bode", "mitral-pca"))
-    e.add_argument("--out", help="output folder (default: ./echoguide-out/NAME)")
-    e.add_argument("--quick", action="store_true", help="a short version (smoke test)")
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--json", action="store_true", help="print one JSON object with the figures")
-    e.add_argument("--quiet", action="store_true", help="no progress bar")
-    g = e.add_argument_group("servo")
-    g.add_argument("--bpm", type=float, nargs="+", help="cam rates (default 20 40 60)")
-    g.add_argument("--predictor", nargs="+", help="none (the thesis), all, or predictor names (default none)")
-    g.add_argument("--stroke-mm", type=float, help="cam travel peak to peak (default 5 mm, from the thesis' figures)")
-    g.add_argument("--variability", type=float, default=0.0, help="beat-to-beat RR variability (fraction)")
-    g.add_argument("--premature", type=float, default=0.0,
-                   help="fraction of premature beats (with --variability: per-beat errors and the recovery after "
-                        "each premature beat are reported, see echoguide.experiments.rhythm)")
-    g.add_argument("--probe-drift", type=float, default=0.0, help="probe drift relative to the robot (mm/s)")
-    g.add_argument("--duration", type=float, help="seconds per run (default 3 s settling + max(10 s, 4 cycles))")
+                       description="Each experiment writes into --out (default ./echoguide-out/NAME, or NAME-2, "
+                                   "NAME-3 ... when taken, so that no run overwrites another's); "
+                                   "'echoguide experiment NAME --help' lists its options.")
+    esub = e.add_subparsers(dest="name", required=True, metavar="NAME")
+
+    def experiment(name: str, help: str, *, quick: bool = True, seed: bool = True):
+        x = esub.add_parser(name, help=help, description=help)
+        _output_options(x, out_help=f"output folder (default: ./echoguide-out/{name}, or {name}-2 ... if taken; "
+                                    "an --out that holds files is refused unless --force)")
+        if quick:
+            x.add_argument("--quick", action="store_true", help="a short version (smoke test)")
+        if seed:
+            x.add_argument("--seed", type=A.seed, default=0, help="scene, speckle and rhythm seed")
+        x.add_argument("--json", action="store_true", help="print one JSON object with the figures")
+        x.add_argument("--quiet", action="store_true", help="no progress bar")
+        return x
+
+    experiment("tank", "thesis Figs. 3.6-3.8: materials x phi x positions on simulated tank volumes, "
+                       "anchor driver")
+    g = experiment("servo", "thesis Figs. 4.6-4.7: the robot keeps the tip at an offset from the cam-driven X "
+                            "target; tip error RMS/max and lag per cam rate and predictor")
+    g.add_argument("--bpm", type=bpm, nargs="+", help="cam rates per minute, each 20-200 (default 20 40 60)")
+    g.add_argument("--predictor", nargs="+", choices=(*PREDICTORS, "all"), metavar="PREDICTOR",
+                   help=f"{', '.join(PREDICTORS)} or all (default none: the thesis)")
+    g.add_argument("--stroke-mm", type=A.positive_float("mm"),
+                   help="cam travel peak to peak (default 5 mm, from the thesis' figures)")
+    g.add_argument("--variability", type=fraction, default=0.0, help="beat-to-beat RR variability (fraction, 0-1)")
+    g.add_argument("--premature", type=A.number("fraction", ge=0, le=0.5), default=0.0,
+                   help="fraction of premature beats, 0-0.5 (with --variability: per-beat errors and the recovery "
+                        "after each premature beat are reported, see echoguide.experiments.rhythm)")
+    g.add_argument("--probe-drift", type=A.number("mm/s"), default=0.0,
+                   help="probe drift relative to the robot (mm/s)")
+    g.add_argument("--duration", type=A.number("s", gt=SERVO_SETTLE_S + 1.0), metavar="S",
+                   help=f"seconds per run, over {SERVO_SETTLE_S + 1.0:g} (default {SERVO_SETTLE_S:g} s settling "
+                        "+ max(10 s, 4 cycles); --quick: + 4 s)")
     g.add_argument("--registration", choices=("trajectory", "thesis"), default="trajectory",
                    help="robot-to-ultrasound registration: rotation from the tip's motion and the shaft axis, "
                         "drift-aware (default), or the thesis' clustering of full poses (Eqs. 4.8-4.12)")
+    experiment("bode", "thesis Fig. 4.4: the closed loop's frequency response and -3 dB bandwidth", seed=False)
+    experiment("mitral-pca", "thesis Fig. 4.3: PCA of the X fiducial tracked on the annulus over one beat, "
+                             "against the ground truth", quick=False)
     e.set_defaults(func=_cmd_experiment)
 
     r = sub.add_parser("render", help="ray-cast a recording to PNG frames (mono or stereo, with overlays)")
-    r.add_argument("file", help="FILE.seq.nrrd")
-    r.add_argument("--stereo", choices=("mono", "side-by-side", "top-bottom", "anaglyph"), default="mono")
-    r.add_argument("--overlays", help="POSES.json: a list of frames or a sidecar (FILE.seq.json) with 'frames' "
-                                      "holding instrument_tip_mm/instrument_direction/target_* fields")
-    r.add_argument("--out", required=True, help="output folder for frame_00000.png ...")
-    r.add_argument("--width", type=_positive_int, default=640)
-    r.add_argument("--height", type=_positive_int, default=480)
-    r.add_argument("--azimuth", type=float, default=20.0, help="view azimuth, degrees (default 20)")
-    r.add_argument("--elevation", type=float, default=10.0, help="view elevation, degrees (default 10)")
-    r.add_argument("--step", type=float, default=1.0, help="ray step in voxels (default 1)")
+    r.add_argument("file", type=A.existing_file, metavar="FILE.seq.nrrd", help="the recording to render")
+    r.add_argument("--stereo", choices=("mono", "side-by-side", "top-bottom", "anaglyph"), default="mono",
+                   help="one view, or a stereo pair side by side, top and bottom or as a red-cyan anaglyph")
+    r.add_argument("--overlays", type=A.json_file, metavar="POSES.json",
+                   help="POSES.json: a list of frames or a sidecar (FILE.seq.json) with 'frames' holding "
+                        "instrument_tip_mm/instrument_direction/target_* fields (default: none)")
+    _output_options(r, out_help="output folder for frame_00000.png ... (refused if it holds files, unless "
+                                "--force)", out_required=True)
+    r.add_argument("--width", type=A.number("pixels", ge=1, le=8192, integer=True), default=640,
+                   help="image width per view")
+    r.add_argument("--height", type=A.number("pixels", ge=1, le=8192, integer=True), default=480,
+                   help="image height per view")
+    r.add_argument("--azimuth", type=A.number("degrees"), default=20.0, help="view azimuth, degrees (default 20)")
+    r.add_argument("--elevation", type=A.number("degrees"), default=10.0,
+                   help="view elevation, degrees (default 10)")
+    r.add_argument("--step", type=A.number("voxels", gt=0, le=64), default=1.0,
+                   help="ray step in voxels (default 1)")
     r.add_argument("--mp4", action="store_true", help="also write frames.mp4 (needs imageio and imageio-ffmpeg)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_render)
@@ -511,8 +609,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "NAME.seq.nrrd + NAME.seq.json; the label format is in the README). Prints "
                                    "per-volume errors and a summary (linear and pyramidal fields of view apart); "
                                    "writes validate.md, validate.json and PNG montages to --out.")
-    v.add_argument("folder", help="folder of labelled volumes, e.g. validation/physics/volumes")
-    v.add_argument("--out", help="output folder (default: ./echoguide-out/validate)")
+    v.add_argument("folder", type=A.existing_dir, metavar="FOLDER", help="folder of labelled volumes, e.g. validation/physics/volumes")
+    _output_options(v, out_help="output folder (default: ./echoguide-out/validate, or validate-2 ... if taken; an "
+                                "--out that holds files is refused unless --force)")
     v.add_argument("--json", action="store_true", help="print one JSON object (summary and output paths)")
     v.add_argument("--no-ransac", action="store_true", help="skip the RANSAC peer")
     v.add_argument("--gate", choices=("adaptive", "thesis"), default="adaptive",
@@ -522,8 +621,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_validate)
 
-    b = sub.add_parser("bench", help="run a benchmark and print one JSON object")
-    b.add_argument("name", choices=sorted(BENCHMARKS))
+    b = sub.add_parser("bench", help="run a benchmark and print one JSON object",
+                       description="Benchmarks (each times its baseline in the same run, on the same volumes): "
+                                   + "; ".join(f"{n}: {_BENCH_HELP.get(n, 'see echoguide.benchmarks')}"
+                                               for n in sorted(BENCHMARKS)) + ".")
+    b.add_argument("name", choices=sorted(BENCHMARKS), metavar="NAME",
+                   help=f"one of {', '.join(sorted(BENCHMARKS))} (see above)")
     b.add_argument("--json", action="store_true", help="compact one-line JSON")
     b.add_argument("--quick", action="store_true", help="few repetitions (smoke test)")
     b.set_defaults(func=_cmd_bench)
@@ -532,14 +635,81 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Interrupted(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM (and SIGINT), so that every ``finally`` clean-up runs.
+
+    A ``KeyboardInterrupt``, so the commands that stop gracefully on Ctrl-C (the live demo, serve,
+    record) stop the same way on SIGTERM.
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGINT and SIGTERM raise :class:`Interrupted` once (a second one while cleaning up is ignored)."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handle(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+            raise Interrupted(signum)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
+def _close_progress_bars() -> None:
+    """Close the progress bars an exception left open, so that the next line starts on a line of its own."""
+    tqdm = sys.modules.get("tqdm")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", None) or []):
+        try:
+            bar.close()
+        except Exception:  # pragma: no cover - a bar already half torn down
+            pass
+
+
+_SIGNAL_WORDS = {signal.SIGINT: "interrupted (Ctrl-C)", signal.SIGTERM: "terminated (SIGTERM)"}
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, TypeError, OSError) as exc:
-        print(f"echoguide {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    """Run one command; returns its exit status (2: a bad argument, 130 / 143: stopped by SIGINT / SIGTERM)."""
+    signals = _Signals()
+    prefix = "echoguide"
+    with signals:
+        try:
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            prefix = f"echoguide {args.command}" + (f" {args.name}" if args.command == "experiment" else "")
+            try:
+                rc = int(args.func(args) or 0)
+            except (UsageError, ValueError, TypeError, OSError) as exc:
+                if signals.signum is None:
+                    _close_progress_bars()
+                    print(f"{prefix}: error: {exc}", file=sys.stderr)
+                    return 2
+                logger.debug("after %s: %s", signals.signum, exc)  # a failure of the interrupted work's wind-down
+                raise Interrupted(signals.signum) from None
+        except KeyboardInterrupt as exc:
+            signum = getattr(exc, "signum", None) or signals.signum or signal.SIGINT
+            _close_progress_bars()
+            print(f"{prefix}: {_SIGNAL_WORDS.get(signum, 'stopped')}", file=sys.stderr, flush=True)
+            return 128 + int(signum)
+    if signals.signum is not None:  # a command that stops gracefully (demo, serve, record) did
+        return 128 + int(signals.signum)
+    return rc
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
 
+from echoguide import _cli_args as cli_args
 from echoguide.stream.codec import DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT
 
 logger = logging.getLogger(__name__)
@@ -14,37 +14,13 @@ logger = logging.getLogger(__name__)
 __all__ = ["add_commands"]
 
 _SOURCE_HELP = ("igtl://HOST:PORT (connect out to a sender, e.g. PLUS), igtl://HOST:PORT?listen "
-                "(listen for senders; empty host = 127.0.0.1), or FILE.seq.nrrd (play a recording back)")
+                "(listen for senders; empty host = 127.0.0.1), or FILE.seq.nrrd (play a recording back); "
+                "the port is required")
 
-
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in [0, 65535], got {v}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {v}")
-    return v
+# the argument types, shared with echoguide.cli (echoguide._cli_args): messages name the option, unit and range
+_port = cli_args.port
+_positive_int = cli_args.positive_int()
+_positive_float = cli_args.positive_float()
 
 
 def _logging(quiet: bool) -> None:
@@ -72,26 +48,40 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_record(args) -> int:
+    from echoguide import io
     from echoguide.stream.recorder import record_source
-    from echoguide.stream.sources import open_source
+    from echoguide.stream.sources import connection_status, open_source, waiting_line
 
+    cli_args.check_new_file("--out", args.out, args.force)
+    cli_args.check_new_file("--out", io.sidecar_path(args.out), args.force)
     _logging(args.quiet)
-    if not args.out.lower().endswith(".seq.nrrd"):
-        raise ValueError(f"--out must end with .seq.nrrd, got {args.out!r}")
+
+    def status(text: str) -> None:
+        if not args.quiet:
+            print(f"echoguide record: {text}", file=sys.stderr, flush=True)
+
     if args.frames is None and args.seconds is None:
-        print("echoguide record: recording until Ctrl-C", file=sys.stderr, flush=True)
-    source = open_source(args.source, realtime=not args.fast)
+        status("recording until Ctrl-C")
+    source = open_source(args.source, realtime=not args.fast, **connection_status(args.source, status))
+    line = waiting_line(source)
+    if line:
+        status(line)
+    shown = [0]
 
     def progress(n):
         if not args.quiet and n % 25 == 0:
+            shown[0] = n
             print(f"\r  {n} volumes", end="", file=sys.stderr, flush=True)
 
     with source:
-        result = record_source(source, args.out, n_frames=args.frames, duration_s=args.seconds, track=args.track,
-                               progress=progress)
-    if not args.quiet:
+        result = record_source(source, str(args.out), n_frames=args.frames, duration_s=args.seconds,
+                               track=args.track, progress=progress)
+    if shown[0]:
         print(file=sys.stderr)
     if result["path"] is None:
+        if result.get("interrupted"):
+            status("stopped before any volume was received; nothing written")
+            return 0  # the exit status says how it was stopped (echoguide.cli.main)
         raise ValueError("no volume was received; nothing written")
     print(json.dumps(result) if args.json else f"echoguide record: {result['frames']} volumes -> {result['path']} "
           f"(skipped {result['skipped']}, dropped {result['dropped']}, {result['seconds']} s)", flush=True)
@@ -109,13 +99,16 @@ def add_commands(subparsers) -> None:
     s.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1; 0.0.0.0 exposes "
                                                         "the server to the network)")
     s.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"listen port (default {DEFAULT_PORT}; 0: any)")
-    s.add_argument("--source", help=_SOURCE_HELP)
+    s.add_argument("--source", type=cli_args.igtl_source(), help=_SOURCE_HELP + " (default: none, listen only)")
     s.add_argument("--coordinates", choices=("ras", "lps"), default="ras",
                    help="wire convention of the poses: ras (default, what 3D Slicer shows correctly) or lps "
                         "(x and y negated)")
-    s.add_argument("--max-volumes", type=_positive_int, help="exit after tracking this many volumes")
-    s.add_argument("--seconds", type=_positive_float, help="exit after this many seconds")
-    s.add_argument("--max-clients", type=_positive_int, default=8)
+    s.add_argument("--max-volumes", type=_positive_int, metavar="N",
+                   help="exit after tracking this many volumes (default: no limit)")
+    s.add_argument("--seconds", type=cli_args.positive_float("s"), metavar="S",
+                   help="exit after this many seconds (default: run until Ctrl-C)")
+    s.add_argument("--max-clients", type=_positive_int, default=8, metavar="N",
+                   help="further clients are refused")
     s.add_argument("--max-body-mb", type=_positive_float, default=DEFAULT_MAX_BODY_BYTES / 2**20,
                    help=f"largest accepted message body in MiB (default {DEFAULT_MAX_BODY_BYTES / 2**20:g}: "
                         "a 512^3 uint16 volume)")
@@ -130,12 +123,16 @@ def add_commands(subparsers) -> None:
                               description="Record volumes (and the sender's TRANSFORMs, receive times and, with "
                                           "--track, tracked poses) to a Slicer .seq.nrrd plus a .seq.json sidecar. "
                                           "Stops after --frames/--seconds or on Ctrl-C; what was recorded is kept.")
-    r.add_argument("--source", required=True, help=_SOURCE_HELP)
-    r.add_argument("--out", required=True, help="FILE.seq.nrrd")
-    r.add_argument("--frames", type=_positive_int)
-    r.add_argument("--seconds", type=_positive_float)
+    r.add_argument("--source", type=cli_args.igtl_source(), required=True, help=_SOURCE_HELP)
+    r.add_argument("--out", type=cli_args.writable_file(".seq.nrrd"), required=True, metavar="FILE",
+                   help="FILE.seq.nrrd (refused if it exists, unless --force)")
+    r.add_argument("--force", action="store_true", help="replace an existing --out file and its sidecar")
+    r.add_argument("--frames", type=cli_args.positive_int("volumes"), metavar="N",
+                   help="stop after this many volumes (default: no limit)")
+    r.add_argument("--seconds", type=cli_args.positive_float("s"), metavar="S",
+                   help="stop after this many seconds (default: no limit; without --frames either, Ctrl-C stops)")
     r.add_argument("--track", action="store_true", help="also track instrument and target and store the poses")
     r.add_argument("--fast", action="store_true", help="recording sources: as fast as possible")
-    r.add_argument("--json", action="store_true")
-    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    r.add_argument("--quiet", action="store_true", help="no progress or status lines; log warnings only")
     r.set_defaults(func=_cmd_record)

@@ -69,6 +69,21 @@ class ArgumentParser(argparse.ArgumentParser):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
 
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but unrecognised arguments are reported by the (sub)command that was given them."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            self._innermost(ns).error(f"unrecognized arguments: {' '.join(extras)}")
+        return ns
+
+    def _innermost(self, ns) -> argparse.ArgumentParser:
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                sub = action.choices.get(getattr(ns, action.dest, None) or "")
+                if sub is not None:
+                    return sub._innermost(ns) if isinstance(sub, ArgumentParser) else sub
+        return self
+
     def error(self, message: str):
         m = re.match(r"argument ([^:]+): (must .*)", message, re.S)
         if m:
@@ -302,6 +317,7 @@ def check_listen_address(host: str, port: int) -> None:
 
 def check_new_file(option: str, path: Path, force: bool) -> None:
     """Refuse to replace an existing file unless ``force`` (:class:`UsageError`)."""
+    path = Path(path)
     if path.exists() and not force:
         raise UsageError(f"{option} {path} exists; pass --force to replace it")
 

@@ -58,8 +58,9 @@ def test_live_line_and_real_time_hint():
 
 
 def test_demo_cli_rejects_bad_options(capsys):
-    assert main(["demo", "--headless", "--source", "http://x"]) == 2
-    assert "igtl://" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # checked by argparse, before anything starts
+        main(["demo", "--headless", "--source", "http://x"])
+    assert exc.value.code == 2 and "igtl://" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["demo", "--duration", "-1"])
     with pytest.raises(SystemExit):

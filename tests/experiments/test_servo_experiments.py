@@ -37,5 +37,8 @@ def test_bode_reports_the_thesis_bandwidth(tmp_path, capsys):
 
 
 def test_servo_cli_rejects_unknown_predictors(tmp_path, capsys):
-    assert main(["experiment", "servo", "--predictor", "crystal-ball", "--out", str(tmp_path)]) == 2
-    assert "unknown predictor" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # checked by argparse, before the first run
+        main(["experiment", "servo", "--predictor", "crystal-ball", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "--predictor must be one of none, fourier-ekf, ekg-fourier, all, got crystal-ball" in \
+        capsys.readouterr().err

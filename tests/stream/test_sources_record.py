@@ -245,9 +245,12 @@ def test_cli_serve_playback_and_record_errors(tmp_path, capsys):
                  "--quiet"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert json.loads(out[-1])["volumes_tracked"] == 2
-    assert main(["record", "--source", "igtl://127.0.0.1:0?listen", "--out", str(tmp_path / "bad.nrrd")]) == 2
-    assert "seq.nrrd" in capsys.readouterr().err
-    assert main(["serve", "--port", "0", "--source", "ftp://x", "--max-volumes", "1"]) == 2
+    with pytest.raises(SystemExit) as exc:  # arguments are checked by argparse, before anything opens
+        main(["record", "--source", "igtl://127.0.0.1:0?listen", "--out", str(tmp_path / "bad.nrrd")])
+    assert exc.value.code == 2 and "seq.nrrd" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["serve", "--port", "0", "--source", "ftp://x", "--max-volumes", "1"])
+    assert exc.value.code == 2 and "--source must be igtl://HOST:PORT" in capsys.readouterr().err
 
 
 @pytest.mark.slow

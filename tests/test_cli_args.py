@@ -400,8 +400,9 @@ def _stop(proc, sig) -> int:
 
 
 def _other_lines(err: str, progress: str) -> list[str]:
-    """stderr's lines that are not progress-bar updates."""
-    return [ln for part in err.splitlines() for ln in [part.split("\r")[-1].strip()] if ln and progress not in ln]
+    """stderr's lines that are not progress-bar updates (those that begin with ``progress``)."""
+    return [ln for part in err.splitlines() for ln in [part.split("\r")[-1].strip()]
+            if ln and not ln.startswith(progress)]
 
 
 @pytest.mark.slow
@@ -423,6 +424,28 @@ def test_simulate_stops_on_a_signal_with_one_line_and_leaves_the_output_unchange
     assert stdout.finish() == ""
     assert out.read_bytes() == b"an earlier recording"
     assert _listing(tmp_path) == ["x.seq.nrrd"]  # no temporary file left either
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fresh", [True, False], ids=["new folder", "earlier run with --force"])
+def test_an_interrupted_experiment_leaves_no_empty_folder_and_earlier_files_unchanged(fresh, tmp_path):
+    out = tmp_path / "servo"
+    if not fresh:
+        out.mkdir()
+        (out / "servo.json").write_text("an earlier run")
+    proc, stdout, stderr = _start("experiment", "servo", "--quick", "--out", str(out), *([] if fresh else ["--force"]))
+    try:
+        stderr.wait_for(r"servo: +0%")  # its progress bar: the runs have started
+    except BaseException:
+        proc.kill()
+        raise
+    assert _stop(proc, signal.SIGINT) == 130
+    err = stderr.finish()
+    assert "Traceback" not in err and _other_lines(err, "servo:") == ["echoguide experiment servo: interrupted (Ctrl-C)"]
+    if fresh:
+        assert not out.exists()
+    else:
+        assert _listing(out) == ["servo.json"] and (out / "servo.json").read_text() == "an earlier run"
 
 
 @pytest.mark.slow

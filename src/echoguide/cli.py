@@ -149,6 +149,7 @@ def _cmd_demo(args) -> int:
         return _offline_demo(args)
     if args.report is not None:
         cli_args.check_out_dir("--report", args.report, args.force)
+        _note_new_dir(args.report)
     if not args.headless and args.port != 0:
         cli_args.check_listen_address(args.host, args.port)  # before the kernels compile
     from echoguide.demo import run_demo
@@ -176,10 +177,29 @@ def _out_dir(args, name: str, *, files=None) -> Path:
     """``--out`` (refused if it holds files, or ``files``, unless ``--force``), else a free default folder."""
     if args.out is not None:
         cli_args.check_out_dir("--out", args.out, args.force, files=files)
-        return args.out
+        return _note_new_dir(args.out)
     out = cli_args.default_out_dir(name, files=files)
     cli_args.check_out_dir(f"the default output folder (--out {out})", out, True)  # writable
-    return out
+    return _note_new_dir(out)
+
+
+_NEW_DIRS: list[Path] = []
+"""Output folders this command is about to create: removed again if it stops early and they stayed empty."""
+
+
+def _note_new_dir(path: Path) -> Path:
+    if not path.exists():
+        _NEW_DIRS.append(path)
+    return path
+
+
+def _remove_empty_new_dirs() -> None:
+    while _NEW_DIRS:
+        path = _NEW_DIRS.pop()
+        try:
+            path.rmdir()  # only an empty folder; anything written in it stays
+        except OSError:
+            pass
 
 
 def _status_line(command: str):
@@ -263,6 +283,7 @@ def _cmd_render(args) -> int:
 
     out = Path(args.out)
     cli_args.check_out_dir("--out", out, args.force)
+    _note_new_dir(out)
     rec = io.read_sequence(args.file)
     frames = None
     if args.overlays is not None:
@@ -696,12 +717,18 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 rc = int(args.func(args) or 0)
             except (UsageError, ValueError, TypeError, OSError) as exc:
+                _remove_empty_new_dirs()
                 if signals.signum is None:
                     _close_progress_bars()
                     print(f"{prefix}: error: {exc}", file=sys.stderr)
                     return 2
                 logger.debug("after %s: %s", signals.signum, exc)  # a failure of the interrupted work's wind-down
                 raise Interrupted(signals.signum) from None
+            except BaseException:  # Ctrl-C / SIGTERM, or a bug: no empty output folder left behind either
+                _remove_empty_new_dirs()
+                raise
+            finally:
+                _NEW_DIRS.clear()
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None) or signals.signum or signal.SIGINT
             _close_progress_bars()

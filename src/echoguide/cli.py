@@ -692,13 +692,24 @@ class _Signals:
         return False
 
 
-def _close_progress_bars() -> None:
-    """Close the progress bars an exception left open, so that the next line starts on a line of its own."""
+def _close_progress_bars(*, interrupted: bool = False) -> None:
+    """Close the progress bars an exception left open, so that the next line starts on a line of its own.
+
+    A signal can land while a bar is half written (inside its own write), and its close() then leaves
+    the cursor mid-line: after an interruption (or with a bar open), a carriage return (and, on a
+    terminal, clearing the line) puts the next message at the start of the line whatever the bar left.
+    """
     tqdm = sys.modules.get("tqdm")
-    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", None) or []):
+    bars = list(getattr(getattr(tqdm, "tqdm", None), "_instances", None) or [])
+    for bar in bars:
         try:
             bar.close()
         except Exception:  # pragma: no cover - a bar already half torn down
+            pass
+    if bars or (interrupted and tqdm is not None):
+        try:
+            sys.stderr.write("\r\033[K" if sys.stderr.isatty() else "\r")
+        except (OSError, ValueError):  # pragma: no cover - stderr closed
             pass
 
 
@@ -731,7 +742,7 @@ def main(argv: list[str] | None = None) -> int:
                 _NEW_DIRS.clear()
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None) or signals.signum or signal.SIGINT
-            _close_progress_bars()
+            _close_progress_bars(interrupted=True)
             print(f"{prefix}: {_SIGNAL_WORDS.get(signum, 'stopped')}", file=sys.stderr, flush=True)
             return 128 + int(signum)
     if signals.signum is not None:  # a command that stops gracefully (demo, serve, record) did

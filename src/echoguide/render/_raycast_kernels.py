@@ -15,6 +15,9 @@ these. Kernels trust their inputs:
   ``i_{k+1} = i_k + (1 - o_k) I_k``, ``o_{k+1} = o_k + (1 - o_k) I_k``.
 * ``term``: stop a ray once ``1 - o <= term`` (0: never).
 * ``hit_opacity``: ``depth`` is ``t_k`` of the first sample after which ``o > hit_opacity``; inf if never.
+* Depth range (``use_clip``): the ray interval is also limited to where the us-frame depth ``z`` of the
+  ray lies in ``[z_near, z_far]`` (two planes parallel to the transducer face), before the samples are
+  placed, so the first sample lies on the near plane where that is inside the box.
 """
 
 from __future__ import annotations
@@ -59,6 +62,20 @@ def _slab(o0, o1, o2, d0, d1, d2, n0, n1, n2):
 
 
 @numba.njit(inline="always", **_OPTS)
+def _depth_clip(tn, tf, ez, dz, z_near, z_far):
+    """``[tn, tf]`` limited to where ``ez + t dz`` (us-frame depth along the ray) lies in ``[z_near, z_far]``."""
+    if abs(dz) < 1e-15:
+        if ez < z_near or ez > z_far:
+            return 1.0, 0.0
+        return tn, tf
+    ta = (z_near - ez) / dz
+    tb = (z_far - ez) / dz
+    if ta > tb:
+        ta, tb = tb, ta
+    return max(tn, ta), min(tf, tb)
+
+
+@numba.njit(inline="always", **_OPTS)
 def _trilinear(vol, x, y, z):
     nz, ny, nx = vol.shape
     # inside the box [0, n-1] (the caller clips rays to it), so truncation is floor up to rounding
@@ -81,7 +98,8 @@ def _trilinear(vol, x, y, z):
 
 
 @numba.njit(**_OPTS)
-def _cast_one(vol, A, e0, e1, e2, dx, dy, dz, step_mm, term, hit_opacity, bricks, use_skip):
+def _cast_one(vol, A, e0, e1, e2, dx, dy, dz, step_mm, term, hit_opacity, bricks, use_skip, use_clip, z_near,
+              z_far):
     nz, ny, nx = vol.shape
     # eye and direction in index space
     o0 = A[0, 0] * e0 + A[0, 1] * e1 + A[0, 2] * e2 + A[0, 3]
@@ -91,6 +109,8 @@ def _cast_one(vol, A, e0, e1, e2, dx, dy, dz, step_mm, term, hit_opacity, bricks
     d1 = A[1, 0] * dx + A[1, 1] * dy + A[1, 2] * dz
     d2 = A[2, 0] * dx + A[2, 1] * dy + A[2, 2] * dz
     tn, tf = _slab(o0, o1, o2, d0, d1, d2, nx, ny, nz)
+    if use_clip:
+        tn, tf = _depth_clip(tn, tf, e2, dz, z_near, z_far)
     if not tn <= tf:
         return 0.0, 0.0, math.inf
     n_samples = int(math.floor((tf - tn) / step_mm + _EPS_K)) + 1
@@ -147,7 +167,7 @@ def _cast_one(vol, A, e0, e1, e2, dx, dy, dz, step_mm, term, hit_opacity, bricks
 
 @numba.njit(parallel=True, **_OPTS)
 def raycast_pinhole(vol, A, eye, fwd, right, up, tan_half, width, height, step_mm, term, hit_opacity,
-                    bricks, use_skip, image, opacity, depth):
+                    bricks, use_skip, use_clip, z_near, z_far, image, opacity, depth):
     """Cast one ray per pixel of a pinhole camera; writes ``image``, ``opacity``, ``depth`` (H, W)."""
     half_h = height / 2.0
     for r in numba.prange(height):
@@ -162,7 +182,7 @@ def raycast_pinhole(vol, A, eye, fwd, right, up, tan_half, width, height, step_m
             dy /= nrm
             dz /= nrm
             i, o, t = _cast_one(vol, A, eye[0], eye[1], eye[2], dx, dy, dz, step_mm, term, hit_opacity,
-                                bricks, use_skip)
+                                bricks, use_skip, use_clip, z_near, z_far)
             image[r, c] = i
             opacity[r, c] = o
             depth[r, c] = t
@@ -236,7 +256,7 @@ def _trilinear_reference(vol, p):
     return c0 + fz * (c1 - c0)
 
 
-def raycast_reference(vol, A, origins, directions, step_mm, term, hit_opacity):
+def raycast_reference(vol, A, origins, directions, step_mm, term, hit_opacity, depth_range=None):
     """Plain-numpy ray caster, vectorised over rays, looping over samples.
 
     Parameters
@@ -245,6 +265,8 @@ def raycast_reference(vol, A, origins, directions, step_mm, term, hit_opacity):
     A : float64 (4, 4) ``ijk_from_us``
     origins, directions : float64 (N, 3), us frame, unit directions
     step_mm, term, hit_opacity : float
+    depth_range : (z_near, z_far) or None
+        The us-frame depth interval the rays are limited to (None: the whole box).
 
     Returns
     -------
@@ -267,6 +289,14 @@ def raycast_reference(vol, A, origins, directions, step_mm, term, hit_opacity):
             hi = np.where(flat, np.inf, np.maximum(ta, tb))
             tn = np.maximum(tn, lo)
             tf = np.minimum(tf, hi)
+        if depth_range is not None:
+            ez, dz = origins[:, 2], directions[:, 2]
+            flat = np.abs(dz) < 1e-15
+            miss |= flat & ((ez < depth_range[0]) | (ez > depth_range[1]))
+            ta = (depth_range[0] - ez) / dz
+            tb = (depth_range[1] - ez) / dz
+            tn = np.maximum(tn, np.where(flat, -np.inf, np.minimum(ta, tb)))
+            tf = np.minimum(tf, np.where(flat, np.inf, np.maximum(ta, tb)))
     hit = ~miss & (tn <= tf)
     count = np.zeros(len(o), dtype=np.int64)
     count[hit] = np.floor((tf[hit] - tn[hit]) / step_mm + _EPS_K).astype(np.int64) + 1

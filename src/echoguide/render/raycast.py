@@ -19,6 +19,12 @@ int16, ``v`` clipped for float32; or ``clip((v - low) / (high - low), 0, 1)``
 with ``window=(low, high)`` in voxel units), then mapped by the transfer
 function (identity by default). Note that the picture depends on the step:
 there is no opacity correction, exactly as Eqs. 2.1-2.2 are written.
+
+``depth_range_mm=(near, far)`` limits every ray to the slab of beam depths
+``near <= z <= far`` (``z`` in the us frame: the distance from the plane of the
+transducer face, +z along the beam), so a bright layer under the probe (the
+chest wall) can be cut away; the samples start on the near plane. The browser
+viewer's depth range is exactly this.
 """
 
 from __future__ import annotations
@@ -242,6 +248,20 @@ def _check_options(step_voxels, early_termination, empty_skip, backend, hit_opac
     return step_voxels, term, bool(empty_skip), float(hit_opacity)
 
 
+def _check_depth_range(depth_range_mm):
+    """None or a ``(near, far)`` pair of finite depths in mm with near < far."""
+    if depth_range_mm is None:
+        return None
+    try:
+        near, far = (float(x) for x in depth_range_mm)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"depth_range_mm must be None or a (near, far) pair of depths in mm, "
+                        f"got {depth_range_mm!r}") from exc
+    if not (math.isfinite(near) and math.isfinite(far) and near < far):
+        raise ValueError(f"depth_range_mm must be (near, far) with finite near < far, got {depth_range_mm!r}")
+    return near, far
+
+
 def _check_volume(volume):
     if not isinstance(volume, Volume):
         raise TypeError(f"volume must be an echoguide.Volume, got {type(volume).__name__}")
@@ -250,7 +270,7 @@ def _check_volume(volume):
     return volume
 
 
-def _render_classified(vol, volume, camera, step_mm, term, empty_skip, backend, hit_opacity):
+def _render_classified(vol, volume, camera, step_mm, term, empty_skip, backend, hit_opacity, depth_range=None):
     """Render an already classified float32 volume (shared by :func:`render` and stereo)."""
     A = np.ascontiguousarray(volume.ijk_from_us, dtype=np.float64)
     h, w = camera.height, camera.width
@@ -259,13 +279,14 @@ def _render_classified(vol, volume, camera, step_mm, term, empty_skip, backend, 
         opacity = np.empty((h, w), dtype=np.float32)
         depth = np.empty((h, w), dtype=np.float32)
         bricks = _k.brick_max(vol, _k.BRICK) if empty_skip else np.ones((1, 1, 1), dtype=np.float32)
+        near, far = depth_range if depth_range is not None else (0.0, 0.0)
         _k.raycast_pinhole(vol, A, np.asarray(camera.eye_mm), camera.forward, camera.right, camera.true_up,
                            camera.tan_half_fov, w, h, step_mm, term, hit_opacity, bricks, empty_skip,
-                           image, opacity, depth)
+                           depth_range is not None, near, far, image, opacity, depth)
     else:  # numpy reference; empty-space skipping is exact, so the reference ignores it
         origins, directions = rays(camera)
         i, o, t = _k.raycast_reference(vol, A, origins.reshape(-1, 3), directions.reshape(-1, 3), step_mm, term,
-                                       hit_opacity)
+                                       hit_opacity, depth_range)
         image = i.reshape(h, w).astype(np.float32)
         opacity = o.reshape(h, w).astype(np.float32)
         depth = t.reshape(h, w).astype(np.float32)
@@ -277,7 +298,7 @@ def _render_classified(vol, volume, camera, step_mm, term, empty_skip, backend, 
 
 
 def render(volume, camera=None, *, step_voxels=1.0, transfer=None, window=None, early_termination=None,
-           empty_skip=False, backend="numba", hit_opacity=0.5):
+           empty_skip=False, backend="numba", hit_opacity=0.5, depth_range_mm=None):
     """Ray-cast a volume with front-to-back compositing (thesis Eqs. 2.1-2.2).
 
     Parameters
@@ -306,6 +327,8 @@ def render(volume, camera=None, *, step_voxels=1.0, transfer=None, window=None, 
         reference (vectorised over rays, slow).
     hit_opacity : float, optional
         Opacity defining ``first_hit_depth_mm`` (default 0.5).
+    depth_range_mm : (float, float), optional
+        ``(near, far)``: render only the beam depths ``near <= z <= far`` (us frame, mm); None: all.
 
     Returns
     -------
@@ -323,6 +346,7 @@ def render(volume, camera=None, *, step_voxels=1.0, transfer=None, window=None, 
     _check_camera(camera)
     step_voxels, term, empty_skip, hit_opacity = _check_options(step_voxels, early_termination, empty_skip,
                                                                  backend, hit_opacity)
+    depth_range = _check_depth_range(depth_range_mm)
     vol = classify(volume, window=window, transfer=transfer)
     step_mm = step_voxels * float(np.min(volume.spacing_mm))
-    return _render_classified(vol, volume, camera, step_mm, term, empty_skip, backend, hit_opacity)
+    return _render_classified(vol, volume, camera, step_mm, term, empty_skip, backend, hit_opacity, depth_range)

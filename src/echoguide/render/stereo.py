@@ -23,7 +23,8 @@ import numbers
 import numpy as np
 
 from echoguide.render.camera import Camera, _check_camera
-from echoguide.render.raycast import Rendering, _check_options, _check_volume, _render_classified, classify
+from echoguide.render.raycast import (Rendering, _check_depth_range, _check_options, _check_volume, _render_classified,
+                                      classify)
 
 __all__ = ["StereoRendering", "stereo_angle_rad", "stereo_cameras", "render_stereo", "to_uint8", "to_rgb",
            "side_by_side", "top_bottom", "anaglyph", "compose", "STEREO_MODES"]
@@ -89,7 +90,7 @@ def stereo_cameras(base_camera, *, viewing_distance_m=0.5, eye_separation_mm=63.
 
 def render_stereo(volume, camera=None, *, viewing_distance_m=0.5, eye_separation_mm=63.0, step_voxels=1.0,
                   transfer=None, window=None, early_termination=None, empty_skip=False, backend="numba",
-                  hit_opacity=0.5):
+                  hit_opacity=0.5, depth_range_mm=None):
     """Render both eyes of :func:`stereo_cameras` (the volume is classified once).
 
     Parameters are those of :func:`stereo_cameras` and :func:`~echoguide.render.render`;
@@ -106,10 +107,11 @@ def render_stereo(volume, camera=None, *, viewing_distance_m=0.5, eye_separation
                                          eye_separation_mm=eye_separation_mm)
     step_voxels, term, empty_skip, hit_opacity = _check_options(step_voxels, early_termination, empty_skip,
                                                                  backend, hit_opacity)
+    depth_range = _check_depth_range(depth_range_mm)
     vol = classify(volume, window=window, transfer=transfer)
     step_mm = step_voxels * float(np.min(volume.spacing_mm))
-    return StereoRendering(*(_render_classified(vol, volume, cam, step_mm, term, empty_skip, backend, hit_opacity)
-                             for cam in (left_cam, right_cam)))
+    return StereoRendering(*(_render_classified(vol, volume, cam, step_mm, term, empty_skip, backend, hit_opacity,
+                                                depth_range) for cam in (left_cam, right_cam)))
 
 
 # --------------------------------------------------------------------------- composition

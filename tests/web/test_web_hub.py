@@ -9,7 +9,7 @@ import pytest
 from echoguide import Volume
 from echoguide.render import ultrasound_transfer
 from echoguide.web import LiveHub, ViewerSettings, decode_volume, encode_volume
-from echoguide.web.hub import MAGIC
+from echoguide.web.hub import DEPTH_MAX_MM, MAGIC
 
 
 def _vol(frame_index=0, shape=(6, 5, 4)):
@@ -126,9 +126,17 @@ def test_settings_defaults_updates_and_errors():
     np.testing.assert_allclose(d["transfer_lut"], ultrasound_transfer(tissue_opacity=0.05), atol=1e-7)
     for bad, match in [({"stereo_mode": "3d"}, "stereo_mode"), ({"eye_separation_mm": -1}, "eye_separation_mm"),
                        ({"colour": 1}, "unknown settings"), ({"overlays": {"tip": True}}, "unknown overlays"),
-                       ({"tissue": [0.8, 0.9]}, "tissue"), ({"viewing_distance_m": "far"}, "viewing_distance_m")]:
+                       ({"tissue": [0.8, 0.9]}, "tissue"), ({"viewing_distance_m": "far"}, "viewing_distance_m"),
+                       ({"depth_range_mm": [20, 10]}, "near < far"),
+                       ({"depth_range_mm": [0, 501]}, r"depth_range_mm\[1\]"),
+                       ({"depth_range_mm": [-0.5, 10]}, r"depth_range_mm\[0\]"), ({"depth_range_mm": 5}, "pair"),
+                       ({"depth_range_mm": [0, float("nan")]}, r"depth_range_mm\[1\]")]:
         with pytest.raises((TypeError, ValueError), match=match):
             hub.update_settings(bad)
     assert hub.settings is new  # a rejected change leaves the settings as they were
+    # the depth range: default clips nothing, a change is kept as a (near, far) pair of floats
+    assert new.depth_range_mm == (0.0, DEPTH_MAX_MM) and d["depth_range_mm"] == [0.0, DEPTH_MAX_MM]
+    clipped = hub.update_settings({"depth_range_mm": [6, 70.5]})
+    assert clipped.depth_range_mm == (6.0, 70.5) and clipped.to_dict()["depth_range_mm"] == [6.0, 70.5]
     with pytest.raises(ValueError):
         ViewerSettings(stereo_mode="top-bottom")

@@ -48,7 +48,8 @@ def test_page_static_status_and_settings(hub_server):
         async with aiohttp.ClientSession(timeout=TIMEOUT) as s:
             async with s.get(server.url) as r:
                 assert r.status == 200 and "echoguide" in await r.text()
-            for name in ("main.js", "renderer.js", "camera.js", "slices.js", "net.js", "style.css"):
+            for name in ("main.js", "renderer.js", "camera.js", "slices.js", "slices2d.js", "legend.js", "gpuinfo.js",
+                         "net.js", "style.css"):
                 async with s.get(server.url + f"static/{name}") as r:
                     assert r.status == 200, name
             async with s.get(server.url + "static/../hub.py") as r:
@@ -60,6 +61,16 @@ def test_page_static_status_and_settings(hub_server):
                 assert r.status == 200 and (await r.json())["stereo_mode"] == "side-by-side"
             async with s.post(server.url + "api/settings", json={"eye_separation_mm": 1000}) as r:
                 assert r.status == 400 and "eye_separation_mm" in (await r.json())["error"]
+            # the depth range: validated, with the bad limit and the allowed range named
+            async with s.post(server.url + "api/settings", json={"depth_range_mm": [4.5, 60]}) as r:
+                assert r.status == 200 and (await r.json())["depth_range_mm"] == [4.5, 60.0]
+            for bad, words in [([-1, 60], ("depth_range_mm[0]", "near", "[0.0, 500.0]", "-1")),
+                               ([10, 900], ("depth_range_mm[1]", "far", "[0.0, 500.0]", "900")),
+                               ([30, 20], ("near < far", "30", "20")), ([5], ("[near, far]",)),
+                               (["a", 9], ("depth_range_mm[0]", "number")), ([1, True], ("depth_range_mm[1]",))]:
+                async with s.post(server.url + "api/settings", json={"depth_range_mm": bad}) as r:
+                    err = (await r.json())["error"]
+                    assert r.status == 400 and all(w in err for w in words), (bad, err)
             async with s.post(server.url + "api/settings", data="stereo_mode=mono") as r:
                 assert r.status == 415
             async with s.post(server.url + "api/settings", data=b"{", headers={"Content-Type": "application/json"}) as r:
@@ -71,7 +82,7 @@ def test_page_static_status_and_settings(hub_server):
                 assert (await r.json())["stereo_mode"] == "side-by-side"
 
     run(go())
-    assert hub.settings.stereo_mode == "side-by-side"
+    assert hub.settings.stereo_mode == "side-by-side" and hub.settings.depth_range_mm == (4.5, 60.0)
 
 
 def test_volume_stream_is_newest_first_with_credits():

@@ -79,7 +79,7 @@ rate, counts).
 Settings
 --------
 :class:`ViewerSettings` (frozen) is what the page changes live: stereo mode,
-eye separation, viewing distance, transfer function, overlays. Read the
+eye separation, viewing distance, transfer function, depth range, overlays. Read the
 current snapshot with :attr:`LiveHub.settings`; change it with
 :meth:`LiveHub.update_settings` (partial dict, validated; the server calls it
 for the page's ``POST /api/settings``).
@@ -106,6 +106,7 @@ from echoguide.volume import Volume
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "DEPTH_MAX_MM",
     "MAGIC",
     "STATE_VECTOR_KEYS",
     "STEREO_MODES",
@@ -133,6 +134,10 @@ STATE_VECTOR_KEYS = (("instrument", "tip_mm"), ("instrument", "direction"), ("ta
 
 _OVERLAYS = ("instrument", "target", "port", "slices", "readout")
 
+#: The deepest depth-range limit the viewer accepts (mm), and its default far limit: deeper than any echo volume,
+#: so the default range clips nothing.
+DEPTH_MAX_MM = 500.0
+
 
 # --------------------------------------------------------------------------- settings
 
@@ -144,6 +149,16 @@ def _real(value, name, lo, hi):
     if not (math.isfinite(v) and lo <= v <= hi):
         raise ValueError(f"{name} must be in [{lo}, {hi}], got {v}")
     return v
+
+
+def _depth_range(value):
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ValueError(f"depth_range_mm must be a [near, far] pair of depths in mm, got {value!r}")
+    near = _real(value[0], "depth_range_mm[0] (near, mm)", 0.0, DEPTH_MAX_MM)
+    far = _real(value[1], "depth_range_mm[1] (far, mm)", 0.0, DEPTH_MAX_MM)
+    if not near < far:
+        raise ValueError(f"depth_range_mm needs near < far, got near {near} mm, far {far} mm")
+    return (near, far)
 
 
 def _pair(value, name):
@@ -167,6 +182,11 @@ class ViewerSettings:
         Ramps of :func:`echoguide.render.ultrasound_transfer` (normalised value ``u``).
     tissue_opacity, bright_opacity : float
         Per-sample opacities at the top of the two ramps.
+    depth_range_mm : (float, float)
+        ``(near, far)``: the ray caster renders only the beam depths ``near <= z <= far`` (us frame, mm from
+        the transducer face), e.g. to cut away the chest wall under the probe; ``0 <= near < far <=``
+        :data:`DEPTH_MAX_MM`. The default, ``(0, DEPTH_MAX_MM)``, clips nothing. The CPU reference is
+        :func:`echoguide.render.render` with the same ``depth_range_mm``.
     overlays : dict of str to bool
         ``instrument``, ``target``, ``port``, ``slices``, ``readout``.
     """
@@ -178,6 +198,7 @@ class ViewerSettings:
     tissue_opacity: float = 0.02
     bright: tuple = (0.72, 0.88)
     bright_opacity: float = 0.6
+    depth_range_mm: tuple = (0.0, DEPTH_MAX_MM)
     overlays: Mapping = dataclasses.field(default_factory=lambda: {k: True for k in _OVERLAYS})
 
     def __post_init__(self):
@@ -192,6 +213,7 @@ class ViewerSettings:
         object.__setattr__(self, "bright", _pair(self.bright, "bright"))
         object.__setattr__(self, "tissue_opacity", _real(self.tissue_opacity, "tissue_opacity", 0.0, 1.0))
         object.__setattr__(self, "bright_opacity", _real(self.bright_opacity, "bright_opacity", 0.0, 1.0))
+        object.__setattr__(self, "depth_range_mm", _depth_range(self.depth_range_mm))
         ov = self.overlays
         if not isinstance(ov, Mapping):
             raise TypeError(f"overlays must be a mapping of {_OVERLAYS} to bool, got {type(ov).__name__}")
@@ -215,6 +237,7 @@ class ViewerSettings:
         """JSON-able dict, including ``transfer_lut`` (256 floats) for the viewer."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["tissue"], d["bright"] = list(self.tissue), list(self.bright)
+        d["depth_range_mm"] = list(self.depth_range_mm)
         d["overlays"] = dict(self.overlays)
         d["transfer_lut"] = [float(x) for x in self.transfer_lut()]
         return d

@@ -7,12 +7,16 @@ Screenshots go to pytest's tmp dir (``viewer-screenshots*``); representative one
 """
 
 
+import json
+import urllib.request
+
 import numpy as np
 import pytest
 from echoguide.render import Camera, project, render, stereo_cameras, to_uint8
 from echoguide.web import WebServer
 
-from web_support import capture, copy_to_docs, make_test_volume, save_shot, wait_rendered
+from web_support import (WAIT_MS, capture, copy_to_docs, make_test_volume, panel_pixels, save_shot, slice_pixels,
+                         wait_rendered)
 
 SIZE = (320, 240)
 FULL_SCALE = 255.0
@@ -35,7 +39,9 @@ def open_viewer(page, server, size=SIZE):
 
 
 def cpu_reference(volume, camera, settings):
-    r = render(volume, camera, transfer=settings.transfer_lut(), early_termination=True)
+    """The CPU reference of the page's picture: the viewer's transfer function and depth range, mirrored."""
+    r = render(volume, camera, transfer=settings.transfer_lut(), early_termination=True,
+               depth_range_mm=settings.depth_range_mm)
     return to_uint8(r.image).astype(np.float64)
 
 
@@ -236,6 +242,125 @@ def test_switching_stereo_modes(hub_server, page, test_volume, shots_dir):
     assert not page.errors
 
 
+def _server_settings(server):
+    """The server's settings as a client sees them (GET /api/settings)."""
+    with urllib.request.urlopen(server.url + "api/settings", timeout=WAIT_MS / 1000) as r:
+        return json.load(r)
+
+
+# the page's controls for the settings the quick-succession test changes, and the checks of their state
+_PAGE_CONTROLS = """() => {
+  const q = (sel) => document.querySelector(sel);
+  const out = (name) => q(`output[data-for="${name}"]`).textContent;
+  return {port: q("input[name='overlays.port']").checked, target: q("input[name='overlays.target']").checked,
+          tissue: [+q("input[name='tissue.0']").value, +q("input[name='tissue.1']").value],
+          tissueShown: [out("tissue.0"), out("tissue.1")],
+          mode: q("input[name=stereo_mode]:checked").value,
+          near: +q("input[name='depth_range_mm.0']").value, nearShown: out("depth_range_mm.0"),
+          error: q("#settings-error").hidden ? null : q("#settings-error").textContent};
+}"""
+
+
+def _assert_all_held(page, server, hub, *, port, target, tissue, mode, near):
+    """Every change holds on the server (GET /api/settings, the hub) and on the page (its settings, its controls)."""
+    want = {"port": port, "target": target, "tissue": list(tissue), "mode": mode, "near": near}
+    page.wait_for_function(
+        "([w]) => { const s = window.echoguide.settings; return s && s.overlays.port === w.port"
+        " && s.overlays.target === w.target && s.tissue[0] === w.tissue[0] && s.tissue[1] === w.tissue[1]"
+        " && s.stereo_mode === w.mode && s.depth_range_mm[0] === w.near; }", arg=[want])
+    wait_rendered(page, mode=mode)
+    got = _server_settings(server)
+    assert got["overlays"]["port"] is port and got["overlays"]["target"] is target
+    assert got["tissue"] == pytest.approx(list(tissue)) and got["stereo_mode"] == mode
+    assert got["depth_range_mm"][0] == pytest.approx(near)
+    s = hub.settings
+    assert (s.overlays["port"], s.overlays["target"], s.tissue, s.stereo_mode, s.depth_range_mm[0]) == (
+        port, target, pytest.approx(tuple(tissue)), mode, pytest.approx(near))
+    c = page.evaluate(_PAGE_CONTROLS)
+    assert c["error"] is None, c["error"]
+    assert (c["port"], c["target"], c["mode"]) == (port, target, mode)
+    assert c["tissue"] == pytest.approx(list(tissue)) and c["near"] == pytest.approx(near)
+    assert c["tissueShown"] == [f"{x:g}" for x in tissue] and c["nearShown"] == f"{near:g}"
+
+
+def test_quick_successive_changes_all_take_effect(hub_server, page, test_volume):
+    """Issue 22: changes made within one frame (and as fast as user input comes) are all sent and all hold."""
+    hub, server = hub_server
+    hub.update_settings({"stereo_mode": "mono"})
+    hub.publish_volume(test_volume, frame_index=2)
+    open_viewer(page, server)
+    wait_rendered(page, frame_index=2, mode="mono")
+    # six changes to five controls in one script run (one frame, well inside 100 ms): the robot port and target
+    # checkboxes, tissue from then tissue to, the stereo mode radio button and the near clip
+    took_ms = page.evaluate("""() => {
+      const change = (sel, f) => { const el = document.querySelector(sel); f(el);
+        el.dispatchEvent(new Event("input", {bubbles: true}));
+        el.dispatchEvent(new Event("change", {bubbles: true})); };
+      const t0 = performance.now();
+      change("input[name='overlays.port']", (el) => { el.checked = false; });
+      change("input[name='overlays.target']", (el) => { el.checked = false; });
+      change("input[name='tissue.0']", (el) => { el.value = "0.4"; });
+      change("input[name='tissue.1']", (el) => { el.value = "0.6"; });
+      change("input[name=stereo_mode][value=side-by-side]", (el) => { el.checked = true; });
+      change("input[name='depth_range_mm.0']", (el) => { el.value = "5"; });
+      return performance.now() - t0;
+    }""")
+    print(f"six changes made in {took_ms:.1f} ms")
+    _assert_all_held(page, server, hub, port=False, target=False, tissue=(0.4, 0.6), mode="side-by-side", near=5.0)
+    assert hub.settings.tissue_opacity == 0.02 and hub.settings.overlays["instrument"] is True  # the rest unchanged
+    # the same through real input events, one right after the other (each a browser input action)
+    page.locator("input[name='overlays.port']").check()
+    page.locator("input[name='overlays.target']").check()
+    page.locator("input[name='tissue.0']").fill("0.45")
+    page.locator("input[name='tissue.1']").fill("0.65")
+    page.locator("input[name=stereo_mode][value=mono]").check()
+    page.locator("input[name='depth_range_mm.0']").fill("2.5")
+    _assert_all_held(page, server, hub, port=True, target=True, tissue=(0.45, 0.65), mode="mono", near=2.5)
+    assert not page.errors
+
+
+def test_depth_range_cuts_the_chest_wall_and_matches_cpu(hub_server, page, shots_dir):
+    """The near clip removes the bright chest-wall layer under the probe; WebGL2 still equals the CPU reference."""
+    from echoguide.sim import make_scene
+
+    hub, server = hub_server
+    volume = make_scene("beating-heart", seed=3).simulate(0.3, 9).volume
+    hub.update_settings({"stereo_mode": "mono", "overlays": OVERLAYS_OFF})
+    hub.publish_volume(volume, frame_index=9)
+    open_viewer(page, server)
+    wait_rendered(page, frame_index=9, mode="mono")
+    cam = Camera.for_volume(volume, width=SIZE[0], height=SIZE[1])
+    full = cpu_reference(volume, cam, hub.settings)
+    assert_matches_reference(capture(page)[:, :, 0].astype(np.float64), full, "beating heart, default depth range")
+    # the chest wall: the layer 0-4 mm under the probe face, the brightest thing in the picture
+    top = render(volume, cam, transfer=hub.settings.transfer_lut(), depth_range_mm=(0.0, 5.0)).image
+    wall = to_uint8(top).astype(np.float64) > 60
+    print(f"chest wall: {wall.mean():.1%} of the pixels, mean {full[wall].mean():.0f} grey levels with it")
+    assert wall.mean() > 0.02
+    # the page's own control: near clip at 6 mm
+    before = page.evaluate("window.echoguide.renderCount")
+    page.locator("input[name='depth_range_mm.0']").fill("6")
+    wait_rendered(page, after_render=before, condition="window.echoguide.settings.depth_range_mm[0] === 6")
+    assert hub.settings.depth_range_mm == (6.0, 500.0)
+    gpu = capture(page)[:, :, 0].astype(np.float64)
+    cut = cpu_reference(volume, cam, hub.settings)
+    assert_matches_reference(gpu, cut, "beating heart, near clip 6 mm")
+    print(f"chest-wall pixels: mean {full[wall].mean():.0f} -> {cut[wall].mean():.0f} grey levels")
+    assert cut[wall].mean() < 0.5 * full[wall].mean()  # the bright layer is gone...
+    assert np.abs(cut - full)[~wall].mean() < np.abs(cut - full)[wall].mean()  # ...and most of the rest stays
+    save_shot(page, shots_dir, "depth-range")
+    # near and far together, in the anaglyph: both eyes still equal the reference
+    before = page.evaluate("window.echoguide.renderCount")
+    hub.update_settings({"stereo_mode": "anaglyph", "depth_range_mm": [10.0, 50.0]})
+    wait_rendered(page, mode="anaglyph", after_render=before,
+                  condition="window.echoguide.settings.depth_range_mm[1] === 50")
+    img = capture(page).astype(np.float64)
+    left, right = stereo_cameras(cam)
+    assert_matches_reference(img[:, :, 0], cpu_reference(volume, left, hub.settings), "anaglyph left, 10-50 mm")
+    assert_matches_reference(img[:, :, 1], cpu_reference(volume, right, hub.settings), "anaglyph right, 10-50 mm")
+    assert not page.errors
+
+
 def test_page_reconnects_after_server_restart(page, test_volume):
     from echoguide.web import LiveHub
 
@@ -286,18 +411,75 @@ def test_live_simulation_renders_beating_heart(hub_server, page, shots_dir):
     assert not page.errors
 
 
-def test_clear_message_without_webgl2(hub_server, page, test_volume):
+def _box_inside(inner, outer, tol=0.5):
+    return (inner["x"] >= outer["x"] - tol and inner["y"] >= outer["y"] - tol
+            and inner["x"] + inner["width"] <= outer["x"] + outer["width"] + tol
+            and inner["y"] + inner["height"] <= outer["y"] + outer["height"] + tol)
+
+
+def _boxes_overlap(a, b):
+    return (a["x"] < b["x"] + b["width"] and b["x"] < a["x"] + a["width"]
+            and a["y"] < b["y"] + b["height"] and b["y"] < a["y"] + a["height"])
+
+
+def test_clear_message_without_webgl2(hub_server, page, test_volume, shots_dir):
     hub, server = hub_server
     page.add_init_script("""
       const orig = HTMLCanvasElement.prototype.getContext;
       HTMLCanvasElement.prototype.getContext = function (kind, ...rest) {
         return kind === 'webgl2' ? null : orig.call(this, kind, ...rest);
       };""")
-    hub.publish_state({"frame_index": 0, "instrument": {"status": "searching"}})
+    tip = [6.5, -1.0, 20.0]
+    hub.publish_volume(test_volume, frame_index=3)
+    hub.publish_state({"frame_index": 3, "instrument": {"tip_mm": tip, "direction": [-0.6, 0.0, -0.8],
+                                                        "status": "searching"},
+                       "target": {"position_mm": [-6.0, 0.0, 30.0]}})
     page.goto(server.url)
     page.wait_for_function("window.echoguide !== undefined && window.echoguide.connected.state")
     msg = page.locator("#message")
     assert msg.is_visible() and "WebGL2 is not available" in msg.inner_text()
     assert page.evaluate("window.echoguide.webgl2") is False
     page.wait_for_function("document.querySelector('#tracking').textContent.includes('searching')")
+    # the 2-D slices are still drawn (Canvas 2D), whole, with their labels side by side over them
+    page.wait_for_function("window.echoguide.sliceRenders > 0 && window.echoguide.lastFrameIndex === 3"
+                           " && window.echoguide.idle")
+    assert page.evaluate("window.echoguide.sliceKind") == "canvas2d"
+    assert page.locator("#slices").is_visible()
+    canvas = page.locator("#slices").bounding_box()
+    viewport = {"x": 0, "y": 0, **page.viewport_size}
+    rects = page.evaluate("window.echoguide.sliceRects()")
+    assert len(rects) == 3
+    labels = [page.locator("#slice-labels span").nth(n) for n in range(3)]
+    boxes = [lab.bounding_box() for lab in labels]
+    for rect, box, lab in zip(rects, boxes, labels):
+        assert _box_inside(rect, canvas) and _box_inside(rect, viewport), (rect, canvas)
+        assert rect["height"] >= 100 and rect["width"] >= 40
+        assert lab.is_visible() and box is not None and box["width"] > 5
+        assert rect["x"] - 0.5 <= box["x"] and box["x"] + box["width"] <= rect["x"] + rect["width"] + 0.5
+        assert box["y"] + box["height"] <= rect["y"] + 0.5  # in the row above its panel, not over the image
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert not _boxes_overlap(boxes[i], boxes[j]) and not _boxes_overlap(rects[i], rects[j])
+    # a real picture in each panel, and the tip's crosshair (green) drawn in the lateral-depth slice
+    img = slice_pixels(page)
+    for rect in rects:
+        assert panel_pixels(img, rect, canvas).std() > 10, rect
+    xz = panel_pixels(img, rects[0], canvas)
+    green = (np.abs(xz - [51, 255, 102]).max(axis=2) < 30).sum()
+    print(f"Canvas 2D slices: panels {[(r['width'], r['height']) for r in rects]}, {green} crosshair pixels")
+    assert green >= 10
+    page.screenshot(path=str(shots_dir / "no-webgl2.png"))
+    # the depth range dims, in the depth slices, what the 3-D view would leave out (here: deeper than 30 mm)
+    before = page.evaluate("window.echoguide.sliceRenders")
+    hub.update_settings({"depth_range_mm": [0.0, 30.0]})
+    page.wait_for_function(f"window.echoguide.sliceRenders > {before} && window.echoguide.idle"
+                           " && window.echoguide.settings.depth_range_mm[1] === 30")
+    xz2 = panel_pixels(slice_pixels(page), rects[0], canvas)
+    depth_mm = test_volume.spacing_mm[2] * (test_volume.voxels.shape[0] - 1)  # the panel's depth extent
+    cut_row = int(round((30.0 - test_volume.us_from_ijk[2, 3]) / depth_mm * rects[0]["height"]))
+    deep, shallow = slice(cut_row + 3, None), slice(0, cut_row - 3)
+    ratio = xz2[deep].mean() / xz[deep].mean()
+    print(f"x-z slice beyond the far clip: {ratio:.2f} of its grey, above it "
+          f"{xz2[shallow].mean() / xz[shallow].mean():.2f}")
+    assert 0.25 < ratio < 0.5 and xz2[shallow].mean() == pytest.approx(xz[shallow].mean(), rel=0.02)
     assert not page.errors

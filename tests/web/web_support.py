@@ -75,6 +75,22 @@ def capture(page):
     return np.frombuffer(base64.b64decode(d["rgba"]), dtype=np.uint8).reshape(d["height"], d["width"], 4)
 
 
+def slice_pixels(page):
+    """The slice canvas' RGB pixels (H, W, 3) int, top row first (WebGL2 or Canvas 2D alike, via toDataURL)."""
+    import io
+
+    from PIL import Image
+
+    url = page.evaluate("document.querySelector('#slices').toDataURL('image/png')")
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB")).astype(int)
+
+
+def panel_pixels(img, rect, canvas_box):
+    """The part of ``slice_pixels`` inside one panel of ``window.echoguide.sliceRects()``."""
+    x0, y0 = int(round(rect["x"] - canvas_box["x"])), int(round(rect["y"] - canvas_box["y"]))
+    return img[y0:y0 + int(rect["height"]), x0:x0 + int(rect["width"])]
+
+
 def wait_rendered(page, *, frame_index=None, min_frames=1, mode=None, after_render=None, condition=None,
                   timeout=WAIT_MS):
     """Wait until the page drew the wanted frame (and mode) and has nothing pending.

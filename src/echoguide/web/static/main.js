@@ -1,7 +1,8 @@
 // echoguide live viewer: connects to /ws/volumes (binary, newest-first with acks) and /ws/state (JSON),
 // ray-casts the newest volume with WebGL2 in mono, red-cyan anaglyph or side-by-side stereo, draws the
-// instrument / target / port overlays with the same camera, three slices through the tip, and a rate /
-// latency readout. Settings are the server's (POST /api/settings) and apply live in every open viewer.
+// instrument / target / port overlays with the same camera, three slices through the tip (WebGL2, or Canvas 2D
+// without it), a legend of the overlay colours, a rate / latency readout and a notice when WebGL is software
+// only. Settings are the server's (POST /api/settings) and apply live in every open viewer.
 //
 // URL parameters: ?size=WxH fixes the render size in pixels (tests, screenshots); otherwise the canvas
 // fills the stage at the device pixel ratio (at most 2).
@@ -10,8 +11,11 @@
 
 import { Camera, stereoCameras, volumeGeometry } from "./camera.js";
 import { VolumeRenderer, buildOverlays } from "./renderer.js";
-import { SliceViews } from "./slices.js";
+import { LABEL_PX, SliceViews } from "./slices.js";
+import { SliceViews2D } from "./slices2d.js";
 import { ReconnectingSocket, decodeVolume } from "./net.js";
+import { glRendererInfo } from "./gpuinfo.js";
+import { buildLegend, updateLegend } from "./legend.js";
 
 const $ = (sel) => document.querySelector(sel);
 const params = new URLSearchParams(location.search);
@@ -23,6 +27,7 @@ const app = {
   status: null, view: { azimuthDeg: 20, elevationDeg: 10, zoom: 1 }, needsRender: true,
   frames: 0, received: 0, lastFrameIndex: null, renderCount: 0, lastCameras: null, errors: [],
   clockOffsetS: 0, bestRtt: Infinity, latencies: [], renderTimes: [], frameTimes: [], webgl2: false,
+  gpu: null, depthMaxMm: null,
 };
 
 // ---------------------------------------------------------------- WebGL2 setup
@@ -44,21 +49,46 @@ function initGL() {
     showMessage("WebGL2 is not available",
       "<p>This viewer ray-casts the ultrasound volume on the GPU with WebGL2, which this browser does not " +
       "provide (or hardware acceleration is switched off). Use a current Chrome, Edge, Firefox or Safari " +
-      "(15+) and enable hardware acceleration.</p><p>The connection, tracking status and metrics below still work.</p>");
+      "(15+) and enable hardware acceleration.</p><p>The slices through the tip below, the connection, " +
+      "tracking status and metrics still work.</p>");
     return false;
   }
   try {
     renderer = new VolumeRenderer(gl);
-    slices = new SliceViews($("#slices"));
   } catch (err) {
     app.errors.push(String(err));
     showMessage("The viewer could not start", `<pre>${String(err)}</pre>`);
     return false;
   }
   app.webgl2 = true;
+  app.gpu = glRendererInfo(gl);
+  showGpuNotice(app.gpu);
   if (app.settings) renderer.setTransfer(app.settings.transfer_lut);
   return true;
 }
+
+/** The slices through the tip: WebGL2, or the same picture with Canvas 2D where WebGL2 is unavailable. */
+function initSlices() {
+  const c = $("#slices");
+  try {
+    slices = new SliceViews(c);
+  } catch (err) {
+    try { slices = new SliceViews2D(c); } catch (err2) { app.errors.push(String(err2)); slices = null; }
+  }
+}
+
+/** A banner when WebGL runs in software (SwiftShader, llvmpipe, ...): live rates need a GPU. */
+function showGpuNotice(info) {
+  const n = $("#gpu-notice");
+  if (!info || !info.software) { n.hidden = true; return; }
+  const t = $("#gpu-notice-text");
+  t.textContent = `Software rendering (${info.name}): the 3-D view runs on the CPU, about one frame a second, and ` +
+    "clicks can take seconds to show. Live rates need a GPU: enable hardware acceleration in the browser, or use " +
+    "a machine with a graphics card.";
+  t.title = `WebGL renderer: ${info.renderer}${info.vendor ? ` (${info.vendor})` : ""}`;
+  n.hidden = false;
+}
+$("#gpu-notice-close").addEventListener("click", () => { $("#gpu-notice").hidden = true; resize(); });
 
 canvas.addEventListener("webglcontextlost", (ev) => {
   ev.preventDefault();
@@ -86,12 +116,13 @@ function resize() {
     w = Math.max(64, Math.round(r.width * dpr)); h = Math.max(64, Math.round(r.height * dpr));
   }
   if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; app.needsRender = true; }
-  const sc = $("#slices");
+  const sc = $("#slices"); // drawn at CSS pixels: the slice layout and its labels share one coordinate system
   const sr = sc.getBoundingClientRect();
   const sw = Math.max(64, Math.round(sr.width)), sh = Math.max(32, Math.round(sr.height));
   if (sc.width !== sw || sc.height !== sh) { sc.width = sw; sc.height = sh; app.needsRender = true; }
 }
 new ResizeObserver(resize).observe(stage);
+new ResizeObserver(resize).observe($("#slices-wrap"));
 window.addEventListener("resize", resize);
 
 // ---------------------------------------------------------------- cameras
@@ -129,38 +160,53 @@ function stateFor(frameIndex) {
 
 // ---------------------------------------------------------------- rendering
 function draw() {
-  if (!renderer || !app.settings || !app.geom) return;
-  gl.viewport(0, 0, canvas.width, canvas.height);
-  gl.colorMask(true, true, true, true);
-  gl.clearColor(0, 0, 0, 1);
-  gl.clear(gl.COLOR_BUFFER_BIT);
+  if (!app.settings || !app.geom) return;
   const frame = app.shownHeader ? app.shownHeader.frame_index : null;
   const state = stateFor(frame);
-  const overlays = buildOverlays(state, app.settings.overlays);
-  const list = eyes();
-  for (const e of list) renderer.renderEye(e.cam, e.viewport, { colorMask: e.mask, overlays });
-  app.lastCameras = list;
-  app.renderCount += 1;
-  if (app.settings.overlays.slices !== false && slices) {
-    slices.render(state);
-    const labels = document.querySelectorAll("#slice-labels span");
-    slices.layout.forEach((vp, n) => { if (labels[n]) { labels[n].style.left = `${vp[0] + 4}px`; } });
+  if (renderer) {
+    gl.viewport(0, 0, canvas.width, canvas.height);
+    gl.colorMask(true, true, true, true);
+    gl.clearColor(0, 0, 0, 1);
+    gl.clear(gl.COLOR_BUFFER_BIT);
+    renderer.setDepthRange(app.settings.depth_range_mm);
+    const overlays = buildOverlays(state, app.settings.overlays);
+    const list = eyes();
+    for (const e of list) renderer.renderEye(e.cam, e.viewport, { colorMask: e.mask, overlays });
+    app.lastCameras = list;
+    app.renderCount += 1;
   }
+  if (app.settings.overlays.slices !== false && slices) {
+    slices.render(state, app.settings.depth_range_mm);
+    placeSliceLabels();
+  }
+}
+
+/** Each slice's label in the row above its panel, never wider than the panel (so labels cannot overlap). */
+function placeSliceLabels() {
+  const labels = document.querySelectorAll("#slice-labels span");
+  slices.layout.forEach((b, n) => {
+    const l = labels[n];
+    if (!l) return;
+    l.style.left = `${b.x}px`;
+    l.style.top = `${Math.max(0, b.top - LABEL_PX + 2)}px`;
+    l.style.maxWidth = `${b.w}px`;
+    l.style.visibility = "visible";
+  });
 }
 
 function tick() {
   requestAnimationFrame(tick);
   const now = performance.now();
   let newFrame = false;
-  if (app.pending && renderer) {
+  if (app.pending) {
     const p = app.pending;
     const fi = p.msg.header.frame_index;
     const haveState = app.states.has(fi) || !app.latestState || typeof app.latestState.frame_index !== "number";
     if (haveState || now - p.receivedAt > STATE_WAIT_MS) {
       app.pending = null;
       const g = volumeGeometry(p.msg.header);
-      if (!app.geom || app.geom.key !== g.key) app.geom = g;
-      renderer.setVolume(app.geom, p.msg.voxels);
+      if (!app.geom || app.geom.key !== g.key) { app.geom = g; setDepthSliderRange(g); }
+      if (renderer) renderer.setVolume(app.geom, p.msg.voxels);
       if (slices) slices.setVolume(app.geom, p.msg.voxels);
       app.lastVoxels = p.msg.voxels;
       app.shownHeader = p.msg.header;
@@ -263,6 +309,23 @@ const form = $("#settings");
 
 function getPath(obj, path) { return path.split(".").reduce((o, k) => (o == null ? o : o[k]), obj); }
 
+/** A control's value as its output shows it; an unbounded slider (far clip) at its end shows the end. */
+function formatValue(el, v) {
+  let x = +v;
+  if (el.dataset.unbounded && x >= +el.max) x = +el.max;
+  return x.toFixed(el.step && +el.step < 0.01 ? 3 : 2).replace(/\.?0+$/, "");
+}
+
+/** The depth sliders span the volume's depths (0 .. its deepest point, mm). */
+function setDepthSliderRange(geom) {
+  const deepest = Math.max(...geom.cornersMm.map((c) => c[2]));
+  const max = Math.max(1, Math.ceil(deepest * 2) / 2);
+  if (max === app.depthMaxMm) return;
+  app.depthMaxMm = max;
+  for (const el of form.querySelectorAll("input[name^='depth_range_mm.']")) el.max = String(max);
+  if (app.settings) applySettings(app.settings);
+}
+
 function applySettings(s) {
   app.settings = s;
   if (renderer) renderer.setTransfer(s.transfer_lut);
@@ -274,9 +337,10 @@ function applySettings(s) {
     else if (el.type === "checkbox") el.checked = !!v;
     else if (el.type === "range" && document.activeElement !== el) el.value = v;
     const out = form.querySelector(`output[data-for="${el.name}"]`);
-    if (out) out.textContent = (+v).toFixed(el.step && +el.step < 0.01 ? 3 : 2).replace(/\.?0+$/, "");
+    if (out) out.textContent = formatValue(el, v);
   }
   $("#slices-wrap").classList.toggle("off", s.overlays.slices === false);
+  updateLegend($("#legend"), s.overlays);
   $("#readout").hidden = s.overlays.readout === false;
   resize();
   app.needsRender = true;
@@ -323,11 +387,12 @@ form.addEventListener("input", (ev) => {
   else if (el.type === "checkbox") unsent[a] = { ...unsent[a], [b]: el.checked };
   else if (b !== undefined) {
     const pair = (unsent[a] || app.settings[a]).slice();
-    pair[+b] = +el.value;
+    // an unbounded slider at its end (the far clip at the volume's deepest point) means "no limit"
+    pair[+b] = el.dataset.unbounded && +el.value >= +el.max ? +el.dataset.unbounded : +el.value;
     unsent[a] = pair;
   } else unsent[el.name] = +el.value;
   const out = form.querySelector(`output[data-for="${el.name}"]`);
-  if (out) out.textContent = el.value;
+  if (out) out.textContent = formatValue(el, el.value);
   clearTimeout(sendTimer);
   sendTimer = setTimeout(() => {
     const changes = unsent;
@@ -433,7 +498,10 @@ async function startXR() {
 }
 
 // ---------------------------------------------------------------- start
+buildLegend($("#legend"));
+showTracking({});
 resize();
+initSlices();
 initGL();
 initXR();
 fetch("/api/settings").then((r) => r.json()).then((s) => { if (!app.settings) applySettings(s); }).catch(() => {});
@@ -460,6 +528,15 @@ window.echoguide = {
   get errors() { return app.errors.slice(); },
   get latencyS() { return app.latencies.slice(); },
   get size() { return [canvas.width, canvas.height]; },
+  /** The GL implementation: {renderer, vendor, software}; null without WebGL2. */
+  get gpu() { return app.gpu; },
+  get sliceKind() { return slices ? slices.kind : null; },
+  get sliceRenders() { return slices ? slices.renders : 0; },
+  /** Each slice panel's box in page (CSS) pixels: [{x, y, width, height}]. */
+  sliceRects() {
+    const r = $("#slices").getBoundingClientRect();
+    return (slices ? slices.layout : []).map((b) => ({ x: r.left + b.x, y: r.top + b.top, width: b.w, height: b.h }));
+  },
   get idle() { return !app.needsRender && !app.pending; },
   /** The cameras of the last render: [{name, camera (Python Camera fields), viewport, offset}]. */
   cameras() { return (app.lastCameras || []).map((e) => ({ name: e.name, camera: e.cam.toJSON(), viewport: e.viewport, offset: e.offset })); },

@@ -6,6 +6,8 @@
 // Per pixel: the ray through the pixel centre (Camera convention of camera.js), intersected with the box
 // [0, n-1]^3 in voxel-index space; samples at t_k = t_in + k step_mm, K = floor((t_out - t_in)/step + 1e-6) + 1;
 // i_{k+1} = i_k + (1 - o_k) I_k, o_{k+1} = o_k + (1 - o_k) I_k; stop once 1 - o <= term.
+// The depth range (near, far) limits [t_in, t_out] further to the beam depths near <= z <= far (us-frame z, mm
+// from the transducer face) before the samples are placed: render(..., depth_range_mm=(near, far)) on the CPU.
 
 import { sub, norm, normalize } from "./camera.js";
 
@@ -38,6 +40,16 @@ bool slab(vec3 o, vec3 d, out float tn, out float tf) {
   }
   return tn <= tf;
 }
+// [tn, tf] limited to where the us-frame depth ez + t dz lies in uDepthRange (CPU _depth_clip).
+uniform vec2 uDepthRange;
+bool depthClip(float ez, float dz, inout float tn, inout float tf) {
+  if (abs(dz) < 1e-15) return ez >= uDepthRange.x && ez <= uDepthRange.y && tn <= tf;
+  float ta = (uDepthRange.x - ez) / dz;
+  float tb = (uDepthRange.y - ez) / dz;
+  tn = max(tn, min(ta, tb));
+  tf = min(tf, max(ta, tb));
+  return tn <= tf;
+}
 float sampleAt(vec3 p) { return texture(uVol, (p + 0.5) / uDims).r; }
 `;
 
@@ -64,7 +76,7 @@ void main() {
   vec3 dd = mat3(uIjkFromUs) * d;
   float tn, tf;
   float inten = 0.0, opac = 0.0;
-  if (slab(o, dd, tn, tf)) {
+  if (slab(o, dd, tn, tf) && depthClip(uEye.z, d.z, tn, tf)) {
     int n = int(floor((tf - tn) / uStepMm + 1e-6)) + 1;
     vec3 p0 = o + dd * tn;
     vec3 s = dd * uStepMm;
@@ -117,7 +129,7 @@ void main() {
     vec3 o = (uIjkFromUs * vec4(uEye, 1.0)).xyz;
     vec3 dd = mat3(uIjkFromUs) * d;
     float tn, tf;
-    if (slab(o, dd, tn, tf)) {
+    if (slab(o, dd, tn, tf) && depthClip(uEye.z, d.z, tn, tf)) {
       int n = int(floor((tf - tn) / uStepMm + 1e-6)) + 1;
       float opac = 0.0;
       for (int k = 0; k < ${MAX_SAMPLES}; k++) {
@@ -217,7 +229,11 @@ export class VolumeRenderer {
     this.lutKey = null;
     this.halfLut = new Uint16Array(256);
     this.classified = null;
+    this.depthRange = [0, 1e30];
   }
+
+  /** The beam depths (us-frame z, mm) [near, far] the rays are limited to (the settings' depth_range_mm). */
+  setDepthRange(range) { this.depthRange = [range[0], range[1]]; }
 
   /** Set the transfer LUT (256 floats in [0, 1], exactly the server's ultrasound_transfer). */
   setTransfer(lut) {
@@ -269,6 +285,7 @@ export class VolumeRenderer {
     gl.uniformMatrix4fv(u.uIjkFromUs, false, mat4ColumnMajor(this.geom.ijkFromUs));
     gl.uniform3fv(u.uDims, this.geom.dims);
     gl.uniform1f(u.uStepMm, Math.min(...this.geom.spacingMm)); // step_voxels = 1
+    gl.uniform2f(u.uDepthRange, this.depthRange[0], this.depthRange[1]);
   }
 
   /**

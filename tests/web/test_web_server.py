@@ -59,6 +59,7 @@ def test_page_static_status_and_settings(hub_server):
             assert {"server", "hub", "metrics", "viewer", "tracking", "settings"} <= set(st)
             async with s.post(server.url + "api/settings", json={"stereo_mode": "side-by-side"}) as r:
                 assert r.status == 200 and (await r.json())["stereo_mode"] == "side-by-side"
+                assert int(r.headers["X-Settings-Seq"]) == hub.seq("settings") == 2  # the settings' number
             async with s.post(server.url + "api/settings", json={"eye_separation_mm": 1000}) as r:
                 assert r.status == 400 and "eye_separation_mm" in (await r.json())["error"]
             # the depth range: validated, with the bad limit and the allowed range named
@@ -168,7 +169,8 @@ def test_state_stream_hello_settings_state_pong_and_errors(hub_server):
     async def go():
         async with aiohttp.ClientSession(timeout=TIMEOUT) as s, s.ws_connect(ws_url) as ws:
             assert (await until(ws, "hello"))["server_time_unix_s"] > 0
-            assert (await until(ws, "settings"))["settings"]["stereo_mode"] == "anaglyph"
+            first = await until(ws, "settings")
+            assert first["settings"]["stereo_mode"] == "anaglyph" and first["seq"] == hub.seq("settings")
             hub.publish_state({"frame_index": 3, "instrument": {"tip_mm": [1, 2, 3], "status": "tracking"}})
             st = (await until(ws, "state"))["state"]
             assert st["frame_index"] == 3 and st["instrument"]["tip_mm"] == [1, 2, 3]
@@ -176,7 +178,8 @@ def test_state_stream_hello_settings_state_pong_and_errors(hub_server):
             pong = await until(ws, "pong")
             assert pong["t_client"] == 12.5 and pong["t_server"] > 0
             await ws.send_str(json.dumps({"type": "settings", "changes": {"stereo_mode": "mono"}}))
-            assert (await until(ws, "settings"))["settings"]["stereo_mode"] == "mono"
+            second = await until(ws, "settings")
+            assert second["settings"]["stereo_mode"] == "mono" and second["seq"] == first["seq"] + 1
             await ws.send_str(json.dumps({"type": "settings", "changes": {"stereo_mode": "holo"}}))
             assert "stereo_mode" in (await until(ws, "error"))["message"]
             await ws.send_str("not json")

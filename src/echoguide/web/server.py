@@ -27,7 +27,9 @@ Routes
                           percentiles, per-client stream counters, tracking state, settings.
 ``GET /api/settings``     current :class:`~echoguide.web.hub.ViewerSettings` as JSON.
 ``POST /api/settings``    partial JSON update (``Content-Type: application/json``); 400 with
-                          ``{"error": ...}`` naming the bad key, else the new settings.
+                          ``{"error": ...}`` naming the bad key, else the new settings, with their
+                          number in the ``X-Settings-Seq`` header (the ``seq`` of the ``settings``
+                          messages on ``/ws/state`` that include the change).
 
 Security: binds 127.0.0.1 by default; requests that carry an ``Origin`` header
 from another host:port are refused (403) so a web page elsewhere cannot read
@@ -382,7 +384,9 @@ class WebServer:
             new = self.hub.update_settings(changes)
         except (TypeError, ValueError) as exc:
             return web.json_response({"error": str(exc)}, status=400)
-        return web.json_response(new.to_dict())
+        # the settings' number (at least this change's): the page keeps its change on the controls until
+        # /ws/state pushes settings numbered this or later
+        return web.json_response(new.to_dict(), headers={"X-Settings-Seq": str(self.hub.seq("settings"))})
 
     # ------------------------------------------------------------------ WebSockets
     def _register(self, ws, client):
@@ -506,8 +510,10 @@ class WebServer:
                     seq, value = self.hub.latest(slot)
                     if seq > sent[slot] and value is not None:
                         sent[slot] = seq
-                        payload = value.to_dict() if slot == "settings" else value
-                        await ws.send_str(json.dumps({"type": slot, slot: payload}))
+                        msg = {"type": slot, slot: value.to_dict() if slot == "settings" else value}
+                        if slot == "settings":
+                            msg["seq"] = seq
+                        await ws.send_str(json.dumps(msg))
                 now = time.monotonic()
                 if now - last_status >= _STATUS_PERIOD_S:
                     last_status = now

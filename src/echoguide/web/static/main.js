@@ -272,7 +272,7 @@ const state = new ReconnectingSocket("/ws/state", {
   onMessage(text) {
     let m;
     try { m = JSON.parse(text); } catch (err) { return; }
-    if (m.type === "settings") applySettings(m.settings);
+    if (m.type === "settings") applySettings(m.settings, typeof m.seq === "number" ? m.seq : null);
     else if (m.type === "state") {
       const s = m.state;
       app.latestState = s;
@@ -326,9 +326,37 @@ function setDepthSliderRange(geom) {
   if (app.settings) applySettings(app.settings);
 }
 
-function applySettings(s) {
+// The page's own changes that no pushed settings message has confirmed yet: in `unsent`, then in `inflight`
+// ({changes, seq}: seq, from the POST reply, is the server's settings number that includes them). The controls
+// show them over the server's settings, so a push that left the server before a change reached it cannot
+// flip that control back, and a slider pair is completed from them, never from a stale pair.
+let inflight = [];
+let settingsSeq = -1; // the number of the newest pushed settings
+
+/** Settings with `changes` applied as the server applies them (overlays merge key by key). */
+function merged(s, changes) {
+  const out = { ...s };
+  for (const [k, v] of Object.entries(changes)) out[k] = k === "overlays" ? { ...s.overlays, ...v } : v;
+  return out;
+}
+
+/** The server's settings with the page's unconfirmed changes on top: what the controls show. */
+function shownSettings(s = app.settings) {
+  return [...inflight.map((e) => e.changes), unsent].reduce(merged, s);
+}
+
+function applySettings(s, seq = null) {
+  if (seq !== null) {
+    settingsSeq = Math.max(settingsSeq, seq);
+    inflight = inflight.filter((e) => e.seq === null || e.seq > seq);
+  }
   app.settings = s;
   if (renderer) renderer.setTransfer(s.transfer_lut);
+  showSettings(shownSettings(s));
+  app.needsRender = true;
+}
+
+function showSettings(s) {
   for (const el of form.elements) {
     if (!el.name) continue;
     const v = getPath(s, el.name);
@@ -343,7 +371,6 @@ function applySettings(s) {
   updateLegend($("#legend"), s.overlays);
   $("#readout").hidden = s.overlays.readout === false;
   resize();
-  app.needsRender = true;
 }
 
 function showSettingsError(text) {
@@ -357,19 +384,28 @@ let postsSent = 0;
 
 async function postSettings(changes) {
   const n = ++postsSent;
+  const entry = { changes, seq: null };
+  inflight.push(entry);
+  const drop = () => { inflight = inflight.filter((e) => e !== entry); };
   try {
     const r = await fetch("/api/settings", { method: "POST", headers: { "Content-Type": "application/json" },
                                              body: JSON.stringify(changes) });
     const body = await r.json();
-    if (!r.ok) { showSettingsError(body.error || `HTTP ${r.status}`); if (app.settings) applySettings(app.settings); return null; }
+    if (!r.ok) { drop(); showSettingsError(body.error || `HTTP ${r.status}`); if (app.settings) applySettings(app.settings); return null; }
     showSettingsError("");
     // The reply holds the settings just after this change. While /ws/state is up it pushes every change in
     // order, newest last, and is the one source: a reply comes on another connection and can land after a
     // newer push (two quick changes, or another viewer's), and applying it then would leave the page stale.
-    if (!state.connected && n === postsSent) applySettings(body);
+    // The change stays on the controls until a push numbered at least the reply's (X-Settings-Seq) arrives.
+    const seq = Number(r.headers.get("X-Settings-Seq"));
+    entry.seq = Number.isFinite(seq) ? seq : -1;
+    if (!state.connected) { drop(); if (n === postsSent) applySettings(body); }
+    else if (entry.seq <= settingsSeq) { drop(); applySettings(app.settings); }
     return body;
   } catch (err) {
+    drop();
     showSettingsError(`settings not sent: ${err}`);
+    if (app.settings) applySettings(app.settings);
     return null;
   }
 }
@@ -386,7 +422,7 @@ form.addEventListener("input", (ev) => {
   if (el.type === "radio") unsent[el.name] = el.value;
   else if (el.type === "checkbox") unsent[a] = { ...unsent[a], [b]: el.checked };
   else if (b !== undefined) {
-    const pair = (unsent[a] || app.settings[a]).slice();
+    const pair = shownSettings()[a].slice();
     // an unbounded slider at its end (the far clip at the volume's deepest point) means "no limit"
     pair[+b] = el.dataset.unbounded && +el.value >= +el.max ? +el.dataset.unbounded : +el.value;
     unsent[a] = pair;

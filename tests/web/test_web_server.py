@@ -48,7 +48,8 @@ def test_page_static_status_and_settings(hub_server):
         async with aiohttp.ClientSession(timeout=TIMEOUT) as s:
             async with s.get(server.url) as r:
                 assert r.status == 200 and "echoguide" in await r.text()
-            for name in ("main.js", "renderer.js", "camera.js", "slices.js", "net.js", "style.css"):
+            for name in ("main.js", "renderer.js", "camera.js", "slices.js", "slices2d.js", "legend.js", "gpuinfo.js",
+                         "net.js", "style.css"):
                 async with s.get(server.url + f"static/{name}") as r:
                     assert r.status == 200, name
             async with s.get(server.url + "static/../hub.py") as r:
@@ -58,8 +59,19 @@ def test_page_static_status_and_settings(hub_server):
             assert {"server", "hub", "metrics", "viewer", "tracking", "settings"} <= set(st)
             async with s.post(server.url + "api/settings", json={"stereo_mode": "side-by-side"}) as r:
                 assert r.status == 200 and (await r.json())["stereo_mode"] == "side-by-side"
+                assert int(r.headers["X-Settings-Seq"]) == hub.seq("settings") == 2  # the settings' number
             async with s.post(server.url + "api/settings", json={"eye_separation_mm": 1000}) as r:
                 assert r.status == 400 and "eye_separation_mm" in (await r.json())["error"]
+            # the depth range: validated, with the bad limit and the allowed range named
+            async with s.post(server.url + "api/settings", json={"depth_range_mm": [4.5, 60]}) as r:
+                assert r.status == 200 and (await r.json())["depth_range_mm"] == [4.5, 60.0]
+            for bad, words in [([-1, 60], ("depth_range_mm[0]", "near", "[0.0, 500.0]", "-1")),
+                               ([10, 900], ("depth_range_mm[1]", "far", "[0.0, 500.0]", "900")),
+                               ([30, 20], ("near < far", "30", "20")), ([5], ("[near, far]",)),
+                               (["a", 9], ("depth_range_mm[0]", "number")), ([1, True], ("depth_range_mm[1]",))]:
+                async with s.post(server.url + "api/settings", json={"depth_range_mm": bad}) as r:
+                    err = (await r.json())["error"]
+                    assert r.status == 400 and all(w in err for w in words), (bad, err)
             async with s.post(server.url + "api/settings", data="stereo_mode=mono") as r:
                 assert r.status == 415
             async with s.post(server.url + "api/settings", data=b"{", headers={"Content-Type": "application/json"}) as r:
@@ -71,7 +83,7 @@ def test_page_static_status_and_settings(hub_server):
                 assert (await r.json())["stereo_mode"] == "side-by-side"
 
     run(go())
-    assert hub.settings.stereo_mode == "side-by-side"
+    assert hub.settings.stereo_mode == "side-by-side" and hub.settings.depth_range_mm == (4.5, 60.0)
 
 
 def test_volume_stream_is_newest_first_with_credits():
@@ -157,7 +169,8 @@ def test_state_stream_hello_settings_state_pong_and_errors(hub_server):
     async def go():
         async with aiohttp.ClientSession(timeout=TIMEOUT) as s, s.ws_connect(ws_url) as ws:
             assert (await until(ws, "hello"))["server_time_unix_s"] > 0
-            assert (await until(ws, "settings"))["settings"]["stereo_mode"] == "anaglyph"
+            first = await until(ws, "settings")
+            assert first["settings"]["stereo_mode"] == "anaglyph" and first["seq"] == hub.seq("settings")
             hub.publish_state({"frame_index": 3, "instrument": {"tip_mm": [1, 2, 3], "status": "tracking"}})
             st = (await until(ws, "state"))["state"]
             assert st["frame_index"] == 3 and st["instrument"]["tip_mm"] == [1, 2, 3]
@@ -165,7 +178,8 @@ def test_state_stream_hello_settings_state_pong_and_errors(hub_server):
             pong = await until(ws, "pong")
             assert pong["t_client"] == 12.5 and pong["t_server"] > 0
             await ws.send_str(json.dumps({"type": "settings", "changes": {"stereo_mode": "mono"}}))
-            assert (await until(ws, "settings"))["settings"]["stereo_mode"] == "mono"
+            second = await until(ws, "settings")
+            assert second["settings"]["stereo_mode"] == "mono" and second["seq"] == first["seq"] + 1
             await ws.send_str(json.dumps({"type": "settings", "changes": {"stereo_mode": "holo"}}))
             assert "stereo_mode" in (await until(ws, "error"))["message"]
             await ws.send_str("not json")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import logging
 import sys
 
@@ -77,9 +78,14 @@ def _cmd_record(args) -> int:
             shown[0] = n
             print(f"\r  {n} volumes", end="", file=sys.stderr, flush=True)
 
-    with source:
-        result = record_source(source, str(args.out), n_frames=args.frames, duration_s=args.seconds,
-                               track=args.track, progress=progress)
+    try:
+        with source:
+            result = record_source(source, str(args.out), n_frames=args.frames, duration_s=args.seconds,
+                                   track=args.track, progress=progress)
+    except KeyboardInterrupt:  # before the recording loop took over (still connecting), or while closing
+        if os.path.exists(args.out):
+            raise
+        result = {"path": None, "interrupted": True}
     if shown[0]:
         print(file=sys.stderr)
     if result["path"] is None:

@@ -255,9 +255,21 @@ def test_wait_connected_waits_through_a_dropped_connection():
             threading.Event().wait(0.3)  # a client thread descheduled for 0.3 s (a stand-in, not a sync)
             super().clear()
 
+    class SlowClient(IgtlClient):
+        """Its "connected" flag is a SlowToClear from the start: swapping it in after the constructor
+        raced with the client thread, which could set the old flag first (seen under load)."""
+
+        @property
+        def _connected(self):
+            return self.__dict__["_slow_flag"]
+
+        @_connected.setter
+        def _connected(self, _event):
+            self.__dict__["_slow_flag"] = SlowToClear()
+
     with IgtlServer("127.0.0.1", 0) as srv:
-        cl = IgtlClient("127.0.0.1", srv.port, backoff=Backoff(0.05, 0.2))
-        cl._connected = SlowToClear()
+        cl = SlowClient("127.0.0.1", srv.port, backoff=Backoff(0.05, 0.2))
+        assert isinstance(cl._connected, SlowToClear)
         try:
             assert cl.wait_connected(TIMEOUT)
             for n in range(2, 4):

@@ -68,6 +68,7 @@ def test_demo_cli_rejects_bad_options(capsys):
 
 
 @pytest.mark.realtime
+@pytest.mark.slow
 def test_demo_tracks_volumes_from_an_openigtlink_sender():
     """A sender streams a simulated heart volume; the demo connects, tracks both objects, and stops.
 

@@ -100,6 +100,7 @@ def _fake(mode: str) -> _FakeRig:
 
 @pytest.mark.parametrize("mode, error", [("raise", "ValueError: bad frame"), ("hang", "did not answer"),
                                          ("die", "died"), ("grow", "does not fit")])
+@pytest.mark.slow
 def test_a_failing_child_raises_in_the_parent_within_the_bound(mode, error):
     with ScannerProcess(functools.partial(_fake, mode), nice=0, reply_timeout_s=3.0) as scanner:
         ok = scanner.render(0.0, 0, np.zeros(3))

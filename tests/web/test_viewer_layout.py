@@ -46,6 +46,7 @@ def _publish_heart(hub, volume, frame_index=12):
 
 
 @pytest.mark.parametrize("width, height", [(1280, 800), (1920, 1080)])
+@pytest.mark.slow
 def test_slices_whole_and_tracking_in_view(hub_server, page, heart_volume, shots_dir, width, height):
     hub, server = hub_server
     hub.update_settings({"stereo_mode": "anaglyph"})

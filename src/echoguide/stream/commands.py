@@ -67,10 +67,6 @@ def _cmd_record(args) -> int:
 
     if args.frames is None and args.seconds is None:
         status("recording until Ctrl-C")
-    source = open_source(args.source, realtime=not args.fast, **connection_status(args.source, status))
-    line = waiting_line(source)
-    if line:
-        status(line)
     shown = [0]
 
     def progress(n):
@@ -78,14 +74,21 @@ def _cmd_record(args) -> int:
             shown[0] = n
             print(f"\r  {n} volumes", end="", file=sys.stderr, flush=True)
 
+    source = None
     try:
-        with source:
-            result = record_source(source, str(args.out), n_frames=args.frames, duration_s=args.seconds,
-                                   track=args.track, progress=progress)
+        source = open_source(args.source, realtime=not args.fast, **connection_status(args.source, status))
+        line = waiting_line(source)
+        if line:
+            status(line)
+        result = record_source(source, str(args.out), n_frames=args.frames, duration_s=args.seconds,
+                               track=args.track, progress=progress)
     except KeyboardInterrupt:  # before the recording loop took over (still connecting), or while closing
         if os.path.exists(args.out):
             raise
         result = {"path": None, "interrupted": True}
+    finally:
+        if source is not None:
+            source.close()
     if shown[0]:
         print(file=sys.stderr)
     if result["path"] is None:

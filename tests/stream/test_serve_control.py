@@ -2,46 +2,18 @@
 
 from __future__ import annotations
 
-import threading
-import time
 
 from echoguide.stream.codec import QueryMessage, volume_to_image
 from echoguide.stream.serve import TrackingServer
 from echoguide.stream.transport import IgtlClient
-
-
-class _Inbox:
-    def __init__(self):
-        self.cond = threading.Condition()
-        self.messages = []
-
-    def __call__(self, conn, msg):
-        with self.cond:
-            self.messages.append(msg)
-            self.cond.notify_all()
-
-    def wait_for(self, pred, timeout=120.0):
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while True:
-                hit = [m for m in self.messages if pred(m)]
-                if hit:
-                    return hit[0]
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self.cond.wait(left)
-
-    def clear(self):
-        with self.cond:
-            self.messages.clear()
+from inbox_support import Inbox
 
 
 def test_stp_mutes_and_stt_restores_transforms():
     from echoguide.sim import BeatingHeartScene
 
     vol = BeatingHeartScene(seed=1, duration_s=5.0).simulate(0.2, 0).volume
-    inbox = _Inbox()
+    inbox = Inbox()
     with TrackingServer("127.0.0.1", 0) as server:
         client = IgtlClient("127.0.0.1", server.port, on_message=inbox)
         try:

@@ -19,7 +19,6 @@ import dataclasses
 import socket
 import struct
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -27,6 +26,7 @@ import pytest
 from echoguide.stream import codec as c
 from echoguide.stream.serve import TrackingServer, _Flow
 from echoguide.stream.transport import IgtlClient, IgtlServer
+from inbox_support import Inbox
 
 WAIT_S = 120.0  # generous: every wait ends as soon as its condition holds
 
@@ -63,33 +63,6 @@ def _image(timestamp_s=1.0, header_version=1):
                           timestamp_s=timestamp_s, header_version=header_version)
 
 
-class _Inbox:
-    def __init__(self):
-        self.cond = threading.Condition()
-        self.messages = []
-
-    def __call__(self, conn, msg):
-        with self.cond:
-            self.messages.append(msg)
-            self.cond.notify_all()
-
-    def wait_for(self, pred):
-        """The first message matching ``pred``, or None after :data:`WAIT_S`; returns as soon as one is in."""
-        deadline = time.monotonic() + WAIT_S
-        with self.cond:
-            while True:
-                hit = [m for m in self.messages if pred(m)]
-                left = deadline - time.monotonic()
-                if hit or left <= 0:
-                    return hit[0] if hit else None
-                self.cond.wait(left)
-
-    def take(self):
-        with self.cond:
-            out, self.messages = self.messages, []
-        return out
-
-
 def _get(data_type, device_name="", header_version=1):
     return c.QueryMessage(prefix="GET", data_type=data_type, device_name=device_name, header_version=header_version)
 
@@ -111,7 +84,7 @@ def _is_type(type_name, device_name=None):
 @pytest.fixture
 def served():
     """A listening TrackingServer with stand-in trackers and a connected client with an inbox."""
-    inbox = _Inbox()
+    inbox = Inbox()
     with TrackingServer("127.0.0.1", 0, tracker_factory=_trackers) as server:
         client = IgtlClient("127.0.0.1", server.port, on_message=inbox)
         try:
@@ -254,7 +227,7 @@ def test_stt_and_stp_tdata_control_the_transforms(served):
 
 
 def test_flow_state_is_per_connection():
-    inbox_a, inbox_b = _Inbox(), _Inbox()
+    inbox_a, inbox_b = Inbox(), Inbox()
     with TrackingServer("127.0.0.1", 0, tracker_factory=_trackers) as server:
         a = IgtlClient("127.0.0.1", server.port, on_message=inbox_a)
         b = IgtlClient("127.0.0.1", server.port, on_message=inbox_b)
@@ -270,7 +243,7 @@ def test_flow_state_is_per_connection():
 
 def test_connect_mode_answers_queries_from_the_sender():
     """Connect mode (``--source igtl://HOST:PORT``): the sender is the server; it queries over the same link."""
-    inbox = _Inbox()
+    inbox = Inbox()
     connected = threading.Event()
     with IgtlServer("127.0.0.1", 0, on_message=inbox, on_connect=lambda conn: connected.set()) as sender:
         with TrackingServer(source=f"igtl://127.0.0.1:{sender.port}", tracker_factory=_trackers):

@@ -7,8 +7,6 @@ then tracks a 3-D volume and answers ``GET_STATUS``.
 
 from __future__ import annotations
 
-import threading
-import time
 
 import numpy as np
 import pytest
@@ -16,30 +14,9 @@ import pytest
 from echoguide.stream.codec import ImageMessage, QueryMessage, StatusCode, volume_to_image
 from echoguide.stream.serve import TrackingServer
 from echoguide.stream.transport import IgtlClient
+from inbox_support import Inbox
 
 WAIT_S = 120.0  # generous: every wait ends as soon as its message is in
-
-
-class _Inbox:
-    def __init__(self):
-        self.cond = threading.Condition()
-        self.messages = []
-
-    def __call__(self, conn, msg):
-        with self.cond:
-            self.messages.append(msg)
-            self.cond.notify_all()
-
-    def wait_count(self, pred, n):
-        """The first ``n`` messages matching ``pred`` (fewer if the wait ran out)."""
-        deadline = time.monotonic() + WAIT_S
-        with self.cond:
-            while True:
-                hit = [m for m in self.messages if pred(m)]
-                left = deadline - time.monotonic()
-                if len(hit) >= n or left <= 0:
-                    return hit[:n]
-                self.cond.wait(left)
 
 
 def _status(m):
@@ -61,7 +38,7 @@ def test_untrackable_images_get_a_status_and_the_connection_keeps_tracking():
            ("3 components", _image(rng.integers(0, 255, (20, 20, 20, 3), dtype=np.uint8), 4.0)),
            ("negative int16", _image(rng.integers(-50, 50, (20, 20, 20), dtype=np.int16), 5.0))]
     volume = BeatingHeartScene(seed=1, duration_s=5.0).simulate(0.2, 0).volume
-    inbox = _Inbox()
+    inbox = Inbox()
     with TrackingServer("127.0.0.1", 0) as server:
         client = IgtlClient("127.0.0.1", server.port, on_message=inbox)
         try:
@@ -110,7 +87,7 @@ def test_a_tracker_that_raises_is_answered_and_the_next_volume_tracked():
         status = "lost"
 
     volume = BeatingHeartScene(seed=1, duration_s=5.0).simulate(0.2, 0).volume
-    inbox = _Inbox()
+    inbox = Inbox()
     with TrackingServer("127.0.0.1", 0, tracker_factory=lambda: (_Flaky(), _Flaky())) as server:
         client = IgtlClient("127.0.0.1", server.port, on_message=inbox)
         try:

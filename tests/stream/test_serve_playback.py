@@ -19,7 +19,8 @@ from echoguide.stream import codec as c
 from echoguide.stream.serve import TrackingServer
 from echoguide.stream.transport import IgtlClient
 from echoguide.volume import Volume
-from test_serve_queries import WAIT_S, _Inbox, _is_null, _is_rts, _trackers
+from inbox_support import Inbox
+from test_serve_queries import WAIT_S, _is_null, _is_rts, _trackers
 
 DT_S = 0.05
 
@@ -83,7 +84,7 @@ def _image(m):
 
 def test_playback_waits_for_a_client_then_sends_every_frame_with_absolute_times(tmp_path):
     path, vols = _recording(tmp_path)
-    inbox = _Inbox()
+    inbox = Inbox()
     server = TrackingServer("127.0.0.1", 0, source=path, tracker_factory=_trackers)
     runner = _Running(server)
     with runner:
@@ -114,7 +115,7 @@ def test_playback_waits_for_a_client_then_sends_every_frame_with_absolute_times(
 
 def test_playback_answers_queries_and_honours_stp_and_stt(tmp_path):
     path, vols = _recording(tmp_path)
-    inbox = _Inbox()
+    inbox = Inbox()
     server = TrackingServer("127.0.0.1", 0, source=path, tracker_factory=_trackers, loop=True)
     with _Running(server):
         client = IgtlClient("127.0.0.1", server.port, on_message=inbox)

@@ -230,7 +230,7 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 0.621 of the 29 instrument volumes (box 0.56, pyramidal 1.0); 11 missed, most anchors with probe B, rods crossing a wall, rod_A_phi10/30/50; the thesis gate finds 0')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session): 0.69 of the 29 instrument volumes (box 0.64, pyramidal 1.0; was 0.621 before the markers read from the surface profile); 9 missed: anchor_A_phi20/30 and anchor_B_phi50, rods crossing or beside a wall, rod_A_phi10/30/50; the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
@@ -251,7 +251,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: tip RMS 2.15 mm on the marker volumes found; markers found on 1 of the 12 marker volumes')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session): tip RMS 1.65 mm (max 2.87) on the marker volumes found, markers found on 6 of the 12 marker volumes (was 2.15 mm, 1 of 12), roll RMS 20.5 deg')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 

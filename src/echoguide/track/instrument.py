@@ -116,6 +116,10 @@ class InstrumentModel:
     template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and
         2.5 mm for the thesis gate, 0.4 mm and 6 mm for the adaptive one).
     marker_ncc_threshold : minimum NCC of a marker candidate on the axis slice.
+    marker_profile_prominence : when the NCC template finds no marker triple, the leading surface's
+        brightness profile along the shaft is searched for peaks of at least this prominence (a fraction
+        of the profile's range above its median), which must fit the layout as the template's do
+        (:meth:`InstrumentTracker._profile_markers`). None: the template only (the thesis).
     track_marker_ncc_threshold : while tracking, when no triple or pair is found at
         ``marker_ncc_threshold``, a full triple of fainter peaks down to this NCC is accepted
         if it agrees with the previous frame's tip and roll (tissue touching the shaft
@@ -130,7 +134,8 @@ class InstrumentModel:
     marker_search_back_mm : how far before the visible-extent tip markers are searched
         (tissue beside the shaft near its tip can hide the ridge but not the markers).
     max_handle_gap_mm : the shaft's visible echo must reach within this of the volume's
-        boundary on the handle side (an instrument enters the field from outside).
+        boundary on the handle side (an instrument enters the field from outside), unless its markers
+        are identified (a shaft's far part can fade below the display's floor before the edge).
     track_ncc_threshold : NCC gate while tracking, i.e. for a candidate found in the window
         around the previous pose (hysteresis: continuity is evidence too; a leaflet lying
         along the shaft can pull a true instrument's NCC below the detection gate).
@@ -171,6 +176,7 @@ class InstrumentModel:
     template_pixel_mm: float | None = None
     template_margin_mm: float | None = None
     marker_ncc_threshold: float = 0.5
+    marker_profile_prominence: float | None = 0.1
     track_marker_ncc_threshold: float = 0.35
     roll_from: str = "distance"
     min_visible_length_mm: float = 20.0
@@ -716,7 +722,18 @@ class InstrumentTracker:
         tip_source, roll, found = "extent", None, None
         if m.markers is not None:
             u_tip = toward_probe(fov, surface_tip, d)
-            fit_m = self._markers(sampler, surface_tip, d, u_tip, prev, t_s, firm_mm=firm_s - tip_s, local=local)
+            fit_m = self._markers(sampler, surface_tip, d, u_tip, prev, t_s, firm_mm=firm_s - tip_s, local=local,
+                                  visible_mm=end_s - tip_s)
+            if handle_gap > m.max_handle_gap_mm and (prev is None or prev.direction is None):
+                # Both ends of the visible shaft lie inside the field, so neither is known to be the
+                # handle's: the tip is the end whose markers fit (the better fit where both seem to).
+                far_tip = c + end_s * d
+                flip = self._markers(sampler, far_tip, -d, toward_probe(fov, far_tip, -d), prev, t_s,
+                                     visible_mm=end_s - tip_s)
+                if flip is not None and (fit_m is None or flip.scores.sum() > fit_m.scores.sum()):
+                    fit_m, d, surface_tip, u_tip = flip, -d, far_tip, toward_probe(fov, far_tip, -d)
+                    c, tip_s, end_s, firm_s = far_tip, 0.0, end_s - tip_s, 0.0
+                    u, w = cross_section_frame(fov, surface_tip + 0.5 * length * d, d)
             if fit_m is not None:
                 surface_tip = surface_tip + fit_m.tip_offset_mm * d
                 tip_source = "markers"
@@ -729,6 +746,8 @@ class InstrumentTracker:
                 roll = (fit_m.roll_rad + math.atan2(float(n_helix @ e2), float(n_helix @ e1))) % (2 * math.pi)
         if require_markers and tip_source != "markers":
             return self._reject("no markers")
+        if handle_gap > m.max_handle_gap_mm and tip_source != "markers":
+            return self._reject(f"handle gap {handle_gap:.1f} mm without markers")
         bloom = self._bloom_mm(w, d, dr)
         if tip_source == "extent":
             surface_tip = surface_tip + bloom * d  # the visible echo blooms past the tip
@@ -959,8 +978,10 @@ class InstrumentTracker:
         # A shaft that runs into bright tissue reaching the field's edge (a wall it crosses) and is
         # not seen again does reach the edge.
         handle_gap_mm = (0.0 if hi_through else to_edge_hi) if handle_plus else (0.0 if lo_through else to_edge_lo)
-        if handle_gap_mm > self.model.max_handle_gap_mm:
-            # both ends inside the field: not a shaft entering it (e.g. a target string)
+        if handle_gap_mm > self.model.max_handle_gap_mm and self.model.markers is None:
+            # both ends inside the field: not a shaft entering it (e.g. a target string); with markers in
+            # the model, a pose must then show them (_evaluate): a shaft's far part can fade below the
+            # display's floor before the field's edge (its echo falls with the incidence angle)
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         if handle_plus:
@@ -968,10 +989,11 @@ class InstrumentTracker:
         return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm
 
     def _markers(self, sampler, surface_tip, d, u, prev, t_s: float, firm_mm: float = 0.0,
-                 local: bool = False) -> mk.MarkerFit | None:
+                 local: bool = False, visible_mm: float = 0.0) -> mk.MarkerFit | None:
         """Marker triple on the axis slice; ``firm_mm``: how far beyond the visible tip the ridge is
         sure (the visible tip may lie in tissue touching the shaft's tip, up to that far beyond it);
-        ``local``: see :meth:`_evaluate` (without it, only the previous tip is a prior)."""
+        ``local``: see :meth:`_evaluate` (without it, only the previous tip is a prior); ``visible_mm``:
+        the visible shaft's length from ``surface_tip`` (the profile fallback's brightness reference)."""
         layout = self.model.markers
         px = 0.2
         back = self.model.marker_search_back_mm
@@ -1009,7 +1031,50 @@ class InstrumentTracker:
             # with the previous tip and roll may be fainter (no pairs at this level).
             fit = self._assign(score, px, offset0, self.model.track_marker_ncc_threshold,
                                {**kw, "layout": layout, "prev_roll_rad": prev_roll, "pairs": False})
+        # The template's band shape holds where the PSF along the shaft is no wider than the bands; through
+        # a wider one, or one that could not be measured (no speckle in view), fall back on the profile.
+        if fit is None and self.model.marker_profile_prominence is not None and (speckle is None or blur_s > 0):
+            fit = self._profile_markers(sampler, surface_tip, d, u, visible_mm,
+                                        {**kw, "layout": layout, "prev_roll_rad": prev_roll, "pairs": False})
         return fit
+
+    def _profile_markers(self, sampler, surface_tip, d, u, visible_mm: float, kw) -> mk.MarkerFit | None:
+        """Markers as the peaks of the leading surface's brightness along the shaft (a fallback).
+
+        The NCC template (thesis Eq. 3.12) assumes the bands' shape survives the PSF; through a PSF
+        wider than the bands, or without speckle to measure it, the template misses them. Every band
+        is still a local maximum of the surface's echo along the shaft (it is raised and brighter), so
+        the profile's peaks, each scored by its prominence over the profile's range, go through the
+        same layout check (:func:`~echoguide.track.markers.assign_markers`: ring spacing, helix range,
+        extent, previous frame) as the template's. The bands are the shaft's brightest echoes (raised,
+        and of a brighter material): the profile's range is that of the whole visible shaft, so that the
+        fainter far part of a shaft, or tissue beyond its tip, does not make its own peaks markers.
+        """
+        from scipy.signal import find_peaks
+
+        layout = self.model.markers
+        px = 0.25
+        back = self.model.marker_search_back_mm
+        end = layout.helix_start_mm + layout.helix_pitch_mm + 4.0
+        s = np.arange(-4.0 - back, max(end, float(visible_mm)) + 1e-9, px)
+        # heights about the leading surface: the band's rise and a millimetre either side (the surface
+        # found by the axis fit is within that of the true one)
+        h = np.arange(-1.5, layout.height_mm + 1.5 + 1e-9, 0.25)
+        img = sampler.sample_offsets(surface_tip[None] + h[:, None] * u[None], s[:, None] * d[None])  # (h, s)
+        prof = np.convolve(img.max(axis=0), np.ones(3) / 3.0, mode="same")
+        shaft = (s >= 0.0) & (s <= max(float(visible_mm), end))
+        floor = float(np.median(prof[shaft]))
+        span = float(prof[shaft].max() - floor)
+        if not span > 0:
+            return None
+        sep = max(1, int(round(0.5 * (layout.ring_offsets_mm[1] - layout.ring_offsets_mm[0]) / px)))
+        pk, props = find_peaks(prof, prominence=self.model.marker_profile_prominence * span, distance=sep)
+        pk, prom = pk[s[pk] <= end], props["prominences"][s[pk] <= end]
+        if len(pk) < 3:
+            return None
+        # a band is among the shaft's brightest echoes: its height over the shaft's median, and its prominence
+        score = np.minimum(prom, prof[pk] - floor) / span
+        return mk.assign_markers(s[pk], score, **kw)
 
     @staticmethod
     def _assign(score, px, offset0, min_score, kw) -> mk.MarkerFit | None:

@@ -23,7 +23,7 @@ from pathlib import Path
 __all__ = ["ArgumentParser", "HelpFormatter", "UsageError", "number", "positive_float", "non_negative_float",
            "positive_int", "non_negative_int", "port", "seed", "writable_dir", "writable_file", "existing_file",
            "existing_dir", "json_file", "igtl_source", "scene", "check_new_file", "check_out_dir",
-           "check_listen_address",
+           "check_listen_address", "instrument", "add_instrument_option",
            "default_out_dir", "SCENE_NAMES", "SCENE_ALIASES"]
 
 SCENE_NAMES = ("beating-heart", "servo-tank", "tank")
@@ -86,6 +86,9 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         m = re.match(r"argument ([^:]+): (must .*)", message, re.S)
+        if m:
+            message = f"{m.group(1).split('/')[0]} {m.group(2)}"
+        m = re.match(r"argument ([^:]+): (.+?\.(?:toml|json): .*)", message, re.S)  # a file's own problem
         if m:
             message = f"{m.group(1).split('/')[0]} {m.group(2)}"
         m = re.match(r"argument ([^:]+): invalid choice: (.*) \(choose from (.*)\)$", message, re.S)
@@ -245,6 +248,40 @@ def json_file(text: str) -> Path:
     except OSError as exc:
         raise argparse.ArgumentTypeError(f"must be a readable file, got {text} ({exc.strerror or exc})") from None
     return path
+
+
+def instrument(text: str):
+    """A ``type=`` callable: a shipped instrument's name or an instrument description file, loaded and checked.
+
+    Returns the :class:`~echoguide.instruments.InstrumentDescription`. A malformed file is one line
+    naming the file and its field: ``--instrument tool.toml: markers.rings[1].offset_mm must be > ...``.
+    """
+    from echoguide.instruments import SHIPPED, InstrumentFileError, load_instrument
+
+    if text not in SHIPPED and Path(text).suffix.lower() not in (".toml", ".json"):
+        raise argparse.ArgumentTypeError(f"must be {', '.join(SHIPPED)} or a FILE.toml / FILE.json, got {text}")
+    try:
+        return load_instrument(text)
+    except InstrumentFileError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_instrument_option(parser, *, default: str | None = "anchor-driver", default_help: str | None = None,
+                          note: str = "") -> None:
+    """Add ``--instrument NAME|FILE`` (:func:`instrument`): the instrument description the trackers use.
+
+    ``default``: a shipped name (argparse loads it like a given value) or None, then described by
+    ``default_help``; ``note``: said after the option's help (e.g. which other option it needs).
+    """
+    from echoguide.instruments import SHIPPED
+
+    text = (f"the instrument tracked: a shipped description ({', '.join(SHIPPED)}) or an instrument "
+            "description FILE.toml / FILE.json (diameter, length, markers; schema in the README)")
+    if note:
+        text += f"; {note}"
+    if default_help:
+        text += f" (default: {default_help})"
+    parser.add_argument("--instrument", type=instrument, default=default, metavar="NAME|FILE", help=text)
 
 
 def igtl_source(*, playback: bool = True):

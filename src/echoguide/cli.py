@@ -9,6 +9,7 @@ have.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import signal
@@ -110,7 +111,7 @@ def _instrument(name: str | None, material: str | None):
     else:
         return None
     if material is not None:
-        inst = Instrument(inst.diameter_mm, material, inst.length_mm, inst.markers)
+        inst = dataclasses.replace(inst, material=material)
     return inst
 
 
@@ -141,6 +142,8 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    if args.instrument is not None and args.source is None:
+        _check_drawable(args.instrument)  # before the kernels compile
     if args.offline:
         live = [o for o, v in (("--source", args.source), ("--report", args.report), ("--duration", args.duration))
                 if v is not None]
@@ -161,7 +164,7 @@ def _cmd_demo(args) -> int:
                      seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
                      duration_s=args.duration, headless=args.headless, report_dir=args.report,
                      print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process",
-                     simulator_process=args.simulator == "process",
+                     simulator_process=args.simulator == "process", instrument=args.instrument,
                      status=None if args.quiet else _status_line("demo"))
     except (ValueError, OSError, TrackerProcessError, ScannerProcessError) as exc:
         print(f"echoguide demo: {exc}", file=sys.stderr)
@@ -171,6 +174,16 @@ def _cmd_demo(args) -> int:
     if args.json:
         print(json.dumps(m, allow_nan=False, default=_json_default))
     return 0
+
+
+def _check_drawable(description) -> None:
+    """Refuse (:class:`UsageError`) an ``--instrument`` that the built-in simulator cannot draw."""
+    from echoguide.demo import drawn_instrument
+
+    try:
+        drawn_instrument(description)
+    except ValueError as exc:
+        raise UsageError(f"--instrument {description.name}: the simulator cannot draw it ({exc})") from None
 
 
 def _out_dir(args, name: str, *, files=None) -> Path:
@@ -215,6 +228,10 @@ def _offline_demo(args) -> int:
     out_dir = _out_dir(args, "demo", files=_OFFLINE_FILES)
     n = max(1, int(round(args.seconds * 25)))
     scene = BeatingHeartScene(seed=args.seed, bpm=args.bpm, duration_s=args.seconds + 5.0)
+    if args.instrument is not None:
+        from echoguide.demo import drawn_instrument
+
+        scene.instrument = drawn_instrument(args.instrument, scene.instrument)
     print(f"echoguide demo: simulating {args.seconds:g} s of a beating heart at {args.bpm:g} bpm "
           f"({n} volumes of {'x'.join(map(str, scene.probe.shape_xyz))} voxels)")
     result = simulate_to_file(scene, n, out_dir / "demo.seq.nrrd", preview=True, progress=not args.quiet)
@@ -222,7 +239,7 @@ def _offline_demo(args) -> int:
     print(f"  truth     : {Path(result['sidecar']).resolve()}")
     print(f"  preview   : {Path(result['preview']).resolve()}")
     print(f"  simulated in {result['simulate_s']:.2f} s ({n / max(result['simulate_s'], 1e-9):.0f} volumes/s)")
-    summary = track_recording(Path(result["recording"]), out_dir / "demo-tracking.json")
+    summary = track_recording(Path(result["recording"]), out_dir / "demo-tracking.json", instrument=args.instrument)
     print(f"  tracking  : instrument in {summary['instrument']['tracked']}/{n} volumes "
           f"(axis RMS {summary['instrument']['angle_rms_deg']} deg, tip RMS {summary['instrument']['tip_rms_mm']} mm), "
           f"target in {summary['target']['tracked']}/{n} (RMS {summary['target']['rms_mm']} mm), "
@@ -231,18 +248,22 @@ def _offline_demo(args) -> int:
     return 0
 
 
-def track_recording(recording: Path, out_json: Path) -> dict:
-    """Run the instrument and target trackers over a recording; write per-frame poses and a summary."""
+def track_recording(recording: Path, out_json: Path, instrument=None) -> dict:
+    """Run the instrument and target trackers over a recording; write per-frame poses and a summary.
+
+    ``instrument``: the instrument description tracked (default: the shipped anchor driver).
+    """
     import math
 
     import numpy as np
 
     from echoguide import geometry, io
-    from echoguide.sim import Instrument
+    from echoguide.instruments import load_instrument
     from echoguide.track import InstrumentModel, InstrumentTracker, TargetTracker
 
     rec = io.read_sequence(recording)
-    itrack = InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver()))
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(load_instrument("anchor-driver") if instrument is None
+                                                               else instrument))
     ttrack = TargetTracker()
     frames, angs, tips, terrs = [], [], [], []
     t0 = time.perf_counter()
@@ -352,12 +373,14 @@ def _cmd_validate(args) -> int:
 
     out = _out_dir(args, "validate")
     volumes = load_labelled_folder(args.folder)
-    results = evaluate(volumes, ransac=not args.no_ransac, progress=not (args.quiet or args.json), gate=args.gate)
+    results = evaluate(volumes, ransac=not args.no_ransac, progress=not (args.quiet or args.json), gate=args.gate,
+                       instrument=args.instrument)
     summary = summarize_by_field_of_view(results)
     out.mkdir(parents=True, exist_ok=True)
     (out / "validate.md").write_text(markdown_table(results, summary), encoding="utf-8")
     pages = [] if args.no_montages else write_montages(out, volumes, results)
-    doc = {"folder": str(args.folder), "gate": args.gate, "summary": summary, "volumes": [r.to_dict() for r in results],
+    doc = {"folder": str(args.folder), "gate": args.gate,
+           "instrument": None if args.instrument is None else args.instrument.to_dict(), "summary": summary, "volumes": [r.to_dict() for r in results],
            "table": str(out / "validate.md"), "montages": [str(p) for p in pages]}
     io.write_json_atomic(out / "validate.json", doc)
     if args.json:
@@ -517,6 +540,9 @@ def build_parser() -> cli_args.ArgumentParser:
     d.add_argument("--report", metavar="DIR", type=A.writable_dir,
                    help="write an HTML report of the run (plots, tables) into DIR (checked writable at the "
                         "start; refused if it holds files, unless --force)")
+    A.add_instrument_option(d, default=None, default_help="the scene's: anchor-driver in beating-heart, "
+                            "servo-anchor-driver in servo-tank; anchor-driver with --source",
+                            note="on the built-in simulator also what it draws, in the scene's materials")
     d.add_argument("--headless", action="store_true", help="no viewer")
     d.add_argument("--json", action="store_true", help="print the final metrics as one JSON object")
     d.add_argument("--offline", action="store_true", help="the recording demo (files, no viewer)")
@@ -638,6 +664,8 @@ def build_parser() -> cli_args.ArgumentParser:
     v.add_argument("--gate", choices=("adaptive", "thesis"), default="adaptive",
                    help="the instrument tracker's NCC gate: fitted to the data (default) or the thesis' fixed "
                         "template and 0.85, to show the difference")
+    A.add_instrument_option(v, default=None, default_help="each volume's labelled diameter and markers",
+                            note="given, every volume is tracked with this one")
     v.add_argument("--no-montages", action="store_true", help="skip the PNG montages")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_validate)

@@ -35,7 +35,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SCENES", "SCENE_ALIASES", "build_demo", "run_demo", "kernels_cached"]
+__all__ = ["SCENES", "SCENE_ALIASES", "build_demo", "run_demo", "drawn_instrument", "kernels_cached"]
 
 SCENES = ("beating-heart", "servo-tank")
 """The demo's scenes, named as everywhere else (:data:`echoguide.sim.SCENES`)."""
@@ -51,8 +51,12 @@ SETTLE_S = 5.0
 
 def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0, predictor: str = "ekg-fourier",
                imaging_delay_s: float = 0.030, on_volume=None, on_state=None, tracker_process: bool = True,
-               simulator_process: bool = True):
+               simulator_process: bool = True, instrument=None):
     """The real-time servo of the demo (not started); kernels are compiled before it returns.
+
+    ``instrument``: an instrument description (:func:`echoguide.instruments.load_instrument`) that
+    both the trackers use and the simulator draws (:func:`drawn_instrument`: its diameter, length
+    and markers in the scene's own instrument's materials); None: the scene's own instrument.
 
     ``tracker_process``: the trackers run in child processes
     (:class:`~echoguide.tracker_process.TrackerProcess`, started and warmed up
@@ -76,11 +80,14 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
                                         tip_offset_us_mm=TIP_OFFSET_US_MM)
     else:
         raise ValueError(f"unknown scene {scene!r}; choose from {', '.join(SCENES)} (or {', '.join(SCENE_ALIASES)})")
+    if instrument is not None:
+        rig_factory = functools.partial(_rig_drawing, rig_factory, instrument)
     rig = rig_factory()
     pred = None if predictor == "none" else make_predictor(predictor)
     servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
                             lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
-    itrack = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument))
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument if instrument is None
+                                                               else instrument))
     ttrack = TargetTracker()
     if not tracker_process:  # the tracker processes warm up their own copies
         _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
@@ -88,6 +95,26 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
                          timing=PipelineTiming(imaging_delay_s=imaging_delay_s), on_volume=on_volume,
                          on_state=on_state, tracker_process=tracker_process,
                          rig_factory=rig_factory if simulator_process else None)
+
+
+def drawn_instrument(description, like=None):
+    """The simulator's instrument for an instrument description: its geometry in ``like``'s materials.
+
+    ``like``: the scene's own :class:`~echoguide.sim.Instrument` (its surface and marker materials
+    are kept); None: the simulator's defaults. Raises ValueError where the simulator cannot draw
+    the description (a diameter outside [1, 12] mm).
+    """
+    from echoguide.sim import Instrument
+
+    kw = {} if like is None else {"material": like.material, "marker_material": like.marker_material}
+    return Instrument.from_description(description, **kw)
+
+
+def _rig_drawing(rig_factory, description):
+    """``rig_factory()`` with the scene drawing ``description`` (picklable with its arguments)."""
+    rig = rig_factory()
+    rig.scene.instrument = drawn_instrument(description, rig.scene.instrument)
+    return rig
 
 
 def kernels_cached() -> bool:
@@ -118,9 +145,10 @@ def _warm_up(itrack, ttrack, volume) -> None:
     ttrack.reset()
 
 
-def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True, status=None):
+def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True, status=None,
+                    instrument=None):
+    from echoguide.instruments import load_instrument
     from echoguide.pipeline import RealtimeTracking
-    from echoguide.sim import Instrument
     from echoguide.stream.sources import connection_status, open_source, waiting_line
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
@@ -130,7 +158,8 @@ def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_pro
     source = open_source(source_spec, **({} if status is None else connection_status(source_spec, status)))
     if status is not None and waiting_line(source):
         status(waiting_line(source))
-    itrack = InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver()))
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(load_instrument("anchor-driver") if instrument is None
+                                                               else instrument))
     ttrack = TargetTracker()
     return RealtimeTracking(source, instrument_tracker=itrack, target_tracker=ttrack, on_volume=on_volume,
                             on_state=on_state, tracker_process=tracker_process)
@@ -162,12 +191,16 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
              on_started=None, tracker_process: bool = True, simulator_process: bool = True,
-             until=None, status=None) -> dict:
+             until=None, status=None, instrument=None) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set, ``until`` holds or Ctrl-C; returns the final metrics.
 
     ``until(metrics) -> bool``: checked once a second on the live metrics (the dict the status line
     shows); the run stops as soon as it returns True. With ``duration_s`` as a bound, it lets a caller
     run "until registered and 40 volumes in", however fast the machine is.
+
+    ``instrument``: an instrument description (:func:`echoguide.instruments.load_instrument`) for the
+    trackers and, on the built-in simulator, what it draws (:func:`build_demo`); None: the scene's
+    own instrument, or the shipped anchor driver with ``source``.
 
     ``tracker_process``: the trackers run in child processes (default) or in a thread.
     ``simulator_process``: the built-in simulator renders in a child process (default) or in a thread.
@@ -200,11 +233,11 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
         status("compiling kernels (first run only; 30-60 s)...")
     if source is not None:
         loop = _build_tracking(source, on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,
-                               status=status)
+                               status=status, instrument=instrument)
     else:
         loop = build_demo(scene=scene, bpm=bpm, seed=seed, predictor=predictor, imaging_delay_s=imaging_delay_s,
                           on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,
-                          simulator_process=simulator_process)
+                          simulator_process=simulator_process, instrument=instrument)
     stop_event = stop_event or threading.Event()
     t0 = time.monotonic()
     try:
@@ -259,7 +292,8 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
                     "bpm": bpm if source is None else None, "seed": seed,
                     "predictor": predictor if source is None else None,
                     "imaging_delay_ms": 1e3 * imaging_delay_s if source is None else None,
-                    "duration_s": duration_s, "viewer": not headless}
+                    "duration_s": duration_s, "viewer": not headless,
+                    "instrument": None if instrument is None else instrument.name}
         paths = write_run_report(report_dir, m, loop.traces(), settings=settings, settle_s=SETTLE_S,
                                  title="echoguide demo run")
         m["report"] = paths["html"]

@@ -1,4 +1,9 @@
-"""Passive instrument markers (thesis section 3.2.3, Fig. 3.3): the layout shared by simulator and tracker."""
+"""Passive instrument markers (thesis section 3.2.3, Fig. 3.3): the layout shared by simulator and tracker.
+
+Geometry only: what the markers are made of, and so how the simulator draws them, is the
+simulator's (:attr:`echoguide.sim.Instrument.marker_material`). An instrument description file
+(:mod:`echoguide.instruments`) gives a layout for a real instrument.
+"""
 
 from __future__ import annotations
 
@@ -28,8 +33,6 @@ class MarkerLayout:
     helix_pitch_mm: float = 10.0
     band_width_mm: float = 1.2
     height_mm: float = 0.8
-    material: str = "foam"
-    """Simulator material name of the markers (see ``echoguide.sim.objects.MATERIALS``)."""
 
     def __post_init__(self) -> None:
         r1, r2 = (float(v) for v in self.ring_offsets_mm)

@@ -76,12 +76,19 @@ MATERIALS: dict[str, Material] = {m.name: m for m in (
 
 @dataclass(frozen=True)
 class Instrument:
-    """A straight cylindrical instrument shaft, optionally with passive markers."""
+    """A straight cylindrical instrument shaft, optionally with passive markers, as the simulator draws it.
+
+    The geometry (``diameter_mm``, ``length_mm``, ``markers``) is what a tracker-side instrument
+    description holds too (:class:`echoguide.instruments.InstrumentDescription`,
+    :meth:`from_description`); ``material`` and ``marker_material`` (names in :data:`MATERIALS`)
+    are the simulator's own: how the shaft's surface and the markers echo.
+    """
 
     diameter_mm: float = 5.2
     material: str = "tape_steel"
     length_mm: float = 250.0
     markers: MarkerLayout | None = None
+    marker_material: str = "foam"
 
     def __post_init__(self) -> None:
         if not (1.0 <= self.diameter_mm <= 12.0):
@@ -90,8 +97,22 @@ class Instrument:
             raise ValueError(f"unknown material {self.material!r}; choose from {sorted(MATERIALS)}")
         if not self.length_mm > 0:
             raise ValueError(f"length_mm must be positive, got {self.length_mm}")
-        if self.markers is not None and self.markers.material not in MATERIALS:
-            raise ValueError(f"unknown marker material {self.markers.material!r}")
+        if self.marker_material not in MATERIALS:
+            raise ValueError(f"unknown marker material {self.marker_material!r}; choose from {sorted(MATERIALS)}")
+
+    @classmethod
+    def from_description(cls, description, *, material: str = "tape_steel",
+                         marker_material: str = "foam") -> "Instrument":
+        """The simulator's instrument for a tracker-side description, in the given materials.
+
+        ``description``: anything with ``diameter_mm``, ``length_mm`` and ``markers`` (a
+        :class:`~echoguide.instruments.InstrumentDescription`, e.g. from
+        :func:`echoguide.instruments.load_instrument`). Raises ValueError where the simulator
+        cannot draw it (diameter outside [1, 12] mm).
+        """
+        return cls(diameter_mm=float(description.diameter_mm), material=material,
+                   length_mm=float(description.length_mm), markers=description.markers,
+                   marker_material=marker_material)
 
     @property
     def radius_mm(self) -> float:

@@ -282,7 +282,7 @@ class Simulator:
             ip[26] = mk.helix_pitch_mm
             ip[27] = mk.band_width_mm
             ip[28] = mk.height_mm
-            ip[29] = MATERIALS[mk.material].lambert
+            ip[29] = MATERIALS[instrument.marker_material].lambert
         ip[30:33] = (0.37 * self.field.shape[2], 0.61 * self.field.shape[1], 0.29 * self.field.shape[0])
         return ip
 

@@ -38,7 +38,8 @@ def _cmd_serve(args) -> int:
     server = TrackingServer(args.host, args.port, source=args.source, coordinates=args.coordinates,
                             realtime=not args.fast, wait_client=args.wait_client, loop=args.loop,
                             max_body_bytes=int(args.max_body_mb * 2**20),
-                            accept_zero_crc=args.accept_zero_crc, max_clients=args.max_clients)
+                            accept_zero_crc=args.accept_zero_crc, max_clients=args.max_clients,
+                            instrument=args.instrument)
     if server.mode == "connect":
         print(f"echoguide serve: connecting to {args.source} (reconnecting with backoff)", flush=True)
     else:
@@ -59,6 +60,8 @@ def _cmd_record(args) -> int:
 
     cli_args.check_new_file("--out", args.out, args.force)
     cli_args.check_new_file("--out", io.sidecar_path(args.out), args.force)
+    if args.instrument is not None and not args.track:
+        raise cli_args.UsageError("--instrument: only with --track (it is the instrument --track looks for)")
     _logging(args.quiet)
 
     def status(text: str) -> None:
@@ -81,7 +84,7 @@ def _cmd_record(args) -> int:
         if line:
             status(line)
         result = record_source(source, str(args.out), n_frames=args.frames, duration_s=args.seconds,
-                               track=args.track, progress=progress)
+                               track=args.track, progress=progress, instrument=args.instrument)
     except KeyboardInterrupt:  # before the recording loop took over (still connecting), or while closing
         if os.path.exists(args.out):
             raise
@@ -132,6 +135,7 @@ def add_commands(subparsers) -> None:
     s.add_argument("--wait-client", action=argparse.BooleanOptionalAction, default=True,
                    help="playback: start playing when a first client connects (default; --no-wait-client: at once)")
     s.add_argument("--loop", action="store_true", help="playback: start over at the end instead of exiting")
+    cli_args.add_instrument_option(s)
     s.add_argument("--json", action="store_true", help="print the final statistics as one JSON line")
     s.add_argument("--quiet", action="store_true", help="log warnings only")
     s.set_defaults(func=_cmd_serve)
@@ -149,6 +153,7 @@ def add_commands(subparsers) -> None:
     r.add_argument("--seconds", type=cli_args.positive_float("s"), metavar="S",
                    help="stop after this many seconds (default: no limit; without --frames either, Ctrl-C stops)")
     r.add_argument("--track", action="store_true", help="also track instrument and target and store the poses")
+    cli_args.add_instrument_option(r, default=None, default_help="anchor-driver", note="only with --track")
     r.add_argument("--fast", action="store_true", help="recording sources: as fast as possible")
     r.add_argument("--json", action="store_true", help="print the result as one JSON line")
     r.add_argument("--quiet", action="store_true", help="no progress or status lines; log warnings only")

@@ -242,7 +242,7 @@ class SequenceRecorder:
 
 
 def record_source(source, path, *, n_frames: int | None = None, duration_s: float | None = None,
-                  track: bool = False, metadata: dict | None = None, progress=None) -> dict:
+                  track: bool = False, metadata: dict | None = None, progress=None, instrument=None) -> dict:
     """Record volumes from a source (and optionally tracked poses) until done, time is up, or Ctrl-C.
 
     Parameters
@@ -256,6 +256,9 @@ def record_source(source, path, *, n_frames: int | None = None, duration_s: floa
         Stop after this many volumes / seconds (wall clock).
     track : bool
         Run the instrument and target trackers and store their poses.
+    instrument : InstrumentDescription, optional
+        With ``track``: the instrument tracked (:func:`echoguide.instruments.load_instrument`; default
+        the shipped ``anchor-driver``), stored in the sidecar's metadata as ``instrument``.
     metadata : dict, optional
     progress : callable(n_recorded), optional
 
@@ -270,10 +273,13 @@ def record_source(source, path, *, n_frames: int | None = None, duration_s: floa
     if track:
         from echoguide.track.radon import tracking_problem
 
-        itrack, ttrack = _trackers()
+        itrack, ttrack = _trackers(instrument)
     t0 = time.monotonic()
     interrupted = False
-    rec = SequenceRecorder(path, metadata={"source": type(source).__name__, **(metadata or {})})
+    meta = {"source": type(source).__name__}
+    if track:
+        meta["instrument"] = (instrument if instrument is not None else _default_instrument()).to_dict()
+    rec = SequenceRecorder(path, metadata={**meta, **(metadata or {})})
     try:
         items = source.received_volumes() if isinstance(source, IgtlVolumeSource) else iter(source)
         for item in items:
@@ -309,8 +315,14 @@ def record_source(source, path, *, n_frames: int | None = None, duration_s: floa
             "interrupted": interrupted}
 
 
-def _trackers():
-    from echoguide.sim import Instrument
+def _default_instrument():
+    from echoguide.instruments import load_instrument
+
+    return load_instrument("anchor-driver")
+
+
+def _trackers(instrument=None):
     from echoguide.track import InstrumentModel, InstrumentTracker, TargetTracker
 
-    return InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver())), TargetTracker()
+    instrument = _default_instrument() if instrument is None else instrument
+    return InstrumentTracker(InstrumentModel.from_instrument(instrument)), TargetTracker()

@@ -70,6 +70,7 @@ Replies to queries have the query's header version.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import threading
 import time
@@ -113,11 +114,14 @@ class ServeStats:
                 "receive_to_reply_ms_p99": round(float(np.percentile(lat, 99)), 2) if lat else None}
 
 
-def _default_trackers():
-    from echoguide.sim import Instrument
+def _default_trackers(instrument=None):
+    """The instrument tracker for ``instrument`` (an instrument description; None: the shipped anchor driver)
+    and the X-target tracker."""
+    from echoguide.instruments import load_instrument
     from echoguide.track import InstrumentModel, InstrumentTracker, TargetTracker
 
-    return InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver())), TargetTracker()
+    instrument = load_instrument("anchor-driver") if instrument is None else instrument
+    return InstrumentTracker(InstrumentModel.from_instrument(instrument)), TargetTracker()
 
 
 _STREAMED = {"TRANSFORM": "TRANSFORM", "TDATA": "TRANSFORM", "STATUS": "STATUS", "IMAGE": "IMAGE"}
@@ -235,7 +239,11 @@ class TrackingServer:
         Playback: start over at the end (default False: :meth:`run` returns
         once the last frame was sent).
     tracker_factory : callable() -> (instrument_tracker, target_tracker), optional
-        Default: the anchor-driver instrument model and the X target.
+        Default: the model of ``instrument`` and the X target.
+    instrument : InstrumentDescription, optional
+        The instrument the default trackers look for
+        (:func:`echoguide.instruments.load_instrument`; default the shipped ``anchor-driver``).
+        Not with ``tracker_factory``.
     max_body_bytes, accept_zero_crc, stall_timeout_s, max_clients
         Transport limits, see :class:`~echoguide.stream.transport.IgtlServer`.
     """
@@ -243,11 +251,13 @@ class TrackingServer:
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, source: str | None = None,
                  coordinates: str = "ras", realtime: bool = True, wait_client: bool = True, loop: bool = False,
                  tracker_factory=None, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES, accept_zero_crc: bool = False,
-                 stall_timeout_s: float = 5.0, max_clients: int = 8):
+                 stall_timeout_s: float = 5.0, max_clients: int = 8, instrument=None):
         if coordinates not in ("ras", "lps"):
             raise ValueError(f"coordinates must be 'ras' or 'lps', got {coordinates!r}")
+        if tracker_factory is not None and instrument is not None:
+            raise ValueError("give tracker_factory or instrument, not both")
         self.coordinates = coordinates
-        self.tracker_factory = tracker_factory or _default_trackers
+        self.tracker_factory = tracker_factory or functools.partial(_default_trackers, instrument)
         self.stats = ServeStats()
         self._lock = threading.Lock()
         self._peers: dict = {}

@@ -190,11 +190,12 @@ class InstrumentModel:
     gate: str = "adaptive"
     psf_sigma_mm: tuple | None = None
     dynamic_range_db: float | None = None
-    templates: np.ndarray = field(init=False, repr=False)
-    template_params: tuple = field(init=False, repr=False)
-    template_ridge: np.ndarray = field(init=False, repr=False)
+    # derived from the fields above in __post_init__: left out of ==, so that two models built alike are equal
+    templates: np.ndarray = field(init=False, repr=False, compare=False)
+    template_params: tuple = field(init=False, repr=False, compare=False)
+    template_ridge: np.ndarray = field(init=False, repr=False, compare=False)
     _template_sigmas: np.ndarray = field(init=False, repr=False, compare=False)
-    template_mask: np.ndarray = field(init=False, repr=False)
+    template_mask: np.ndarray = field(init=False, repr=False, compare=False)
     _gate: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -266,7 +267,13 @@ class InstrumentModel:
 
     @classmethod
     def from_instrument(cls, instrument, **kw) -> "InstrumentModel":
-        """Model of a simulator :class:`~echoguide.sim.Instrument` (diameter and markers)."""
+        """Model of an instrument: its diameter and markers, other settings from ``kw`` or the defaults.
+
+        ``instrument``: anything with ``diameter_mm`` and ``markers`` (a
+        :class:`~echoguide.markers.MarkerLayout` or None): an instrument description file's
+        (:func:`echoguide.instruments.load_instrument`) or a simulator
+        :class:`~echoguide.sim.Instrument`.
+        """
         return cls(diameter_mm=instrument.diameter_mm, markers=instrument.markers, **kw)
 
 

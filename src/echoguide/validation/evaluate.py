@@ -121,11 +121,15 @@ def _ransac(volume, label: InstrumentLabel | None):
 
 
 def evaluate_volume(lv: LabelledVolume, models: list[InstrumentModel], *, ransac: bool = True,
-                    gate: str = "adaptive") -> VolumeResult:
+                    gate: str = "adaptive", from_label: bool = True) -> VolumeResult:
     """Run the trackers (and the RANSAC peer) on one labelled volume; ``gate`` names the instrument
-    tracker's NCC gate (``InstrumentModel.gate``: the default adaptive one, or the thesis' fixed template)."""
+    tracker's NCC gate (``InstrumentModel.gate``: the default adaptive one, or the thesis' fixed template).
+
+    ``from_label``: a volume with an instrument label is tracked with the model of its label's
+    diameter and markers (``models`` only for volumes without one); False: always with ``models``.
+    """
     lab = lv.instrument
-    if lab is not None:
+    if lab is not None and from_label:
         models = [InstrumentModel(diameter_mm=lab.diameter_mm, markers=lab.markers, gate=gate)]
     pose, ms = None, 0.0
     for model in models:
@@ -154,14 +158,22 @@ def evaluate_volume(lv: LabelledVolume, models: list[InstrumentModel], *, ransac
 
 
 def evaluate(volumes: list[LabelledVolume], *, ransac: bool = True, progress: bool = False,
-             gate: str = "adaptive") -> list[VolumeResult]:
-    """:func:`evaluate_volume` on every volume (a progress bar on stderr with ``progress``)."""
+             gate: str = "adaptive", instrument=None) -> list[VolumeResult]:
+    """:func:`evaluate_volume` on every volume (a progress bar on stderr with ``progress``).
+
+    ``instrument``: an instrument description (:func:`echoguide.instruments.load_instrument`) that
+    every volume is tracked with; None: each volume's labelled diameter and markers (volumes without
+    an instrument with every model of the set).
+    """
     import sys
 
     from tqdm import tqdm
 
-    models = _models(volumes, gate)
-    return [evaluate_volume(lv, models, ransac=ransac, gate=gate)
+    if instrument is None:
+        models = _models(volumes, gate)
+    else:
+        models = [InstrumentModel.from_instrument(instrument, gate=gate)]
+    return [evaluate_volume(lv, models, ransac=ransac, gate=gate, from_label=instrument is None)
             for lv in tqdm(volumes, desc="validate", unit="vol", disable=not progress, file=sys.stderr)]
 
 

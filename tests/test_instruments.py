@@ -89,12 +89,15 @@ def test_the_schemas_toml_example_in_the_docstring_loads(tmp_path):
                                                                 shipped.markers)
 
 
-def test_the_readme_documents_the_schema():
+def test_the_readmes_example_file_loads(tmp_path):
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert FORMAT in readme and "--instrument" in readme
-    for key in ("diameter_mm", "length_mm", "band_width_mm", "height_mm", "[[markers.rings]]", "offset_mm",
-                "[markers.helix]", "start_mm", "pitch_mm"):
-        assert key in readme, key
+    text = readme[readme.index("```toml\n") + len("```toml\n"):]
+    text = text[: text.index("```")]
+    path = tmp_path / "readme.toml"
+    path.write_text(text)
+    desc = load_instrument(path)
+    assert desc.name == "my-driver" and desc.markers == MarkerLayout() and desc.diameter_mm == 2.1
 
 
 # ------------------------------------------------------------------------------------------------------------

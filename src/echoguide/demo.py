@@ -15,6 +15,10 @@ robot (:class:`echoguide.pipeline.RealtimeServo`). The viewer
 (:mod:`echoguide.web`) shows the live volume in stereo with the tracked
 instrument, target and port.
 
+``instrument`` (an instrument description, :mod:`echoguide.instruments`) sets
+what the trackers look for and what the simulator draws: its diameter,
+length and markers in the scene's own instrument's materials.
+
 ``source="igtl://HOST:PORT"`` takes volumes from an OpenIGTLink sender
 instead: the trackers and the viewer run on them
 (:class:`echoguide.pipeline.RealtimeTracking`); no simulated robot is in

@@ -236,7 +236,7 @@ def test_instruments_are_detected(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: 4 false poses (empty_A_4, empty_B_1, empty_B_3, xtarget_A_0): tissue edges and a blurred X string pass the gate through a wide PSF')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session): 2 false poses (was 4): empty_B_1 (a streak inside the slab) and xtarget_A_0 (an X string blurred to ~22 mm that nearly reaches the field edge); empty_A_4 (a line along the beam) and empty_B_3 (a leaflet cut by the box edge) are now rejected')
 def test_no_pose_on_volumes_without_an_instrument(results):
     false = [r.name for r in results if not r.has_instrument and r.instrument_found]
     assert false == []

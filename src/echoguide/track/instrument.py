@@ -116,6 +116,10 @@ class InstrumentModel:
     template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and
         2.5 mm for the thesis gate, 0.4 mm and 6 mm for the adaptive one).
     marker_ncc_threshold : minimum NCC of a marker candidate on the axis slice.
+    min_beam_angle_deg : a detected line must make at least this angle with the beam: a shaft along the
+        beam shows the probe only its end (its side surface is at grazing incidence, where a diffuse
+        coating's echo falls as sqrt(cos) and a metal's specular echo goes elsewhere), so such a line is
+        the edge of tissue or a column of speckle, not a shaft (detection only; None: any angle).
     marker_profile_prominence : when the NCC template finds no marker triple, the leading surface's
         brightness profile along the shaft is searched for peaks of at least this prominence (a fraction
         of the profile's range above its median), which must fit the layout as the template's do
@@ -175,6 +179,7 @@ class InstrumentModel:
     min_contrast: float | None = None
     template_pixel_mm: float | None = None
     template_margin_mm: float | None = None
+    min_beam_angle_deg: float | None = 20.0
     marker_ncc_threshold: float = 0.5
     marker_profile_prominence: float | None = 0.1
     track_marker_ncc_threshold: float = 0.35
@@ -695,6 +700,13 @@ class InstrumentTracker:
             if end_s - tip_s < min_length_mm:
                 return self._reject(f"short after {name}")
         surface_tip = c + tip_s * d
+        if not local and m.min_beam_angle_deg is not None:
+            mid = surface_tip + 0.5 * min(end_s - tip_s, m.segment_length_mm) * d
+            fov_ = sampler.field_of_view
+            beam = np.array([0.0, 0.0, 1.0]) if fov_.kind == "linear" else np.asarray(fov_.beam_directions(mid), float)
+            cosang = abs(float(beam @ d)) / max(float(np.linalg.norm(beam)), 1e-12)
+            if cosang > math.cos(math.radians(m.min_beam_angle_deg)):
+                return self._reject("along the beam")
         # The gates look at the visible shaft (up to one segment): the field's edge is not dark tissue.
         length = float(min(m.segment_length_mm, end_s - tip_s))
         centre = surface_tip + 0.5 * length * d
@@ -718,7 +730,7 @@ class InstrumentTracker:
         su, sw, dr, _lobe = m.template_params[best]
         side = self._candidate_psf(sampler, centre, d, local).side_offset_mm(m.radius_mm)
         contrast = float(ridge_contrast(sampler, centre[None], d[None], np.array([value]), length,
-                                        offset_mm=side, behind=False, bases=(u[None], w[None]))[0])
+                                        offset_mm=side, behind=False, bases=(u[None], w[None]), field_only=not local)[0])
         # A ridge: the parallel lines beside the shaft are darker than it, by a fraction of the line's own
         # height above the volume's median (invariant to gain, dynamic range and grey-level scale), and
         # by at least min_ridge_fraction of what an ideal shaft shows through the fitted PSF and range.

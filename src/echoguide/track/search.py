@@ -314,7 +314,8 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
 
 def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.ndarray, values: np.ndarray,
                    length_mm: float, *, offset_mm: float = 2.5, step_mm: float = 1.5,
-                   offset_across_mm: float | None = None, behind: bool = True, bases=None) -> np.ndarray:
+                   offset_across_mm: float | None = None, behind: bool = True, bases=None,
+                   field_only: bool = False) -> np.ndarray:
     """Line value minus the brightest of the four parallel lines ``offset_mm`` away, (N,).
 
     An instrument is a ridge: parallel lines beside it are dark. A plate of
@@ -326,7 +327,8 @@ def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.nd
     along the beam but as wide as the lateral / elevation beam across it.
     ``behind=False`` leaves out the line behind (away from the probe): an instrument's acoustic shadow
     or its reverberation tail lies there, whatever the instrument is. ``bases``: the (e1, e2) vectors
-    (N, 3) each, e1 toward the probe (default: :func:`perturbation_bases`, toward -z).
+    (N, 3) each, e1 toward the probe (default: :func:`perturbation_bases`, toward -z). ``field_only``: where a side
+    line lies mostly outside the volume's box or field of view, the ridge is not shown there (-inf).
     """
     n = len(centers)
     e1, e2 = perturbation_bases(directions) if bases is None else bases
@@ -335,8 +337,30 @@ def ridge_contrast(sampler: RadonSampler, centers: np.ndarray, directions: np.nd
     if behind:
         sides.append(centers - offset_mm * e1)
     offs = np.concatenate(sides)
-    side = sampler.segment_means(offs, np.tile(directions, (len(sides), 1)), length_mm, step_mm).reshape(len(sides), n)
+    dirs = np.tile(directions, (len(sides), 1))
+    side = sampler.segment_means(offs, dirs, length_mm, step_mm).reshape(len(sides), n)
+    if field_only:
+        # Outside the field there is no echo to see, not a dark one: a side line mostly outside says
+        # nothing (a plate cut by the field's edge is not a ridge there), so the ridge is not shown (-inf).
+        inside = _inside_fraction(sampler, offs, dirs, length_mm, step_mm).reshape(len(sides), n) >= 0.5
+        return np.where(inside.all(axis=0), values - side.max(axis=0), -np.inf)
     return values - side.max(axis=0)
+
+
+def _inside_fraction(sampler: RadonSampler, centers: np.ndarray, directions: np.ndarray, length_mm: float,
+                     step_mm: float) -> np.ndarray:
+    """Fraction (N,) of each segment's samples inside the volume's box and its field of view."""
+    n = sampler.n_samples(length_mm, step_mm)
+    t = np.linspace(-0.5 * length_mm, 0.5 * length_mm, n)
+    pts = centers[:, None, :] + t[None, :, None] * directions[:, None, :]  # (N, n, 3)
+    flat = pts.reshape(-1, 3)
+    nz, ny, nx = sampler.voxels.shape
+    ijk = sampler.to_ijk(flat)
+    ok = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
+    fov = getattr(sampler, "field_of_view", None)
+    if fov is not None:
+        ok &= np.asarray(fov.contains(flat), dtype=bool)
+    return ok.reshape(len(centers), n).mean(axis=1)
 
 
 def exhaustive_grid_search(sampler: RadonSampler, length_mm: float, *, spatial_step_voxels: int = 5,

@@ -330,18 +330,22 @@ def test_ras_lps_mapping_of_volume():
     vol = Volume(np.zeros((3, 4, 5), np.uint8), A)
     ras = c.volume_to_image(vol, coordinates="ras")
     lps = c.volume_to_image(vol, coordinates="lps")
-    np.testing.assert_array_equal(ras.ijk_to_world, A)
-    np.testing.assert_array_equal(lps.ijk_to_world, np.diag([-1, -1, 1, 1]) @ A)
+    # the us frame is an LPS world: "lps" writes its numbers unchanged, "ras" the RAS numbers of the same points
+    np.testing.assert_array_equal(lps.ijk_to_world, A)
+    np.testing.assert_array_equal(ras.ijk_to_world, np.diag([-1, -1, 1, 1]) @ A)
     assert (ras.coordinate_system, lps.coordinate_system) == ("ras", "lps")
     for m in (ras, lps):
         np.testing.assert_array_equal(c.image_to_volume(m).us_from_ijk, A)  # "header" inverts exactly
-    np.testing.assert_array_equal(c.image_to_volume(lps, coordinates="ras").us_from_ijk, lps.ijk_to_world)
+    # ignoring the field: an LPS message read as RAS (as 3D Slicer reads it) lands rotated 180 degrees about S
+    np.testing.assert_array_equal(c.image_to_volume(lps, coordinates="ras").us_from_ijk, np.diag([-1, -1, 1, 1]) @ A)
+    np.testing.assert_array_equal(c.image_to_volume(ras, coordinates="ras").us_from_ijk, A)
+    np.testing.assert_array_equal(c.image_to_volume(ras, coordinates="lps").us_from_ijk, ras.ijk_to_world)
 
 
 def test_image_subvolume_to_volume_position():
     vox = np.arange(2 * 3 * 4, dtype=np.uint8).reshape(2, 3, 4)
     msg = c.ImageMessage(voxels=vox, ijk_to_world=np.diag([0.5, 0.5, 0.5, 1.0]), size_xyz=(10, 10, 10),
-                         subvolume_offset_xyz=(2, 3, 4))
+                         subvolume_offset_xyz=(2, 3, 4), coordinate_system="lps")  # LPS: the us frame's numbers
     back = c.decode(c.encode(msg))
     assert back.is_subvolume and back.size_xyz == (10, 10, 10) and back.subvolume_offset_xyz == (2, 3, 4)
     vol = c.image_to_volume(back)

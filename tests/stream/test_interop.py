@@ -47,7 +47,7 @@ def test_pyigtl_image_decodes_exactly(dtype, world):
     np.testing.assert_allclose(msg.ijk_to_world, m, atol=1e-5)  # float32 on the wire
     if dtype in (np.uint8, np.uint16, np.int16, np.float32):
         vol = c.image_to_volume(msg)
-        expected = m if world == "ras" else np.diag([-1.0, -1.0, 1.0, 1.0]) @ m
+        expected = m if world == "lps" else np.diag([-1.0, -1.0, 1.0, 1.0]) @ m  # the us frame is LPS
         np.testing.assert_allclose(vol.us_from_ijk, expected, atol=1e-5)
         np.testing.assert_array_equal(vol.voxels, vox)
 
@@ -62,7 +62,7 @@ def test_echoguide_image_decodes_exactly_in_pyigtl(coordinates):
     assert ref.device_name == "Image" and ref.world_coordinate_system == coordinates
     assert ref.timestamp == pytest.approx(77.25, abs=1e-9)
     np.testing.assert_array_equal(ref.image, vol.voxels)
-    expected = m if coordinates == "ras" else np.diag([-1.0, -1.0, 1.0, 1.0]) @ m
+    expected = m if coordinates == "lps" else np.diag([-1.0, -1.0, 1.0, 1.0]) @ m  # "ras" sends RAS numbers
     np.testing.assert_allclose(ref.ijk_to_world_matrix, expected, atol=1e-5)
 
 

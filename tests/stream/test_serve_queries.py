@@ -141,7 +141,7 @@ def test_get_after_tracking_returns_the_newest_messages_by_device_name(served):
     target = inbox.wait_for(_is_type("TRANSFORM", "TargetToUS"))
     status = inbox.wait_for(_is_type("STATUS", "TrackingStatus"))
     assert target is not None and status is not None
-    np.testing.assert_array_equal(target.matrix[:3, 3], [4.0, 5.0, 6.0])
+    np.testing.assert_array_equal(target.matrix[:3, 3], [-4.0, -5.0, 6.0])  # us (LPS) (4, 5, 6) sent as RAS
     assert target.timestamp_s == status.timestamp_s == 7.0
     # a named GET_ returns only that device: the STATUS was asked after the TRANSFORM, so it came after it
     assert not [m for m in inbox.messages if _is_type("TRANSFORM", "InstrumentToUS")(m)]

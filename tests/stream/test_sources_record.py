@@ -85,12 +85,12 @@ def test_pose_messages_devices_ras_lps_and_status():
     tp = TargetPose(status="lost", timestamp_s=4.0)
     msgs = pose_messages(ip, tp, timestamp_s=4.0, frame_index=9)
     assert [m.device_name for m in msgs] == [INSTRUMENT_DEVICE, STATUS_DEVICE]
-    np.testing.assert_array_equal(msgs[0].matrix, T)
+    np.testing.assert_array_equal(msgs[0].matrix, np.diag([-1.0, -1.0, 1.0, 1.0]) @ T)  # default "ras": RAS numbers
     st = msgs[1]
     assert st.code == c.StatusCode.NOT_FOUND and st.subcode == 1 and st.error_name == "TargetLost"
     assert "frame=9" in st.status_message and st.timestamp_s == 4.0
     lps = pose_messages(ip, None, timestamp_s=4.0, coordinates="lps")[0]
-    np.testing.assert_array_equal(lps.matrix[:3, 3], [-1.0, -2.0, 3.0])
+    np.testing.assert_array_equal(lps.matrix, T)  # the us frame is LPS: unchanged
     tp2 = TargetPose(status="tracking", timestamp_s=4.0, position_mm=np.zeros(3), us_from_target=np.eye(4))
     both = pose_messages(ip, tp2, timestamp_s=4.0, header_version=2)
     assert [m.device_name for m in both] == [INSTRUMENT_DEVICE, TARGET_DEVICE, STATUS_DEVICE]

@@ -59,9 +59,28 @@ numbers written on the wire. On the wire the upper 3x3 columns are the axis
 vectors scaled by the spacing, and the translation is the image *centre*,
 ``ijk_to_world @ ((size - 1) / 2)`` (the convention of 3D Slicer's
 OpenIGTLinkIF and of pyigtl). The ``coordinate_system`` field says whether the
-numbers are RAS or LPS; Slicer ignores it and reads every IMAGE matrix as RAS.
-How the echoguide us frame maps onto the wire world is decided by
-:func:`volume_to_image` / :func:`image_to_volume` (see there).
+numbers are RAS or LPS; Slicer ignores it and reads every IMAGE matrix as RAS
+(``igtlioImageConverter``: the matrix becomes the volume's IJK-to-RAS).
+
+Coordinates: one convention end to end
+--------------------------------------
+echoguide's us frame *is* an LPS world: :mod:`echoguide.io` writes it as a
+NRRD's ``left-posterior-superior`` space unchanged, and on the wire
+
+- ``coordinates="ras"`` (the default everywhere) writes RAS numbers,
+  ``x`` and ``y`` negated (``wire_from_us = LPS_FROM_RAS``), labelled RAS;
+- ``coordinates="lps"`` writes the us numbers unchanged, labelled LPS.
+
+Both labels are true, so a receiver that honours the coordinate field
+(:func:`image_to_volume` with ``coordinates="header"``) recovers the same us
+frame from either, and one that reads everything as RAS (3D Slicer) places a
+``"ras"`` stream exactly where it places the recording of the same volumes
+loaded from disk, and where it places that recording's playback
+(``echoguide serve --source FILE.seq.nrrd``). A recording of an RAS sender
+whose voxel (0, 0, 0) is at RAS (10, 20, 30) therefore says ``space origin:
+(-10,-20,30)`` under ``space: left-posterior-superior``: the same point.
+(RAS and LPS differ by a rotation of 180 degrees about S, so the frames stay
+right-handed.)
 """
 
 from __future__ import annotations
@@ -1146,10 +1165,11 @@ _DECODERS = ("IMAGE", "TRANSFORM", "POSITION", "STATUS", "STRING")
 
 
 def _world_from_us(coordinates):
+    """``wire_from_us`` for a wire labelled ``coordinates``: the us frame is an LPS world (module docstring)."""
     if coordinates == "ras":
-        return np.eye(4)
-    if coordinates == "lps":
         return LPS_FROM_RAS
+    if coordinates == "lps":
+        return np.eye(4)
     raise ValueError(f"coordinates must be 'ras' or 'lps', got {coordinates!r}")
 
 
@@ -1157,17 +1177,17 @@ def volume_to_image(volume, *, device_name="Image", coordinates="ras", header_ve
                     metadata=None, timestamp_s=None) -> ImageMessage:
     """An IMAGE message of a :class:`~echoguide.volume.Volume` (zero copy of the voxels).
 
-    The us frame is identified with the receiver's world. ``coordinates``
-    says how that world is written on the wire:
+    The us frame is an LPS world (as :mod:`echoguide.io` writes it to NRRD
+    files); ``coordinates`` says how that world is written on the wire:
 
-    - ``"ras"`` (default): us coordinates unchanged, labelled RAS. 3D Slicer
-      reads every IMAGE and TRANSFORM as RAS, so it shows the volume and the
-      poses of :mod:`echoguide.stream.sinks` correctly and consistently.
-    - ``"lps"``: the us frame read as an LPS world, i.e. x and y negated
-      (``wire_from_us = diag(-1, -1, 1)``), labelled LPS -- for clients such
-      as pyigtl that default to LPS. (It is also how :mod:`echoguide.io`
-      labels the us frame in NRRD files, so a Slicer user who loads recordings
-      from disk sees a live "lps" stream in the same place.)
+    - ``"ras"`` (default): RAS numbers, x and y negated
+      (``wire_from_us = LPS_FROM_RAS``), labelled RAS. 3D Slicer reads every
+      IMAGE and TRANSFORM as RAS, so it shows the volume, the poses of
+      :mod:`echoguide.stream.sinks` and a ``.seq.nrrd`` recording of the same
+      volumes in one place.
+    - ``"lps"``: the us numbers unchanged, labelled LPS, for receivers that
+      honour the coordinate field (a receiver that ignores it, like Slicer,
+      then shows the volume rotated 180 degrees about S).
 
     Parameters
     ----------
@@ -1200,11 +1220,11 @@ def image_to_volume(message: ImageMessage, *, coordinates="header", frame_index=
         Scalar (1 component). uint8, uint16, int16 and float32 are kept
         (zero copy); int8 is widened to int16 and float64 narrowed to float32.
     coordinates : {"header", "ras", "lps"}
-        How to read the wire numbers as us coordinates: ``"header"``
-        (default) follows the message's coordinate field (RAS: unchanged,
-        LPS: x and y negated) and inverts :func:`volume_to_image` exactly;
-        ``"ras"`` ignores the field like 3D Slicer does; ``"lps"`` always
-        negates x and y.
+        How to read the wire numbers as us (LPS) coordinates: ``"header"``
+        (default) follows the message's coordinate field (RAS: x and y
+        negated, LPS: unchanged) and inverts :func:`volume_to_image` exactly;
+        ``"ras"`` ignores the field and reads RAS, like 3D Slicer does;
+        ``"lps"`` ignores it and reads LPS.
     frame_index : int
 
     Returns

@@ -115,8 +115,12 @@ def add_commands(subparsers) -> None:
     s.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"listen port (default {DEFAULT_PORT}; 0: any)")
     s.add_argument("--source", type=cli_args.igtl_source(), help=_SOURCE_HELP + " (default: none, listen only)")
     s.add_argument("--coordinates", choices=("ras", "lps"), default="ras",
-                   help="wire convention of the poses: ras (default, what 3D Slicer shows correctly) or lps "
-                        "(x and y negated)")
+                   help="how the TRANSFORMs sent (and, playing a recording, its IMAGEs) are written: ras "
+                        "(default: RAS numbers, labelled RAS; 3D Slicer, which reads every message as RAS, shows "
+                        "the poses on the sender's images and a recording where it shows the same file loaded "
+                        "from disk) or lps (LPS numbers, as a recording holds them, labelled LPS: for receivers "
+                        "that honour the coordinate field; Slicer shows them rotated 180 degrees about S). "
+                        "Received IMAGEs are read by their own coordinate field")
     s.add_argument("--max-volumes", type=_positive_int, metavar="N",
                    help="exit after tracking this many volumes (default: no limit)")
     s.add_argument("--seconds", type=cli_args.positive_float("s"), metavar="S",

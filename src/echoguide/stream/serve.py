@@ -223,9 +223,14 @@ class TrackingServer:
         ``igtl://HOST:PORT`` to connect out to a sender instead of listening,
         or ``FILE.seq.nrrd`` to play a recording back and broadcast it.
     coordinates : {"ras", "lps"}
-        Wire convention of the poses (and played-back IMAGEs) sent, see
-        :mod:`echoguide.stream.sinks`. Received IMAGEs are read according to
-        their own coordinate field (``image_to_volume(coordinates="header")``).
+        How the TRANSFORMs (and, in playback, the IMAGEs) sent write the us
+        frame, which is an LPS world (:mod:`echoguide.stream.codec`): "ras"
+        (default) as RAS numbers labelled RAS, which 3D Slicer places where it
+        places the sender's IMAGEs, a recording of them and its playback;
+        "lps" unchanged, labelled LPS. Received IMAGEs are read according to
+        their own coordinate field (``image_to_volume(coordinates="header")``),
+        so the poses land on the sender's volume in either case for a
+        receiver that honours the field, and with "ras" for Slicer.
     realtime : bool
         Playback pacing (recordings only).
     wait_client : bool

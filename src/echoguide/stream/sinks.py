@@ -17,12 +17,16 @@ maps coordinates of the first frame into the second):
 
 A TRANSFORM is sent only for a found pose (a lost pose has no matrix); the
 STATUS always is. Every message carries the timestamp of the volume the pose
-came from. "us" here means the us frame as written on the wire:
-``coordinates="ras"`` (default) sends us coordinates unchanged, which 3D
-Slicer (reading everything as RAS) shows consistently with the IMAGE of
-:func:`~echoguide.stream.codec.volume_to_image`; ``coordinates="lps"``
-negates x and y (``wire_from_us = diag(-1, -1, 1)``, applied on the left of
-each pose), matching IMAGE messages sent with ``coordinates="lps"``.
+came from. "US" here means the us frame as written on the wire, by the
+convention of :mod:`echoguide.stream.codec` (the us frame is an LPS world):
+``coordinates="ras"`` (default) negates x and y (``wire_from_us =
+LPS_FROM_RAS``, applied on the left of each pose), which 3D Slicer (reading
+everything as RAS) shows on the IMAGE of
+:func:`~echoguide.stream.codec.volume_to_image` and on a recording of it;
+``coordinates="lps"`` sends us coordinates unchanged, matching IMAGE
+messages sent with ``coordinates="lps"``. The instrument's and target's own
+frames are not changed (the poses stay rigid: RAS and LPS differ by a
+rotation about S).
 """
 
 from __future__ import annotations
@@ -44,9 +48,9 @@ STATUS_DEVICE = "TrackingStatus"
 
 def _wire(coordinates):
     if coordinates == "ras":
-        return np.eye(4)
-    if coordinates == "lps":
         return LPS_FROM_RAS
+    if coordinates == "lps":
+        return np.eye(4)
     raise ValueError(f"coordinates must be 'ras' or 'lps', got {coordinates!r}")
 
 

@@ -278,3 +278,54 @@ def test_wait_connected_waits_through_a_dropped_connection():
                 assert cl.connects == n
         finally:
             cl.close()
+
+
+def _read_all(sock, timeout=TIMEOUT):
+    """Everything the peer sends until it closes (bounded by ``timeout`` seconds)."""
+    sock.settimeout(timeout)
+    out = bytearray()
+    while True:
+        chunk = sock.recv(1 << 16)
+        if not chunk:
+            return bytes(out)
+        out += chunk
+
+
+@pytest.mark.parametrize("header_version", [1, 2])
+def test_a_body_over_the_cap_is_refused_with_a_status_before_the_drop(header_version):
+    """The whole oversized IMAGE is sent (as a sender that does not read would); a STATUS says why, then EOF."""
+    cap = 1 << 16
+    vox = np.zeros((4, 128, 128), np.uint8)  # 64 KiB of voxels: over the cap with its headers
+    img = c.encode(c.ImageMessage(voxels=vox, ijk_to_world=np.eye(4), device_name="Probe",
+                                  header_version=header_version))
+    assert len(img) - c.HEADER_SIZE > cap
+    closed = []
+    with IgtlServer("127.0.0.1", 0, max_body_bytes=cap, on_disconnect=lambda conn: closed.append(conn.stats)) as srv:
+        s = socket.create_connection(("127.0.0.1", srv.port))
+        try:
+            s.sendall(img)
+            data = _read_all(s)
+        finally:
+            s.close()
+        assert _wait(lambda: closed)
+    msgs = list(c.MessageReader().feed(data))
+    assert len(msgs) == 1, msgs
+    st = msgs[0]
+    assert isinstance(st, c.StatusMessage) and st.code == c.StatusCode.RESOURCE_ERROR
+    assert st.error_name == "MessageTooLarge" and st.device_name == "Probe" and st.header_version == header_version
+    assert f"{len(img) - c.HEADER_SIZE} bytes" in st.status_message and f"cap of {cap} bytes" in st.status_message
+    assert "closing the connection" in st.status_message
+    assert "protocol error" in closed[0].closed_reason
+
+
+def test_a_broken_header_is_refused_with_a_status():
+    with IgtlServer("127.0.0.1", 0) as srv:
+        s = socket.create_connection(("127.0.0.1", srv.port))
+        try:
+            s.sendall(struct.pack(">H12s20sIIQQ", 7, b"IMAGE", b"", 0, 0, 0, 0))
+            data = _read_all(s)
+        finally:
+            s.close()
+    (st,) = list(c.MessageReader().feed(data))
+    assert st.code == c.StatusCode.UNKNOWN_ERROR and st.error_name == "ProtocolError"
+    assert "unsupported header version 7" in st.status_message

@@ -166,7 +166,21 @@ class ProtocolError(IgtlError):
 
 
 class MessageTooLarge(ProtocolError):
-    """A header declares a body larger than the configured cap (checked before allocating)."""
+    """A header declares a body larger than the configured cap (checked before allocating).
+
+    Attributes ``header_version``, ``type_name``, ``device_name``,
+    ``body_size`` and ``max_body_bytes`` describe the refused message (the
+    header is intact), so that the peer can be told why.
+    """
+
+    def __init__(self, message, *, header_version=1, type_name="", device_name="", body_size=0,
+                 max_body_bytes=0):
+        super().__init__(message)
+        self.header_version = header_version
+        self.type_name = type_name
+        self.device_name = device_name
+        self.body_size = body_size
+        self.max_body_bytes = max_body_bytes
 
 
 class CrcError(IgtlError):
@@ -276,7 +290,9 @@ def decode_header(data, *, max_body_bytes=DEFAULT_MAX_BODY_BYTES) -> Header:
         raise ProtocolError(f"message type {type_raw!r} is not a printable ASCII name")
     if body_size > max_body_bytes:
         raise MessageTooLarge(f"{type_raw.decode('ascii')} message declares a body of {body_size} bytes, "
-                              f"more than the cap of {max_body_bytes} bytes")
+                              f"more than the cap of {max_body_bytes} bytes", header_version=version,
+                              type_name=type_raw.decode("ascii"), device_name=_decode_name(device_raw, "device name"),
+                              body_size=body_size, max_body_bytes=max_body_bytes)
     return Header(version, type_raw.decode("ascii"), _decode_name(device_raw, "device name"),
                   sec + frac / 4294967296.0, body_size, crc)
 

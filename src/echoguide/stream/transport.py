@@ -18,7 +18,11 @@ and a sending thread that drains a newest-value outbox. Reasons:
   so a thread per connection is cheap; ``max_clients`` bounds it.
 
 Robustness: a peer is dropped (and only that peer) when it sends a header
-that breaks the framing, when it stalls mid-message for ``stall_timeout_s``
+that breaks the framing or declares a body over ``max_body_bytes`` (it is
+first sent a STATUS saying why, see :func:`refusal_status`, and its
+connection is closed gracefully: our side is shut down and what it still
+sends is read and discarded for up to ``_LINGER_S``, so that the STATUS is
+not lost to a TCP reset), when it stalls mid-message for ``stall_timeout_s``
 or takes longer than ``message_timeout_s`` for one message, or when it does
 not take our data within ``send_timeout_s``. A peer that is idle *between*
 messages is never dropped. Messages with a bad CRC or an inconsistent body
@@ -37,17 +41,40 @@ import threading
 import time
 from collections.abc import Callable
 
-from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, Message, MessageReader, ProtocolError,
-                                    encode_buffers)
+from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, Message, MessageReader, MessageTooLarge,
+                                    ProtocolError, StatusCode, StatusMessage, encode_buffers)
 
 from echoguide.slots import LatestSlot  # noqa: F401  (re-exported: newest-value hand-off)
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["LatestSlot", "Connection", "IgtlServer", "IgtlClient", "Backoff", "ConnectionStats"]
+__all__ = ["LatestSlot", "Connection", "IgtlServer", "IgtlClient", "Backoff", "ConnectionStats", "refusal_status"]
 
 _POLL_S = 0.2
 _MAX_OUTBOX_KEYS = 64
+_LINGER_S = 2.0  # after refusing a peer: how long what it still sends is read and discarded before closing
+_REFUSAL_SEND_S = 1.0
+
+
+def refusal_status(exc: ProtocolError) -> StatusMessage:
+    """The STATUS a peer is sent before it is dropped for ``exc``.
+
+    A body over the cap (:class:`~echoguide.stream.codec.MessageTooLarge`)
+    gets code 11 (``RESOURCE_ERROR``: not enough resource), error name
+    ``MessageTooLarge``, the refused message's device name and header
+    version, and a text naming its size and the cap; any other broken header
+    gets code 2 (``UNKNOWN_ERROR``), error name ``ProtocolError``, device
+    name ``Connection``. The text ends with "closing the connection".
+    """
+    if isinstance(exc, MessageTooLarge):
+        text = (f"{exc.type_name} message body of {exc.body_size} bytes is over this receiver's cap of "
+                f"{exc.max_body_bytes} bytes ({exc.max_body_bytes / 2**20:g} MiB, --max-body-mb); "
+                "closing the connection")
+        return StatusMessage(code=StatusCode.RESOURCE_ERROR, error_name="MessageTooLarge", status_message=text,
+                             device_name=exc.device_name or "Connection",
+                             header_version=exc.header_version if exc.header_version in (1, 2) else 1)
+    return StatusMessage(code=StatusCode.UNKNOWN_ERROR, error_name="ProtocolError",
+                         status_message=f"{exc}; closing the connection"[:1000], device_name="Connection")
 
 
 @dataclasses.dataclass
@@ -264,11 +291,32 @@ class Connection:
                         logger.exception("message handler failed for %s from %s", msg.type_name, self.peer)
         except ProtocolError as exc:
             reason = f"protocol error: {exc}"
+            self._refuse(exc)
         except OSError as exc:
             reason = f"socket error: {exc}"
         finally:
             self._sync_stats()
             self.close(reason)
+
+    def _refuse(self, exc: ProtocolError) -> None:
+        """Tell the peer why it is dropped (a STATUS), then shut our side and discard its bytes, bounded."""
+        try:
+            self.send(refusal_status(exc), timeout_s=_REFUSAL_SEND_S)
+        except (ConnectionError, ValueError, TypeError) as err:
+            logger.debug("could not tell %s why it is dropped: %s", self.peer, err)
+            return
+        try:
+            self.sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + _LINGER_S
+            scratch = bytearray(1 << 16)
+            while time.monotonic() < deadline and not self.closed:
+                try:
+                    if self.sock.recv_into(scratch) == 0:
+                        break
+                except socket.timeout:
+                    continue
+        except OSError:
+            pass
 
     def _sync_stats(self):
         r, s = self._reader.stats, self.stats

@@ -25,7 +25,8 @@ playback (``source="FILE.seq.nrrd"``)
     send are not tracked.
 
 A sender that is faster than tracking loses stale volumes (counted), never
-the link; a misbehaving client is dropped without disturbing the others.
+the link; a misbehaving client is dropped without disturbing the others
+(after a STATUS saying why, e.g. a body over ``max_body_bytes``).
 
 Every IMAGE gets a STATUS. One echoguide cannot track gets a STATUS of its
 own, code 12 (``UNKNOWN_INSTRUCTION``: a request this server cannot carry
@@ -37,7 +38,9 @@ under 4 voxels on an axis, scalar types or component counts a Volume does
 not hold (int8, int32, float64 with 3 components...), and grey scales the
 trackers cannot map to 0-255 (negative values). A tracker failing on a
 volume answers code 2 (``UNKNOWN_ERROR``) and is logged; the next volume is
-tracked again.
+tracked again. Images refused for their type or shape are answered as
+they arrive (a burst of 100 slices gets 100 STATUS, none is dropped as
+stale); the grey-scale check runs with tracking.
 
 Queries
 -------
@@ -368,15 +371,26 @@ class TrackingServer:
             with self._lock:
                 self.stats.invalid_images += 1
             logger.warning("IMAGE %r from %s not usable: %s", msg.device_name, conn.peer, exc)
-            status = self.untrackable(str(exc), msg.timestamp_s, msg.header_version)
-            peer.last_messages = [status]  # what a GET_ returns now: this answer, no poses
-            peer.reply(status)
+            self._answer_untrackable(peer, str(exc), msg)
+            return
+        from echoguide.track.radon import check_tracking_volume  # here: importing serve loads no numba
+
+        try:  # the cheap checks (type, shape) here: a burst of 2-D slices is answered image by image
+            check_tracking_volume(vol)
+        except (TypeError, ValueError) as exc:
+            self._answer_untrackable(peer, str(exc), msg)
             return
         before = peer.slot.overwritten
         peer.slot.put((vol, t_rx, msg.header_version))
         if peer.slot.overwritten > before:
             with self._lock:
                 self.stats.volumes_dropped += 1
+
+    def _answer_untrackable(self, peer, reason, msg) -> None:
+        """Answer an IMAGE that cannot be tracked from the receiving thread (it never waits in the slot)."""
+        status = self.untrackable(reason, msg.timestamp_s, msg.header_version)
+        peer.last_messages = [status]  # what a GET_ returns now: this answer, no poses
+        peer.reply(status)
 
     def _answer_query(self, conn, msg):
         with self._lock:

@@ -174,6 +174,58 @@ def test_v2_status_without_metadata_matches_the_hand_written_spec_vector():
     assert back == _v2_status_no_metadata() and dict(back.metadata) == {}
 
 
+# Header version 2 TRANSFORM with two metadata entries, as echoguide sends poses to a v2 client, written
+# field by field from the protocol's header document (Documents/Protocol/header.md: "Extended Header
+# Fields", "Metadata Fields"), its transform document (Documents/Protocol/transform.md: the upper 3 rows,
+# column by column) and its timestamp document (seconds, then the fraction in units of 2**-32 s).
+# META_SIZE counts the keys and values (the metadata body); META_HEADER_SIZE the count and the entry
+# headers, INDEX_COUNT * 8 + 2; BODY_SIZE = EXT_HEADER_SIZE + content + META_HEADER_SIZE + META_SIZE.
+V2_TRANSFORM_WITH_METADATA = "".join([
+    "0002",                                          # V: header version 2
+    "5452414e53464f524d000000",                      # TYPE "TRANSFORM", NUL-padded to 12 bytes
+    "496e737472756d656e74546f5553" "000000000000",   # DEVICE_NAME "InstrumentToUS", NUL-padded to 20
+    "6553f100" "40000000",                           # TIME_STAMP: 1700000000 s + 2**30 / 2**32 s (.25)
+    "0000000000000069",                              # BODY_SIZE 105 = 12 + 48 + 18 + 27
+    "77308efd9edecdc9",                              # CRC-64/ECMA-182 of the 105 body bytes
+    "000c" "0012" "0000001b" "00000003",             # EXT_HEADER_SIZE 12, META_HEADER_SIZE 18, META_SIZE 27,
+                                                     # MSG_ID 3
+    "00000000" "3f800000" "00000000",                # R11 R21 R31 = 0 1 0   (first column)
+    "bf800000" "00000000" "00000000",                # R12 R22 R32 = -1 0 0  (second column)
+    "00000000" "00000000" "3f800000",                # R13 R23 R33 = 0 0 1   (third column)
+    "41280000" "c0100000" "41f00000",                # TX TY TZ = 10.5 -2.25 30 mm
+    "0002",                                          # INDEX_COUNT 2
+    "0006" "0003" "00000008",                        # KEY_SIZE 6, VALUE_ENCODING 3 (US-ASCII), VALUE_SIZE 8
+    "000b" "0003" "00000002",                        # KEY_SIZE 11, US-ASCII, VALUE_SIZE 2
+    "737461747573" "747261636b696e67",               # "status" = "tracking"
+    "6672616d655f696e646578" "3132",                 # "frame_index" = "12"
+])
+
+
+def _v2_transform_with_metadata():
+    return c.TransformMessage(matrix=M, device_name="InstrumentToUS", timestamp_s=1700000000.25, header_version=2,
+                              message_id=3, metadata={"status": "tracking", "frame_index": "12"})
+
+
+def _crc64_bitwise(data):  # plain MSB-first CRC-64/ECMA-182, independent of echoguide's table-driven one
+    crc = 0
+    for byte in data:
+        crc ^= byte << 56
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x42F0E1EBA9EA3693) if crc & (1 << 63) else crc << 1
+            crc &= (1 << 64) - 1
+    return crc
+
+
+def test_v2_transform_with_metadata_matches_the_hand_written_spec_vector():
+    vector = bytes.fromhex(V2_TRANSFORM_WITH_METADATA)
+    assert len(vector) == 58 + 105
+    assert _crc64_bitwise(vector[58:]) == 0x77308EFD9EDECDC9
+    assert c.encode(_v2_transform_with_metadata()) == vector
+    back = c.decode(vector)
+    assert back == _v2_transform_with_metadata()
+    assert dict(back.metadata) == {"status": "tracking", "frame_index": "12"} and back.message_id == 3
+
+
 @pytest.mark.parametrize("msg", [
     c.TransformMessage(matrix=M, header_version=2), c.StringMessage(text="x", header_version=2),
     c.QueryMessage(prefix="GET", data_type="STATUS", header_version=2),

@@ -129,6 +129,19 @@ def test_pyigtl_reads_the_hand_written_v2_status_vector():
     assert msg.content == vector[70:-2]  # the 50 STATUS bytes, without the 2-byte entry count
 
 
+def test_pyigtl_reads_the_hand_written_v2_transform_vector_with_metadata():
+    """pyigtl's TransformMessage reads the spec vector: matrix, message id and both metadata entries."""
+    from test_codec import M, V2_TRANSFORM_WITH_METADATA
+
+    vector = bytes.fromhex(V2_TRANSFORM_WITH_METADATA)
+    msg = pyigtl.TransformMessage()
+    msg.unpack(MessageBase.parse_header(vector[:58]), vector[58:])
+    assert (msg.header_version, msg.message_id) == (2, 3)
+    assert msg.metadata == {"status": "tracking", "frame_index": "12"}
+    assert msg.device_name == "InstrumentToUS" and msg.timestamp == pytest.approx(1700000000.25, abs=1e-6)
+    np.testing.assert_array_equal(msg.matrix, M)
+
+
 def test_v2_without_metadata_is_byte_identical_to_pyigtl():
     """pyigtl, written independently, also writes INDEX_COUNT 0 and META_HEADER_SIZE 2 for no metadata."""
     p = pyigtl.StringMessage("hello Slicer", timestamp=1.0, device_name="Cmd")

@@ -101,3 +101,25 @@ def test_a_tracker_that_raises_is_answered_and_the_next_volume_tracked():
         finally:
             client.close()
         assert server.stats.tracker_errors == 1
+
+
+def test_a_burst_of_2d_images_gets_one_status_each():
+    """100 slices sent back to back (no waiting between them): 100 STATUS, none replaced in the outbox or
+    dropped as stale (refused on the receiving thread, queued as replies), the trackers built meanwhile."""
+    rng = np.random.default_rng(2)
+    n = 100
+    msgs = [_image(rng.integers(0, 255, (1, 64, 64), dtype=np.uint8), 1.0 + k) for k in range(n)]
+    inbox = Inbox()
+    with TrackingServer("127.0.0.1", 0) as server:
+        client = IgtlClient("127.0.0.1", server.port, on_message=inbox)
+        try:
+            assert client.wait_connected(WAIT_S)
+            for msg in msgs:
+                client.send(msg)
+            statuses = inbox.wait_count(_status, n)
+        finally:
+            client.close()
+    assert len(statuses) == n
+    assert [st.timestamp_s for st in statuses] == [m.timestamp_s for m in msgs]  # one each, in order
+    assert all(st.error_name == "UntrackableImage" for st in statuses)
+    assert server.stats.untrackable_images == n and server.stats.volumes_dropped == 0

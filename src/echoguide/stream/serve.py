@@ -25,7 +25,8 @@ playback (``source="FILE.seq.nrrd"``)
     send are not tracked.
 
 A sender that is faster than tracking loses stale volumes (counted), never
-the link; a misbehaving client is dropped without disturbing the others
+the link; of the replies to the volumes tracked, a slow reader gets every
+STATUS and the newest TRANSFORM per device (the transport's outbox); a misbehaving client is dropped without disturbing the others
 (after a STATUS saying why, e.g. a body over ``max_body_bytes``).
 
 Every IMAGE gets a STATUS. One echoguide cannot track gets a STATUS of its
@@ -179,7 +180,7 @@ class _Peer:
         self.reply = reply  # callable(message); honours the connection's STP_
         self.name = name
         self.slot = LatestSlot()
-        self.trackers = server.tracker_factory()
+        self.trackers = None  # made by the worker thread: building them must not hold up the receiving thread
         self.frame = 0
         self.last_messages: list = []
         self.thread = threading.Thread(target=self._run, name=f"track {name}", daemon=True)
@@ -189,6 +190,11 @@ class _Peer:
         from echoguide.track.radon import tracking_problem  # here: importing serve loads no numba
 
         srv = self.server
+        try:
+            self.trackers = srv.tracker_factory()
+        except Exception as exc:  # noqa: BLE001 - answered below, volume by volume
+            logger.exception("could not build the trackers for %s", self.name)
+            self.trackers = exc
         while not self.slot.closed:
             item = self.slot.get(0.25)
             if item is None:
@@ -197,6 +203,8 @@ class _Peer:
             problem = tracking_problem(vol)
             if problem is not None:
                 msgs = [srv.untrackable(problem, vol.timestamp_s, header_version)]
+            elif isinstance(self.trackers, Exception):
+                msgs = [srv.tracker_failed(self.trackers, vol.timestamp_s, header_version)]
             else:
                 try:
                     msgs = srv.track(vol, self.trackers, header_version=header_version)
@@ -340,16 +348,18 @@ class TrackingServer:
             peer = self._peers.get(key)
             if peer is None and not self._stop.is_set():
                 post = self.endpoint.post if self.mode == "connect" else conn.post
-                peer = self._peers[key] = _Peer(self, lambda m: self._send(key, m, post), conn.peer)
+                # every IMAGE's STATUS is sent (queued), its TRANSFORMs coalesce to the newest for a slow reader
+                peer = self._peers[key] = _Peer(
+                    self, lambda m: self._send(key, m, post, coalesce=m.type_name != "STATUS"), conn.peer)
             return peer
 
-    def _send(self, key, message, post) -> None:
+    def _send(self, key, message, post, *, coalesce: bool = True) -> None:
         """``post(message)`` unless connection ``key`` stopped (STP_) that type, or that device of it."""
         with self._lock:
             flow = self._flows.get(key, {}).get(message.type_name)
             allowed = flow is None or flow.allows(message.device_name)
         if allowed:
-            post(message)
+            post(message, coalesce=coalesce)
 
     def _on_message(self, conn, msg):
         if isinstance(msg, QueryMessage):
@@ -395,11 +405,11 @@ class TrackingServer:
     def _answer_query(self, conn, msg):
         with self._lock:
             self.stats.queries += 1
-        if msg.prefix in ("STT", "STP"):
-            conn.post(self._control_flow(self._key(conn), msg))
+        if msg.prefix in ("STT", "STP"):  # every query gets its answer (queued, never replaced)
+            conn.post(self._control_flow(self._key(conn), msg), coalesce=False)
         elif msg.prefix == "GET":
             for m in self.query_replies(self._latest(conn), msg):
-                conn.post(m)
+                conn.post(m, coalesce=False)
 
     def _control_flow(self, key, msg) -> QueryMessage:
         """Apply an ``STT_``/``STP_`` for connection ``key``; return its ``RTS_`` (0 done, 1 not streamed here).

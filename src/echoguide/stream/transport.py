@@ -28,7 +28,9 @@ not take our data within ``send_timeout_s``. A peer that is idle *between*
 messages is never dropped. Messages with a bad CRC or an inconsistent body
 are dropped and counted; the connection stays up. Nothing queues without
 bound: incoming messages go to a callback, outgoing ones to a per-connection
-outbox keyed by (type, device name) that keeps only the newest of each.
+outbox keyed by (type, device name) that keeps only the newest of each,
+except replies posted with ``coalesce=False`` (queued in order, at most
+``_MAX_QUEUED``).
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ logger = logging.getLogger(__name__)
 __all__ = ["LatestSlot", "Connection", "IgtlServer", "IgtlClient", "Backoff", "ConnectionStats", "refusal_status"]
 
 _POLL_S = 0.2
-_MAX_OUTBOX_KEYS = 64
+_MAX_OUTBOX_KEYS = 64  # coalescing (newest-value) entries of one connection's outbox
+_MAX_QUEUED = 1024  # non-coalescing entries (replies that must each be sent) of one connection's outbox
 _LINGER_S = 2.0  # after refusing a peer: how long what it still sends is read and discarded before closing
 _REFUSAL_SEND_S = 1.0
 
@@ -157,6 +160,8 @@ class Connection:
         self._send_lock = threading.Lock()
         self._out_cond = threading.Condition()
         self._outbox: collections.OrderedDict = collections.OrderedDict()
+        self._queued = 0  # non-coalescing entries in the outbox
+        self._seq = 0
         self._sending = False  # the send loop holds a message taken from the outbox
         self._closed = threading.Event()
         self.last_bytes_s = 0.0
@@ -205,21 +210,43 @@ class Connection:
                 raise ConnectionError(f"send to {self.peer} failed: {exc}") from exc
         self.stats.sent += 1
 
-    def post(self, message: Message) -> None:
-        """Queue for sending without blocking; replaces an unsent message of the same type and device."""
+    def post(self, message: Message, *, coalesce: bool = True) -> None:
+        """Queue for sending without blocking, in order.
+
+        With ``coalesce`` (default: the newest value of a stream) the message
+        replaces an unsent one of the same type and device name; without, it
+        is queued on its own (a reply each request must get, e.g. the STATUS
+        answering one IMAGE, or a query's answer), up to ``_MAX_QUEUED``
+        such messages (beyond that the oldest is dropped, counted in
+        ``stats.outbox_replaced``).
+        """
         if self.closed:
             return
-        key = (message.type_name, message.device_name)
         buffers = encode_buffers(message)
         with self._out_cond:
-            if key in self._outbox:
-                self.stats.outbox_replaced += 1
-                del self._outbox[key]
-            elif len(self._outbox) >= _MAX_OUTBOX_KEYS:
-                self._outbox.popitem(last=False)
-                self.stats.outbox_replaced += 1
+            if coalesce:
+                key = (message.type_name, message.device_name)
+                if key in self._outbox:
+                    self.stats.outbox_replaced += 1
+                    del self._outbox[key]
+                elif len(self._outbox) - self._queued >= _MAX_OUTBOX_KEYS:
+                    self._drop_oldest(queued=False)
+            else:
+                self._seq += 1
+                key = ("", self._seq)  # a key no message type has: never replaced
+                if self._queued >= _MAX_QUEUED:
+                    self._drop_oldest(queued=True)
+                self._queued += 1
             self._outbox[key] = buffers
             self._out_cond.notify_all()  # the send loop, and any flush() waiting
+
+    def _drop_oldest(self, *, queued: bool) -> None:
+        for key in self._outbox:
+            if (key[0] == "") == queued:
+                del self._outbox[key]
+                self._queued -= int(queued)
+                self.stats.outbox_replaced += 1
+                return
 
     def flush(self, timeout: float) -> bool:
         """Wait (bounded by ``timeout`` seconds) until every posted message was handed to the kernel.
@@ -242,7 +269,8 @@ class Connection:
                 if not self._outbox:
                     self._out_cond.wait(_POLL_S)
                     continue
-                _, buffers = self._outbox.popitem(last=False)
+                key, buffers = self._outbox.popitem(last=False)
+                self._queued -= int(key[0] == "")
                 self._sending = True
             try:
                 self.send(buffers)
@@ -563,11 +591,11 @@ class IgtlClient(_Endpoint):
             raise ConnectionError(f"not connected to {self.host}:{self.port}")
         conn.send(message, timeout_s=timeout_s)
 
-    def post(self, message: Message) -> None:
-        """Newest-value, non-blocking send; silently dropped while disconnected."""
+    def post(self, message: Message, *, coalesce: bool = True) -> None:
+        """Non-blocking send (see :meth:`Connection.post`); silently dropped while disconnected."""
         conn = self.connection
         if conn is not None:
-            conn.post(message)
+            conn.post(message, coalesce=coalesce)
 
     broadcast = post
 

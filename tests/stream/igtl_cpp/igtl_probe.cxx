@@ -13,7 +13,8 @@
 //   image DEVICE RAWFILE NX NY NZ SCALAR_TYPE COORD SX SY SZ  TX TY TZ  SX SY SZ  NX NY NZ  PX PY PZ
 //         send an IMAGE: RAWFILE holds the voxels (i fastest, native byte order), SCALAR_TYPE the
 //         OpenIGTLink code (3 uint8, 5 uint16 ...), COORD 1 RAS / 2 LPS, then the spacing, the three unit
-//         axis vectors t, s, n and the image centre p (the wire matrix), timestamp = now
+//         axis vectors t, s, n and the image centre p (the wire matrix), then optionally the timestamp
+//         in seconds (default: now)
 //   query TYPE DEVICE      send a header-only query (GET_STATUS, GET_IMAGE and GET_TRANS with the
 //                          library's classes, STT_TDATA / STP_TDATA likewise, any other type generic)
 //   recv N TIMEOUT_MS [DIR]         receive N messages (IMAGE voxels written to DIR/image_K.raw)
@@ -259,9 +260,16 @@ bool send_image(igtl::ClientSocket* sock, std::istringstream& args, Counts& coun
   igtl::IdentityMatrix(m);
   for (int r = 0; r < 3; ++r) { m[r][0] = t[r]; m[r][1] = s[r]; m[r][2] = n[r]; m[r][3] = p[r]; }
   img->SetMatrix(m);
+  double t_s = -1.0;  // optional last field: the timestamp in seconds (default: now)
+  args >> t_s;
   igtl::TimeStamp::Pointer ts = igtl::TimeStamp::New();
-  ts->GetTime();
-  img->SetTimeStamp(ts);
+  if (t_s >= 0.0) {
+    const double whole = static_cast<double>(static_cast<igtlUint32>(t_s));
+    img->SetTimeStamp(static_cast<igtlUint32>(whole), static_cast<igtlUint32>((t_s - whole) * 4294967296.0));
+  } else {
+    ts->GetTime();
+    img->SetTimeStamp(ts);
+  }
   img->Pack();
   if (!sock->Send(img->GetPackPointer(), img->GetPackSize())) { std::cerr << "image: send failed" << std::endl; return false; }
   counts.sent++;

@@ -1,0 +1,18 @@
+"""Test-session hooks shared by every test folder."""
+
+from __future__ import annotations
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Print the OpenIGTLink C++ interop counts (tests/stream/test_igtl_cpp_interop.py), also under xdist."""
+    rows = []
+    for report in terminalreporter.stats.get("passed", []):
+        props = dict(getattr(report, "user_properties", ()))
+        if "igtl_cpp_messages" in props:
+            rows.append((report.nodeid.split("::")[-1], props["igtl_cpp_messages"], props["igtl_cpp_crc_failures"]))
+    if rows:
+        terminalreporter.section("OpenIGTLink reference C++ library interop")
+        for name, messages, crc in rows:
+            terminalreporter.write_line(f"{name}: {messages} messages exchanged, {crc} CRC failures")
+        terminalreporter.write_line(f"total: {sum(r[1] for r in rows)} messages exchanged, "
+                                    f"{sum(r[2] for r in rows)} CRC failures")

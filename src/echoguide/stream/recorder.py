@@ -12,6 +12,14 @@ fsyncs it and renames it over the target, then writes the sidecar
 atomically; until then the target is untouched, and on an error the
 temporaries are removed. Volumes whose shape, dtype or geometry differ from
 the first are skipped and counted (a sequence file has one geometry).
+
+Geometry: a received IMAGE is read by its coordinate field
+(:func:`~echoguide.stream.codec.image_to_volume`) into the us frame, which
+the file holds as its LPS space, so the recording places every voxel where
+the sender said it is: an RAS sender's voxel (0, 0, 0) at RAS (10, 20, 30)
+is written as ``space origin: (-10,-20,30)`` (LPS, the same point), an LPS
+sender's numbers unchanged. The sender's own TRANSFORMs (``transforms`` in
+the sidecar) are stored as received.
 """
 
 from __future__ import annotations

@@ -115,12 +115,12 @@ def add_commands(subparsers) -> None:
     s.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"listen port (default {DEFAULT_PORT}; 0: any)")
     s.add_argument("--source", type=cli_args.igtl_source(), help=_SOURCE_HELP + " (default: none, listen only)")
     s.add_argument("--coordinates", choices=("ras", "lps"), default="ras",
-                   help="how the TRANSFORMs sent (and, playing a recording, its IMAGEs) are written: ras "
-                        "(default: RAS numbers, labelled RAS; 3D Slicer, which reads every message as RAS, shows "
-                        "the poses on the sender's images and a recording where it shows the same file loaded "
-                        "from disk) or lps (LPS numbers, as a recording holds them, labelled LPS: for receivers "
-                        "that honour the coordinate field; Slicer shows them rotated 180 degrees about S). "
-                        "Received IMAGEs are read by their own coordinate field")
+                   help="numbers of the TRANSFORMs sent (and, playing a recording, of its IMAGEs, labelled "
+                        "accordingly): ras (default: RAS; 3D Slicer, which reads every message as RAS, shows the "
+                        "poses on the sender's images, and a played recording where it shows the file loaded "
+                        "from disk) or lps (LPS, the numbers a recording holds: for receivers that honour the "
+                        "IMAGE's coordinate field; Slicer would show them rotated 180 degrees about S). Received "
+                        "IMAGEs are read by their own coordinate field")
     s.add_argument("--max-volumes", type=_positive_int, metavar="N",
                    help="exit after tracking this many volumes (default: no limit)")
     s.add_argument("--seconds", type=cli_args.positive_float("s"), metavar="S",
@@ -129,7 +129,8 @@ def add_commands(subparsers) -> None:
                    help="further clients are refused")
     s.add_argument("--max-body-mb", type=_positive_float, default=DEFAULT_MAX_BODY_BYTES / 2**20,
                    help=f"largest accepted message body in MiB (default {DEFAULT_MAX_BODY_BYTES / 2**20:g}: "
-                        "a 512^3 uint16 volume)")
+                        "a 512^3 uint16 volume); a client sending a larger one gets a STATUS saying so (code 11, "
+                        "MessageTooLarge) and is disconnected")
     s.add_argument("--accept-zero-crc", action="store_true",
                    help="accept messages whose CRC field is 0 (senders that do not compute it)")
     s.add_argument("--fast", action="store_true", help="playback: as fast as possible instead of the recorded rate")

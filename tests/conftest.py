@@ -13,6 +13,9 @@ def pytest_terminal_summary(terminalreporter):
     if rows:
         terminalreporter.section("OpenIGTLink reference C++ library interop")
         for name, messages, crc in rows:
-            terminalreporter.write_line(f"{name}: {messages} messages exchanged, {crc} CRC failures")
-        terminalreporter.write_line(f"total: {sum(r[1] for r in rows)} messages exchanged, "
-                                    f"{sum(r[2] for r in rows)} CRC failures")
+            crc_text = "not counted (received by an echoguide command)" if crc is None else crc
+            terminalreporter.write_line(f"{name}: {messages} messages exchanged, CRC failures: {crc_text}")
+        checked = [r for r in rows if r[2] is not None]
+        terminalreporter.write_line(
+            f"total: {sum(r[1] for r in rows)} messages exchanged; CRC failures in what the reference library "
+            f"received: {sum(r[2] for r in checked)} (counted in {len(checked)} of {len(rows)} tests)")

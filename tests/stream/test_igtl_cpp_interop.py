@@ -155,9 +155,12 @@ def _test_images(ref):
 
 # ----------------------------------------------------------------------------------------------- helpers
 def _report(record_property, messages, crc_failures):
+    """Record the counts for the end-of-run table; ``crc_failures`` None: not countable from outside (the
+    messages went to an echoguide command, whose reader drops a message with a bad CRC, uncounted here)."""
     record_property("igtl_cpp_messages", int(messages))
-    record_property("igtl_cpp_crc_failures", int(crc_failures))
-    print(f"reference OpenIGTLink C++: {messages} messages exchanged, {crc_failures} CRC failures")
+    record_property("igtl_cpp_crc_failures", None if crc_failures is None else int(crc_failures))
+    crc = "not counted" if crc_failures is None else crc_failures
+    print(f"reference OpenIGTLink C++: {messages} messages exchanged, CRC failures: {crc}")
 
 
 def _run_probe(ref, port, lines, timeout=WAIT_S + 60):
@@ -630,7 +633,7 @@ def test_record_fed_by_reference_imager_server(ref, tmp_path, record_property):
     assert h["space"] == "left-posterior-superior"
     np.testing.assert_array_equal(h["space origin"], [127.5, -127.5, 0.0])
     assert all("too small" in f["not_tracked"] for f in rec.frames)
-    _report(record_property, 20, 0)  # 20 IMAGEs recorded (each CRC-checked by echoguide's reader)
+    _report(record_property, 20, None)  # 20 IMAGEs recorded, intact (CRC-checked by echoguide's reader)
 
 
 def test_demo_source_fed_by_reference_imager_server(ref, tmp_path, record_property):
@@ -649,7 +652,7 @@ def test_demo_source_fed_by_reference_imager_server(ref, tmp_path, record_proper
     assert m["frames_untrackable"] > 0 and m["frames"] == 0, m
     assert "Traceback" not in p.stderr, p.stderr[-3000:]
     print(f"demo --source igtl:// (ImagerServer): frames_untrackable {m['frames_untrackable']}, frames {m['frames']}")
-    _report(record_property, m["frames_untrackable"], 0)
+    _report(record_property, m["frames_untrackable"], None)
 
 
 def test_cpp_client_over_the_body_cap_gets_a_status_before_the_drop(ref, tmp_path, record_property):

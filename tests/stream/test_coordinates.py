@@ -23,7 +23,6 @@ from echoguide.stream.recorder import record_source
 from echoguide.stream.serve import TrackingServer
 from echoguide.stream.sources import open_source
 from echoguide.stream.transport import IgtlClient
-from echoguide.volume import Volume
 
 from inbox_support import WAIT_S, Inbox
 

@@ -53,7 +53,6 @@ import pytest
 import echoguide
 from echoguide import io
 from echoguide.stream.serve import TrackingServer
-from echoguide.volume import Volume
 
 pytestmark = pytest.mark.slow  # compiles C++ and runs the reference programs and echoguide's CLI
 

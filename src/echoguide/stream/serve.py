@@ -25,7 +25,9 @@ playback (``source="FILE.seq.nrrd"``)
     send are not tracked.
 
 A sender that is faster than tracking loses stale volumes (counted), never
-the link; a misbehaving client is dropped without disturbing the others.
+the link; of the replies to the volumes tracked, a slow reader gets every
+STATUS and the newest TRANSFORM per device (the transport's outbox); a misbehaving client is dropped without disturbing the others
+(after a STATUS saying why, e.g. a body over ``max_body_bytes``).
 
 Every IMAGE gets a STATUS. One echoguide cannot track gets a STATUS of its
 own, code 12 (``UNKNOWN_INSTRUCTION``: a request this server cannot carry
@@ -37,7 +39,9 @@ under 4 voxels on an axis, scalar types or component counts a Volume does
 not hold (int8, int32, float64 with 3 components...), and grey scales the
 trackers cannot map to 0-255 (negative values). A tracker failing on a
 volume answers code 2 (``UNKNOWN_ERROR``) and is logged; the next volume is
-tracked again.
+tracked again. Images refused for their type or shape are answered as
+they arrive (a burst of 100 slices gets 100 STATUS, none is dropped as
+stale); the grey-scale check runs with tracking.
 
 Queries
 -------
@@ -180,7 +184,7 @@ class _Peer:
         self.reply = reply  # callable(message); honours the connection's STP_
         self.name = name
         self.slot = LatestSlot()
-        self.trackers = server.tracker_factory()
+        self.trackers = None  # made by the worker thread: building them must not hold up the receiving thread
         self.frame = 0
         self.last_messages: list = []
         self.thread = threading.Thread(target=self._run, name=f"track {name}", daemon=True)
@@ -190,6 +194,11 @@ class _Peer:
         from echoguide.track.radon import tracking_problem  # here: importing serve loads no numba
 
         srv = self.server
+        try:
+            self.trackers = srv.tracker_factory()
+        except Exception as exc:  # noqa: BLE001 - answered below, volume by volume
+            logger.exception("could not build the trackers for %s", self.name)
+            self.trackers = exc
         while not self.slot.closed:
             item = self.slot.get(0.25)
             if item is None:
@@ -198,6 +207,8 @@ class _Peer:
             problem = tracking_problem(vol)
             if problem is not None:
                 msgs = [srv.untrackable(problem, vol.timestamp_s, header_version)]
+            elif isinstance(self.trackers, Exception):
+                msgs = [srv.tracker_failed(self.trackers, vol.timestamp_s, header_version)]
             else:
                 try:
                     msgs = srv.track(vol, self.trackers, header_version=header_version)
@@ -227,9 +238,14 @@ class TrackingServer:
         ``igtl://HOST:PORT`` to connect out to a sender instead of listening,
         or ``FILE.seq.nrrd`` to play a recording back and broadcast it.
     coordinates : {"ras", "lps"}
-        Wire convention of the poses (and played-back IMAGEs) sent, see
-        :mod:`echoguide.stream.sinks`. Received IMAGEs are read according to
-        their own coordinate field (``image_to_volume(coordinates="header")``).
+        How the TRANSFORMs (and, in playback, the IMAGEs) sent write the us
+        frame, which is an LPS world (:mod:`echoguide.stream.codec`): "ras"
+        (default) as RAS numbers labelled RAS, which 3D Slicer places where it
+        places the sender's IMAGEs, a recording of them and its playback;
+        "lps" unchanged, labelled LPS. Received IMAGEs are read according to
+        their own coordinate field (``image_to_volume(coordinates="header")``),
+        so the poses land on the sender's volume in either case for a
+        receiver that honours the field, and with "ras" for Slicer.
     realtime : bool
         Playback pacing (recordings only).
     wait_client : bool
@@ -342,16 +358,18 @@ class TrackingServer:
             peer = self._peers.get(key)
             if peer is None and not self._stop.is_set():
                 post = self.endpoint.post if self.mode == "connect" else conn.post
-                peer = self._peers[key] = _Peer(self, lambda m: self._send(key, m, post), conn.peer)
+                # every IMAGE's STATUS is sent (queued), its TRANSFORMs coalesce to the newest for a slow reader
+                peer = self._peers[key] = _Peer(
+                    self, lambda m: self._send(key, m, post, coalesce=m.type_name != "STATUS"), conn.peer)
             return peer
 
-    def _send(self, key, message, post) -> None:
+    def _send(self, key, message, post, *, coalesce: bool = True) -> None:
         """``post(message)`` unless connection ``key`` stopped (STP_) that type, or that device of it."""
         with self._lock:
             flow = self._flows.get(key, {}).get(message.type_name)
             allowed = flow is None or flow.allows(message.device_name)
         if allowed:
-            post(message)
+            post(message, coalesce=coalesce)
 
     def _on_message(self, conn, msg):
         if isinstance(msg, QueryMessage):
@@ -373,9 +391,14 @@ class TrackingServer:
             with self._lock:
                 self.stats.invalid_images += 1
             logger.warning("IMAGE %r from %s not usable: %s", msg.device_name, conn.peer, exc)
-            status = self.untrackable(str(exc), msg.timestamp_s, msg.header_version)
-            peer.last_messages = [status]  # what a GET_ returns now: this answer, no poses
-            peer.reply(status)
+            self._answer_untrackable(peer, str(exc), msg)
+            return
+        from echoguide.track.radon import check_tracking_volume  # here: importing serve loads no numba
+
+        try:  # the cheap checks (type, shape) here: a burst of 2-D slices is answered image by image
+            check_tracking_volume(vol)
+        except (TypeError, ValueError) as exc:
+            self._answer_untrackable(peer, str(exc), msg)
             return
         before = peer.slot.overwritten
         peer.slot.put((vol, t_rx, msg.header_version))
@@ -383,14 +406,20 @@ class TrackingServer:
             with self._lock:
                 self.stats.volumes_dropped += 1
 
+    def _answer_untrackable(self, peer, reason, msg) -> None:
+        """Answer an IMAGE that cannot be tracked from the receiving thread (it never waits in the slot)."""
+        status = self.untrackable(reason, msg.timestamp_s, msg.header_version)
+        peer.last_messages = [status]  # what a GET_ returns now: this answer, no poses
+        peer.reply(status)
+
     def _answer_query(self, conn, msg):
         with self._lock:
             self.stats.queries += 1
-        if msg.prefix in ("STT", "STP"):
-            conn.post(self._control_flow(self._key(conn), msg))
+        if msg.prefix in ("STT", "STP"):  # every query gets its answer (queued, never replaced)
+            conn.post(self._control_flow(self._key(conn), msg), coalesce=False)
         elif msg.prefix == "GET":
             for m in self.query_replies(self._latest(conn), msg):
-                conn.post(m)
+                conn.post(m, coalesce=False)
 
     def _control_flow(self, key, msg) -> QueryMessage:
         """Apply an ``STT_``/``STP_`` for connection ``key``; return its ``RTS_`` (0 done, 1 not streamed here).

@@ -18,13 +18,19 @@ and a sending thread that drains a newest-value outbox. Reasons:
   so a thread per connection is cheap; ``max_clients`` bounds it.
 
 Robustness: a peer is dropped (and only that peer) when it sends a header
-that breaks the framing, when it stalls mid-message for ``stall_timeout_s``
+that breaks the framing or declares a body over ``max_body_bytes`` (it is
+first sent a STATUS saying why, see :func:`refusal_status`, and its
+connection is closed gracefully: our side is shut down and what it still
+sends is read and discarded for up to ``_LINGER_S``, so that the STATUS is
+not lost to a TCP reset), when it stalls mid-message for ``stall_timeout_s``
 or takes longer than ``message_timeout_s`` for one message, or when it does
 not take our data within ``send_timeout_s``. A peer that is idle *between*
 messages is never dropped. Messages with a bad CRC or an inconsistent body
 are dropped and counted; the connection stays up. Nothing queues without
 bound: incoming messages go to a callback, outgoing ones to a per-connection
-outbox keyed by (type, device name) that keeps only the newest of each.
+outbox keyed by (type, device name) that keeps only the newest of each,
+except replies posted with ``coalesce=False`` (queued in order, at most
+``_MAX_QUEUED``).
 """
 
 from __future__ import annotations
@@ -37,17 +43,41 @@ import threading
 import time
 from collections.abc import Callable
 
-from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, Message, MessageReader, ProtocolError,
-                                    encode_buffers)
+from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, Message, MessageReader, MessageTooLarge,
+                                    ProtocolError, StatusCode, StatusMessage, encode_buffers)
 
 from echoguide.slots import LatestSlot  # noqa: F401  (re-exported: newest-value hand-off)
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["LatestSlot", "Connection", "IgtlServer", "IgtlClient", "Backoff", "ConnectionStats"]
+__all__ = ["LatestSlot", "Connection", "IgtlServer", "IgtlClient", "Backoff", "ConnectionStats", "refusal_status"]
 
 _POLL_S = 0.2
-_MAX_OUTBOX_KEYS = 64
+_MAX_OUTBOX_KEYS = 64  # coalescing (newest-value) entries of one connection's outbox
+_MAX_QUEUED = 1024  # non-coalescing entries (replies that must each be sent) of one connection's outbox
+_LINGER_S = 2.0  # after refusing a peer: how long what it still sends is read and discarded before closing
+_REFUSAL_SEND_S = 1.0
+
+
+def refusal_status(exc: ProtocolError) -> StatusMessage:
+    """The STATUS a peer is sent before it is dropped for ``exc``.
+
+    A body over the cap (:class:`~echoguide.stream.codec.MessageTooLarge`)
+    gets code 11 (``RESOURCE_ERROR``: not enough resource), error name
+    ``MessageTooLarge``, the refused message's device name and header
+    version, and a text naming its size and the cap; any other broken header
+    gets code 2 (``UNKNOWN_ERROR``), error name ``ProtocolError``, device
+    name ``Connection``. The text ends with "closing the connection".
+    """
+    if isinstance(exc, MessageTooLarge):
+        text = (f"{exc.type_name} message body of {exc.body_size} bytes is over this receiver's cap of "
+                f"{exc.max_body_bytes} bytes ({exc.max_body_bytes / 2**20:g} MiB, --max-body-mb); "
+                "closing the connection")
+        return StatusMessage(code=StatusCode.RESOURCE_ERROR, error_name="MessageTooLarge", status_message=text,
+                             device_name=exc.device_name or "Connection",
+                             header_version=exc.header_version if exc.header_version in (1, 2) else 1)
+    return StatusMessage(code=StatusCode.UNKNOWN_ERROR, error_name="ProtocolError",
+                         status_message=f"{exc}; closing the connection"[:1000], device_name="Connection")
 
 
 @dataclasses.dataclass
@@ -130,6 +160,8 @@ class Connection:
         self._send_lock = threading.Lock()
         self._out_cond = threading.Condition()
         self._outbox: collections.OrderedDict = collections.OrderedDict()
+        self._queued = 0  # non-coalescing entries in the outbox
+        self._seq = 0
         self._sending = False  # the send loop holds a message taken from the outbox
         self._closed = threading.Event()
         self.last_bytes_s = 0.0
@@ -178,21 +210,43 @@ class Connection:
                 raise ConnectionError(f"send to {self.peer} failed: {exc}") from exc
         self.stats.sent += 1
 
-    def post(self, message: Message) -> None:
-        """Queue for sending without blocking; replaces an unsent message of the same type and device."""
+    def post(self, message: Message, *, coalesce: bool = True) -> None:
+        """Queue for sending without blocking, in order.
+
+        With ``coalesce`` (default: the newest value of a stream) the message
+        replaces an unsent one of the same type and device name; without, it
+        is queued on its own (a reply each request must get, e.g. the STATUS
+        answering one IMAGE, or a query's answer), up to ``_MAX_QUEUED``
+        such messages (beyond that the oldest is dropped, counted in
+        ``stats.outbox_replaced``).
+        """
         if self.closed:
             return
-        key = (message.type_name, message.device_name)
         buffers = encode_buffers(message)
         with self._out_cond:
-            if key in self._outbox:
-                self.stats.outbox_replaced += 1
-                del self._outbox[key]
-            elif len(self._outbox) >= _MAX_OUTBOX_KEYS:
-                self._outbox.popitem(last=False)
-                self.stats.outbox_replaced += 1
+            if coalesce:
+                key = (message.type_name, message.device_name)
+                if key in self._outbox:
+                    self.stats.outbox_replaced += 1
+                    del self._outbox[key]
+                elif len(self._outbox) - self._queued >= _MAX_OUTBOX_KEYS:
+                    self._drop_oldest(queued=False)
+            else:
+                self._seq += 1
+                key = ("", self._seq)  # a key no message type has: never replaced
+                if self._queued >= _MAX_QUEUED:
+                    self._drop_oldest(queued=True)
+                self._queued += 1
             self._outbox[key] = buffers
             self._out_cond.notify_all()  # the send loop, and any flush() waiting
+
+    def _drop_oldest(self, *, queued: bool) -> None:
+        for key in self._outbox:
+            if (key[0] == "") == queued:
+                del self._outbox[key]
+                self._queued -= int(queued)
+                self.stats.outbox_replaced += 1
+                return
 
     def flush(self, timeout: float) -> bool:
         """Wait (bounded by ``timeout`` seconds) until every posted message was handed to the kernel.
@@ -215,7 +269,8 @@ class Connection:
                 if not self._outbox:
                     self._out_cond.wait(_POLL_S)
                     continue
-                _, buffers = self._outbox.popitem(last=False)
+                key, buffers = self._outbox.popitem(last=False)
+                self._queued -= int(key[0] == "")
                 self._sending = True
             try:
                 self.send(buffers)
@@ -264,11 +319,32 @@ class Connection:
                         logger.exception("message handler failed for %s from %s", msg.type_name, self.peer)
         except ProtocolError as exc:
             reason = f"protocol error: {exc}"
+            self._refuse(exc)
         except OSError as exc:
             reason = f"socket error: {exc}"
         finally:
             self._sync_stats()
             self.close(reason)
+
+    def _refuse(self, exc: ProtocolError) -> None:
+        """Tell the peer why it is dropped (a STATUS), then shut our side and discard its bytes, bounded."""
+        try:
+            self.send(refusal_status(exc), timeout_s=_REFUSAL_SEND_S)
+        except (ConnectionError, ValueError, TypeError) as err:
+            logger.debug("could not tell %s why it is dropped: %s", self.peer, err)
+            return
+        try:
+            self.sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + _LINGER_S
+            scratch = bytearray(1 << 16)
+            while time.monotonic() < deadline and not self.closed:
+                try:
+                    if self.sock.recv_into(scratch) == 0:
+                        break
+                except socket.timeout:
+                    continue
+        except OSError:
+            pass
 
     def _sync_stats(self):
         r, s = self._reader.stats, self.stats
@@ -515,11 +591,11 @@ class IgtlClient(_Endpoint):
             raise ConnectionError(f"not connected to {self.host}:{self.port}")
         conn.send(message, timeout_s=timeout_s)
 
-    def post(self, message: Message) -> None:
-        """Newest-value, non-blocking send; silently dropped while disconnected."""
+    def post(self, message: Message, *, coalesce: bool = True) -> None:
+        """Non-blocking send (see :meth:`Connection.post`); silently dropped while disconnected."""
         conn = self.connection
         if conn is not None:
-            conn.post(message)
+            conn.post(message, coalesce=coalesce)
 
     broadcast = post
 

@@ -301,7 +301,7 @@ def _display_variants(lv):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 on 5 volumes x 6 variants: found in one display and not the other 3 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range, anchor_B_phi20_roll330_crossed at 1.3 x spacing); up to 9.0 deg and 5.3 mm apart (pyr_rod_B_phi40, 20 % narrower range)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range; anchor_B_phi20_roll330_crossed at 1.3 x spacing now holds); up to 9.0 deg and 5.3 mm apart (pyr_rod_B_phi40, 20 % narrower range)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

@@ -430,6 +430,7 @@ class InstrumentTracker:
         self._speckle: tuple | None = None  # (geometry key, SpeckleSize or None): measured when detecting
         self._bank_cache = None  # (allowed mask bytes, indices, rows) of the gate's template bank
         self._rejected: list[str] = []  # why the last candidates were rejected (debug logging)
+        self._gap_with_markers = False  # _best_pose's second pass: a handle gap is allowed with markers
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -621,13 +622,22 @@ class InstrumentTracker:
                    min_length_mm=None, require_markers: bool = False, local: bool = False) -> InstrumentPose:
         best = None
         self._rejected = []
-        for line in candidates:
-            ev = self._evaluate(sampler, bg, line, prev,
-                                self.model.ncc_threshold if ncc_threshold is None else ncc_threshold,
-                                self.model.min_visible_length_mm if min_length_mm is None else min_length_mm, t_s,
-                                require_markers, local)
-            if ev is not None and (best is None or ev[0] > best[0]):
-                best = ev
+        # Second pass, only when the first finds nothing and the model has markers: a visible shaft that
+        # ends short of the field's edge (its far part faded) is accepted with its markers identified.
+        for gap_with_markers in (False, True) if self.model.markers is not None else (False,):
+            self._gap_with_markers = gap_with_markers
+            try:
+                for line in candidates:
+                    ev = self._evaluate(sampler, bg, line, prev,
+                                        self.model.ncc_threshold if ncc_threshold is None else ncc_threshold,
+                                        self.model.min_visible_length_mm if min_length_mm is None else min_length_mm,
+                                        t_s, require_markers, local)
+                    if ev is not None and (best is None or ev[0] > best[0]):
+                        best = ev
+            finally:
+                self._gap_with_markers = False
+            if best is not None:
+                break
         if best is None:
             return InstrumentPose("lost", float(t_s))
         _, line, length, pose_kw, psf = best
@@ -997,10 +1007,11 @@ class InstrumentTracker:
         # A shaft that runs into bright tissue reaching the field's edge (a wall it crosses) and is
         # not seen again does reach the edge.
         handle_gap_mm = (0.0 if hi_through else to_edge_hi) if handle_plus else (0.0 if lo_through else to_edge_lo)
-        if handle_gap_mm > self.model.max_handle_gap_mm and self.model.markers is None:
-            # both ends inside the field: not a shaft entering it (e.g. a target string); with markers in
-            # the model, a pose must then show them (_evaluate): a shaft's far part can fade below the
-            # display's floor before the field's edge (its echo falls with the incidence angle)
+        if handle_gap_mm > self.model.max_handle_gap_mm and not self._gap_with_markers:
+            # both ends inside the field: not a shaft entering it (e.g. a target string); in the second
+            # pass of _best_pose, with markers in the model, a pose must then show them (_evaluate): a
+            # shaft's far part can fade below the display's floor before the field's edge (its echo falls
+            # with the incidence angle)
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         if handle_plus:

@@ -162,3 +162,87 @@ def test_one_metrics_line_a_second(monkeypatch, capsys):
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.lstrip().startswith("t ")]
     assert len(lines) == 3
     assert m["frames"] == 40 and m["frames_dropped"] == 0
+
+
+class _Clock:
+    """A fake ``time`` module for run_demo: ``monotonic()`` advances only when the stop event waits."""
+
+    def __init__(self):
+        self.t = 100.0
+
+    def monotonic(self):
+        return self.t
+
+
+class _TickingStop(_CountingStop):
+    """Each wait advances the clock by its timeout; set after ``n`` waits."""
+
+    def __init__(self, clock, n):
+        super().__init__()
+        self.clock, self.n = clock, n
+
+    def is_set(self):
+        return len(self.waits) >= self.n
+
+    def wait(self, timeout):
+        self.clock.t += timeout
+        return super().wait(timeout)
+
+
+class _SlowLoop(_StubLoop):
+    """A servo loop at 6 volumes/s instead of 25, with its robot's watchdog tripping once after 4 s."""
+
+    def __init__(self, clock):
+        from echoguide.pipeline import PipelineTiming
+
+        super().__init__()
+        self.clock, self.t0, self.timing = clock, clock.t, PipelineTiming()
+
+    def metrics(self, settle_s=0.0):
+        t = self.clock.t - self.t0
+        return {**super().metrics(settle_s), "frames": int(6 * t), "control_overruns": int(3 * t),
+                "robot_watchdog_trips": int(t >= 4), "control_step_max_ms": 31.0}
+
+
+def test_a_run_below_real_time_is_flagged_live_in_the_json_and_in_the_report(monkeypatch, tmp_path, capsys):
+    """Issue 22 item 11: a warning line when the loop falls below what the run needs, ``degraded`` with the
+    reasons in the returned metrics (the JSON) and the report. Here the volume rate is 6/s of the scanner's
+    25 and the robot's watchdog trips once: both are named; the 0.3 % late control steps are within 1 %."""
+    import echoguide.demo as demo
+
+    clock = _Clock()
+    monkeypatch.setattr(demo, "time", clock)
+    monkeypatch.setattr(demo, "build_demo", lambda **kw: _SlowLoop(clock))
+    warnings = []
+    m = demo.run_demo(headless=True, stop_event=_TickingStop(clock, 8), warn=warnings.append,
+                      report_dir=tmp_path / "rep", print_metrics=True)
+    assert len(warnings) == 1 and warnings[0].startswith("below real time: 6.0 volumes/s of the scanner's 25.0")
+    assert "watchdog braked it 1 time" in warnings[0]
+    assert m["degraded"] is True and m["degraded_s"] == 4.0  # the windows ending at 5, 6, 7 and 8 s
+    assert m["degraded_reasons"] == [
+        "6.0 volumes/s of the scanner's 25.0 (under 80 %: the loop is falling behind)",
+        "the robot's watchdog braked it 1 time (the control loop fell silent)"]
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("t ")]
+    assert not lines[3].endswith("BELOW REAL TIME") and lines[4].endswith("| BELOW REAL TIME")
+    doc = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert doc["metrics"]["degraded"] is True and doc["metrics"]["degraded_reasons"] == m["degraded_reasons"]
+    page = (tmp_path / "rep" / "report.html").read_text()
+    assert "This run fell below real time" in page and "6.0 volumes/s of the scanner&#x27;s 25.0" in page
+
+
+def test_a_run_that_keeps_up_is_not_flagged(monkeypatch, tmp_path):
+    import echoguide.demo as demo
+
+    class Loop(_SlowLoop):
+        def metrics(self, settle_s=0.0):
+            return {**super().metrics(settle_s), "frames": int(25 * (self.clock.t - self.t0)),
+                    "robot_watchdog_trips": 0}
+
+    clock = _Clock()
+    monkeypatch.setattr(demo, "time", clock)
+    monkeypatch.setattr(demo, "build_demo", lambda **kw: Loop(clock))
+    warnings = []
+    m = demo.run_demo(headless=True, stop_event=_TickingStop(clock, 8), warn=warnings.append,
+                      report_dir=tmp_path / "rep", print_metrics=False)
+    assert warnings == [] and m["degraded"] is False and m["degraded_reasons"] == []
+    assert "kept up with real time" in (tmp_path / "rep" / "report.html").read_text()

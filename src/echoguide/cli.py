@@ -162,7 +162,8 @@ def _cmd_demo(args) -> int:
                      duration_s=args.duration, headless=args.headless, report_dir=args.report,
                      print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process",
                      simulator_process=args.simulator == "process",
-                     status=None if args.quiet else _status_line("demo"))
+                     status=None if args.quiet else _status_line("demo"),
+                     warn=_status_line("demo", "warning: "))  # also with --quiet: the run is not what it should be
     except (ValueError, OSError, TrackerProcessError, ScannerProcessError) as exc:
         print(f"echoguide demo: {exc}", file=sys.stderr)
         return 2
@@ -202,10 +203,10 @@ def _remove_empty_new_dirs() -> None:
             pass
 
 
-def _status_line(command: str):
-    """A one-line status printer on stderr (connecting, waiting, compiling), for long silent waits."""
+def _status_line(command: str, prefix: str = ""):
+    """A one-line status printer on stderr (connecting, waiting, compiling, warnings), for long silent waits."""
     def status(text: str) -> None:
-        print(f"echoguide {command}: {text}", file=sys.stderr, flush=True)
+        print(f"echoguide {command}: {prefix}{text}", file=sys.stderr, flush=True)
     return status
 
 

@@ -145,7 +145,8 @@ def _line(m: dict, t_s: float) -> str:
             f"acquisition->pose {f(m['latency_ms_median'], '.0f')} ms median, {f(m['latency_ms_p99'], '.0f')} p99"
             f" | received->pose {f(recv.get('median'), '.1f')} / {f(recv.get('p99'), '.1f')} ms"
             f"{tip} | skipped {max(m['dropped_volumes'].values(), default=0)}"
-            + (f" | untrackable {m['frames_untrackable']}" if m.get("frames_untrackable") else ""))
+            + (f" | untrackable {m['frames_untrackable']}" if m.get("frames_untrackable") else "")
+            + (" | BELOW REAL TIME" if m.get("degraded") else ""))
 
 
 def _real_time_hint(m: dict) -> str | None:
@@ -162,7 +163,7 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
              on_started=None, tracker_process: bool = True, simulator_process: bool = True,
-             until=None, status=None) -> dict:
+             until=None, status=None, warn=None, health_limits=None) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set, ``until`` holds or Ctrl-C; returns the final metrics.
 
     ``until(metrics) -> bool``: checked once a second on the live metrics (the dict the status line
@@ -176,6 +177,13 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
     ``on_started(url)``: called once the viewer serves (url None when headless).
     ``status(text)``: status lines for the waits (compiling the kernels on a first run, connecting to
     or waiting for an OpenIGTLink sender); None: none.
+
+    Real-time health (:mod:`echoguide.health`, limits ``health_limits``, default
+    :class:`~echoguide.health.HealthLimits`): once a second the last seconds are judged
+    (volumes/s against the source's rate, volumes the trackers skipped, late control steps,
+    robot watchdog trips); ``warn(text)`` gets a line when the run falls below real time, when the
+    reasons change and when it recovers. The live metrics carry ``degraded``; the returned ones
+    (and the report) ``degraded``, ``degraded_reasons``, ``degraded_s`` and ``health_limits``.
     """
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration must be positive, got {duration_s}")
@@ -205,6 +213,7 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
         loop = build_demo(scene=scene, bpm=bpm, seed=seed, predictor=predictor, imaging_delay_s=imaging_delay_s,
                           on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,
                           simulator_process=simulator_process)
+    health = _health_monitor(loop, tracking=source is not None, limits=health_limits)
     stop_event = stop_event or threading.Event()
     t0 = time.monotonic()
     try:
@@ -216,6 +225,7 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
             on_started(None if server is None else server.url)
         loop.start()
         t0 = time.monotonic()
+        health.update(_health_sample(loop, 0.0, {"control_overruns": 0, "robot_watchdog_trips": 0}))  # all at 0
         last_frames, last_t = 0, t0
         hinted = False
         while not stop_event.is_set():
@@ -226,6 +236,10 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
             m = _metrics(loop)
             m["volume_rate_hz"] = (m["frames"] - last_frames) / max(1e-9, now - last_t)
             last_frames, last_t = m["frames"], now
+            change = health.update(_health_sample(loop, now - t0, m))
+            m["degraded"] = bool(health.current is not None and health.current.degraded)
+            if change is not None and warn is not None:
+                warn(change)
             if hub is not None:
                 hub.publish_metrics(m)
             if print_metrics:
@@ -249,6 +263,8 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
             server.stop()
     m = _metrics(loop)
     m["duration_s"] = time.monotonic() - t0
+    health.update(_health_sample(loop, m["duration_s"], m))
+    m.update(health.summary())
     m["settle_s"] = SETTLE_S  # tip_error_*_all count from here on (registration and approach left out)
     m["frames_dropped"] = int(max(m.pop("dropped_volumes").values(), default=0))  # skipped by a tracker
     m = {k: (float(v) if isinstance(v, np.floating) else v) for k, v in m.items()}
@@ -268,3 +284,25 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
 
 def _metrics(loop) -> dict:
     return loop.metrics(settle_s=SETTLE_S)
+
+
+def _health_monitor(loop, *, tracking: bool, limits=None):
+    """The run's :class:`~echoguide.health.HealthMonitor`: the simulated scanner's nominal rate and the
+    control rate for the servo; for an outside sender, the rate its volumes arrive at (no control loop)."""
+    from echoguide.health import HealthLimits, HealthMonitor
+
+    timing = None if tracking else getattr(loop, "timing", None)
+    return HealthMonitor(rate_hz=None if timing is None else timing.rate_hz,
+                         control_hz=None if timing is None else timing.control_hz,
+                         limits=limits if limits is not None else HealthLimits())
+
+
+def _health_sample(loop, t_s: float, metrics: dict):
+    from echoguide.health import LoopSample
+
+    source = getattr(loop, "source", None)  # RealtimeTracking's sender; the servo's simulator is paced
+    arrived = getattr(source, "received", None)
+    if arrived is not None:  # what the trackers could have had: less the untrackable images the loop set aside
+        set_aside = int(metrics.get("frames_untrackable") or 0) - int(getattr(source, "invalid", 0))
+        arrived -= max(0, set_aside)  # (the source's invalid ones never counted as received)
+    return LoopSample.from_metrics(t_s, metrics, arrived=arrived)

@@ -29,6 +29,8 @@ from echoguide.io import write_json_atomic
 __all__ = ["write_run_report"]
 
 _ROWS = (
+    ("degraded", "fell below real time (reasons below)", "", 0),
+    ("degraded_s", "time judged below real time", "s", 1),
     ("duration_s", "run length", "s", 1),
     ("frames", "volumes acquired", "", 0),
     ("frames_dropped", "volumes skipped by a busy tracker", "", 0),
@@ -164,6 +166,13 @@ def write_run_report(out_dir, metrics: Mapping, traces: Mapping, *, settings: Ma
                      f"<td>{html.escape(unit)}</td></tr>" for key, label, unit, nd in _ROWS if key in flat)
     sets = "\n".join(f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>"
                      for k, v in settings.items())
+    health = ""
+    if metrics.get("degraded"):
+        items = "".join(f"<li>{html.escape(str(r))}</li>" for r in metrics.get("degraded_reasons") or ())
+        health = (f'<p class=warn><b>This run fell below real time</b> (its figures are not those of a '
+                  f'machine that keeps up):</p><ul class=warn>{items}</ul>')
+    elif "degraded" in metrics:
+        health = "<p>The run kept up with real time (volume rate, tracking rate, control loop, robot watchdog).</p>"
     figs = "\n".join(f'<figure><img alt="{n}" src="data:image/png;base64,{b}"></figure>' for n, b in images)
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
@@ -173,11 +182,13 @@ table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
 td, th {{ border-bottom: 1px solid #ddd; padding: 0.25em 0.8em; text-align: left; }}
 td.n {{ text-align: right; font-variant-numeric: tabular-nums; }}
 img {{ max-width: 100%; }}
+.warn {{ color: #a40000; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>
 <h2>Settings</h2>
 <table>{sets}</table>
 <h2>Results</h2>
+{health}
 <table><tr><th>quantity</th><th>value</th><th>unit</th></tr>
 {rows}</table>
 <p>Latency is measured from a volume's acquisition (simulated scanner clock) to the moment a pose computed

@@ -517,6 +517,43 @@ def test_record_says_it_is_waiting_for_a_sender_and_who_connected(tmp_path):
     assert "Traceback" not in stderr.finish()
 
 
+@pytest.mark.realtime
+def test_serve_says_where_it_listens_and_who_connects_and_leaves():
+    from echoguide.stream.transport import IgtlClient
+
+    proc, stdout, stderr = _start("serve", "--port", "0")
+    try:
+        port = int(stdout.wait_for(r"echoguide serve: listening on 127\.0\.0\.1:(\d+)").group(1))
+        stderr.wait_for(rf"echoguide serve: waiting for a client on 127\.0\.0\.1:{port} \(OpenIGTLink\)\.\.\.")
+        client = IgtlClient("127.0.0.1", port, reconnect=False)
+        try:
+            assert client.wait_connected(WAIT_S)
+            peer = stderr.wait_for(r"echoguide serve: client connected from (127\.0\.0\.1:\d+)").group(1)
+        finally:
+            client.close()
+        stderr.wait_for(rf"echoguide serve: client {re.escape(peer)} disconnected; waiting for a client\.\.\.")
+    except BaseException:
+        proc.kill()
+        raise
+    assert _stop(proc, signal.SIGINT) == 130
+    assert "Traceback" not in stderr.finish()
+
+
+@pytest.mark.realtime
+def test_serve_says_it_is_connecting_to_a_sender_and_retrying():
+    port = _free_port()  # nothing listens there
+    proc, stdout, stderr = _start("serve", "--source", f"igtl://127.0.0.1:{port}", "--port", "0")
+    try:
+        stderr.wait_for(rf"echoguide serve: connecting to 127\.0\.0\.1:{port} \(OpenIGTLink\)\.\.\.")
+        stderr.wait_for(rf"echoguide serve: connecting to 127\.0\.0\.1:{port}\.\.\. no answer yet \(\d+ attempts?\), "
+                        "retrying")
+    except BaseException:
+        proc.kill()
+        raise
+    assert _stop(proc, signal.SIGTERM) == 143
+    assert "Traceback" not in stderr.finish()
+
+
 def test_demo_announces_the_first_compile_once(monkeypatch):
     import echoguide.demo as demo
 

@@ -34,6 +34,12 @@ _EXHAUSTIVE_WINDOW = types.MappingProxyType({"spatial_step_voxels": 1, "angular_
                                              "window_voxels": 5, "window_deg": 10.0})
 
 
+def _stage(progress, text: str) -> None:
+    """Tell ``progress`` (a ``callable(str)`` or None) which phase starts."""
+    if progress is not None:
+        progress(text)
+
+
 def _times_s(fn, n: int) -> list[float]:
     """Wall-clock seconds of ``fn(i)`` for ``i`` in ``range(n)``.
 
@@ -148,7 +154,7 @@ def _sim_baseline_config(n_volumes: int, threads: int) -> dict:
                         "echoguide_numba": int(threads)}}
 
 
-def bench_sim(*, quick: bool = False, threads: int = 1) -> dict:
+def bench_sim(*, quick: bool = False, threads: int = 1, progress=None) -> dict:
     """Simulator throughput at the thesis size and the modern preset, numba vs numpy reference.
 
     Parameters
@@ -157,6 +163,8 @@ def bench_sim(*, quick: bool = False, threads: int = 1) -> dict:
         Few frames (smoke test).
     threads : int, optional
         numba threads (default 1: "one core of this 2-core machine").
+    progress : callable(str), optional
+        Told each phase as it starts (see :func:`_stage`).
 
     Returns
     -------
@@ -172,10 +180,14 @@ def bench_sim(*, quick: bool = False, threads: int = 1) -> dict:
     numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
         n = 5 if quick else 40
-        times = {name: _frame_times_s(make_scene(name, probe=THESIS_PROBE, seed=1), n)
-                 for name in ("beating-heart", "tank", "servo-tank")}
+        times = {}
+        for name in ("beating-heart", "tank", "servo-tank"):
+            _stage(progress, f"{name}, {n} volumes")
+            times[name] = _frame_times_s(make_scene(name, probe=THESIS_PROBE, seed=1), n)
+        _stage(progress, "modern preset")
         modern = _rate(_frame_times_s(make_scene("beating-heart", probe=MODERN_PROBE, seed=1), 2 if quick else 8))
         n_ref = 1 if quick else 3
+        _stage(progress, f"numpy reference, {n_ref} volume(s)")
         ref_times = _frame_times_s(make_scene("beating-heart", probe=THESIS_PROBE, seed=1, backend="numpy"), n_ref)
     finally:
         numba.set_num_threads(prev)
@@ -657,7 +669,7 @@ def _physics_set(quick: bool) -> dict:
     return out
 
 
-def bench_track(*, quick: bool = False) -> dict:
+def bench_track(*, quick: bool = False, progress=None) -> dict:
     """Instrument tracking: speed (tracker vs the thesis' exhaustive search vs RANSAC) and accuracy.
 
     Tank sweep (Fig. 3.5 protocol) for tape-coated steel and the marker anchor
@@ -679,6 +691,8 @@ def bench_track(*, quick: bool = False) -> dict:
     ----------
     quick : bool, optional
         Fewer trials, frames and seeds (smoke test).
+    progress : callable(str), optional
+        Told each phase as it starts.
 
     Returns
     -------
@@ -691,6 +705,7 @@ def bench_track(*, quick: bool = False) -> dict:
     from echoguide.sim import BeatingHeartScene, InstrumentPlacement, ServoTankScene
     from echoguide.track import InstrumentModel
 
+    _stage(progress, f"tank sweep, {len(_sweep_trials(quick)[2])} volumes")
     sweep, det = _tank_sweep(quick)
 
     # Update timing on a moving instrument (a robot-held anchor driver in the servo tank).
@@ -706,11 +721,14 @@ def bench_track(*, quick: bool = False) -> dict:
     exhaustive_every = 10 if quick else 1
     exhaustive = functools.partial(_exhaustive_in_window, length_mm=servo_model.segment_length_mm)
     window_baselines = (("ransac", _ransac_in_window, 1), ("exhaustive", exhaustive, exhaustive_every))
+    _stage(progress, f"servo-tank sequence, {n_servo} volumes with the RANSAC and grid-search baselines")
     servo_res, windowed = _tracking_sequence(servo, n_servo, servo_model, window_baselines)
 
     n_heart = 25 if quick else 250  # 10 s at 25 volumes/s
     heart_runs = {}
-    for seed in ((3,) if quick else (3, 1, 5, 8)):  # other seeds: other speckle, noise and rhythm
+    seeds = (3,) if quick else (3, 1, 5, 8)
+    for k, seed in enumerate(seeds):  # other seeds: other speckle, noise and rhythm
+        _stage(progress, f"beating heart {k + 1}/{len(seeds)} (seed {seed}), {n_heart} volumes")
         heart = BeatingHeartScene(seed=seed, duration_s=15.0)
         heart_runs[seed], _ = _tracking_sequence(heart, n_heart, InstrumentModel.from_instrument(heart.instrument))
     heart_res = {"seed": 3, **heart_runs[3]}
@@ -724,6 +742,7 @@ def bench_track(*, quick: bool = False) -> dict:
     exhaustive_detect = _paired_ms([r["echoguide"] for r in sub], [r["exhaustive"] for r in sub])
     ransac_window = {**_window_comparison(windowed, "ransac"), **_ransac_window_quality(windowed)}
     exhaustive_window = _window_comparison(windowed, "exhaustive")
+    _stage(progress, "physics validation set")
     physics = _physics_set(quick)
     threads = numba.get_num_threads()
     return {
@@ -802,13 +821,15 @@ def _target_baseline_config() -> dict:
             "volumes": None, "n_volumes": 0, "repetitions_per_volume": 0, "threads": None}
 
 
-def bench_target(*, quick: bool = False) -> dict:
+def bench_target(*, quick: bool = False, progress=None) -> dict:
     """X-target tracking on the servo tank (cam at 60 bpm, instrument present), and with the tip touching it.
 
     Parameters
     ----------
     quick : bool, optional
         40 frames per sequence instead of 250 (smoke test).
+    progress : callable(str), optional
+        Told each phase as it starts.
 
     Returns
     -------
@@ -821,6 +842,7 @@ def bench_target(*, quick: bool = False) -> dict:
 
     n = 40 if quick else 250  # 10 s at 25 volumes/s
     default = ServoTankScene(bpm=60.0, seed=6)
+    _stage(progress, f"servo tank, {n} volumes")
     main, _ = _target_sequence(default, n)
 
     # The instrument follows the target with its tip on the crossing (1 mm above it, toward the probe).
@@ -831,6 +853,7 @@ def bench_target(*, quick: bool = False) -> dict:
         return InstrumentPlacement(follow.target_at(t).center_mm + np.array([0.0, 0.0, -1.0]), d, 0.3)
 
     follow.instrument_pose = touching
+    _stage(progress, f"servo tank with the tip touching the target, {n} volumes")
     touch, _ = _target_sequence(follow, n)
     return {
         "benchmark": "target",
@@ -956,7 +979,7 @@ def _backend_comparison(vols, cam, *, repetitions: int, **kw) -> dict:
     return {"default_threads": _paired_ms(default, ref_ms), "one_thread": _paired_ms(one, ref_ms)}
 
 
-def bench_render(*, quick: bool = False) -> dict:
+def bench_render(*, quick: bool = False, progress=None) -> dict:
     """Stereo ray casting at 640x480 per eye on the thesis beating-heart volume: numba vs the numpy reference.
 
     numba uses its default thread count for the 640x480 figures. The ratio to
@@ -970,6 +993,8 @@ def bench_render(*, quick: bool = False) -> dict:
     ----------
     quick : bool, optional
         Few renders, the ratio at 160x120 on one volume (smoke test).
+    progress : callable(str), optional
+        Told each phase as it starts.
 
     Returns
     -------
@@ -989,6 +1014,7 @@ def bench_render(*, quick: bool = False) -> dict:
     n = 5 if quick else 30
     out = {}
     for name, kw in configs.items():
+        _stage(progress, f"numba, {name.replace('_', ' ')}, {n} pairs")
         render_stereo(vols[0], cam, transfer=tf, **kw)  # warm-up: compile / cache load
         times = _pair_times_s(vols, cam, n, transfer=tf, **kw)
         med = float(np.median(times))
@@ -1000,6 +1026,7 @@ def bench_render(*, quick: bool = False) -> dict:
     ref_vols = vols[:1 if quick else 2]
     reps = 5 if quick else 3
     threads = numba.get_num_threads()
+    _stage(progress, f"numba vs the numpy reference at {size[0]} x {size[1]}")
     cmp = _backend_comparison(ref_vols, cam.with_size(*size), repetitions=reps, transfer=tf, early_termination=True)
     ratio, ratio_1t = cmp["default_threads"], cmp["one_thread"]
     scale = (640 * 480) / (size[0] * size[1])
@@ -1035,4 +1062,12 @@ BENCHMARKS["render"] = bench_render
 
 from echoguide.stream.bench import bench_stream  # noqa: E402
 
-BENCHMARKS["stream"] = bench_stream
+
+def _bench_stream(*, quick: bool = False, progress=None) -> dict:
+    """:func:`echoguide.stream.bench.bench_stream`, its phases named once (it reports none itself)."""
+    _stage(progress, "sustained 25 Hz for 1 s, maximum rate 1 s, fuzzing 2000 messages" if quick else
+           "sustained 25 Hz for 60 s, then maximum rate for 5 s, then fuzzing 100000 messages")
+    return bench_stream(quick=quick)
+
+
+BENCHMARKS["stream"] = _bench_stream

@@ -223,7 +223,7 @@ def _offline_demo(args) -> int:
     print(f"  truth     : {Path(result['sidecar']).resolve()}")
     print(f"  preview   : {Path(result['preview']).resolve()}")
     print(f"  simulated in {result['simulate_s']:.2f} s ({n / max(result['simulate_s'], 1e-9):.0f} volumes/s)")
-    summary = track_recording(Path(result["recording"]), out_dir / "demo-tracking.json")
+    summary = track_recording(Path(result["recording"]), out_dir / "demo-tracking.json", progress=not args.quiet)
     print(f"  tracking  : instrument in {summary['instrument']['tracked']}/{n} volumes "
           f"(axis RMS {summary['instrument']['angle_rms_deg']} deg, tip RMS {summary['instrument']['tip_rms_mm']} mm), "
           f"target in {summary['target']['tracked']}/{n} (RMS {summary['target']['rms_mm']} mm), "
@@ -232,13 +232,17 @@ def _offline_demo(args) -> int:
     return 0
 
 
-def track_recording(recording: Path, out_json: Path) -> dict:
-    """Run the instrument and target trackers over a recording; write per-frame poses and a summary."""
+def track_recording(recording: Path, out_json: Path, *, progress: bool = False) -> dict:
+    """Run the instrument and target trackers over a recording; write per-frame poses and a summary.
+
+    ``progress``: a progress bar over the volumes on stderr.
+    """
     import math
 
     import numpy as np
 
     from echoguide import geometry, io
+    from echoguide._progress import Progress
     from echoguide.sim import Instrument
     from echoguide.track import InstrumentModel, InstrumentTracker, TargetTracker
 
@@ -247,20 +251,23 @@ def track_recording(recording: Path, out_json: Path) -> dict:
     ttrack = TargetTracker()
     frames, angs, tips, terrs = [], [], [], []
     t0 = time.perf_counter()
-    for n, vol in enumerate(rec.volumes):
-        ip = itrack.update(vol)
-        tp = ttrack.update(vol, exclude=ip)
-        truth = rec.frames[n] if rec.frames else {}
-        entry = {"t_s": vol.timestamp_s, "instrument_status": ip.status, "target_status": tp.status,
-                 "instrument_tip_mm": None if ip.tip_mm is None else ip.tip_mm.tolist(),
-                 "instrument_direction": None if ip.direction is None else ip.direction.tolist(),
-                 "target_position_mm": None if tp.position_mm is None else tp.position_mm.tolist()}
-        if ip.found and truth.get("instrument_tip_mm") is not None:
-            angs.append(math.degrees(geometry.line_angle_rad(ip.direction, np.asarray(truth["instrument_direction"]))))
-            tips.append(float(np.linalg.norm(ip.tip_mm - np.asarray(truth["instrument_tip_mm"]))))
-        if tp.found and truth.get("target_position_mm") is not None:
-            terrs.append(float(np.linalg.norm(tp.position_mm - np.asarray(truth["target_position_mm"]))))
-        frames.append(entry)
+    with Progress("tracking", total=len(rec.volumes), unit="vol", enabled=progress) as bar:
+        for n, vol in enumerate(rec.volumes):
+            ip = itrack.update(vol)
+            tp = ttrack.update(vol, exclude=ip)
+            truth = rec.frames[n] if rec.frames else {}
+            entry = {"t_s": vol.timestamp_s, "instrument_status": ip.status, "target_status": tp.status,
+                     "instrument_tip_mm": None if ip.tip_mm is None else ip.tip_mm.tolist(),
+                     "instrument_direction": None if ip.direction is None else ip.direction.tolist(),
+                     "target_position_mm": None if tp.position_mm is None else tp.position_mm.tolist()}
+            if ip.found and truth.get("instrument_tip_mm") is not None:
+                angs.append(math.degrees(geometry.line_angle_rad(ip.direction,
+                                                                 np.asarray(truth["instrument_direction"]))))
+                tips.append(float(np.linalg.norm(ip.tip_mm - np.asarray(truth["instrument_tip_mm"]))))
+            if tp.found and truth.get("target_position_mm") is not None:
+                terrs.append(float(np.linalg.norm(tp.position_mm - np.asarray(truth["target_position_mm"]))))
+            frames.append(entry)
+            bar.update(1)
     elapsed = time.perf_counter() - t0
 
     def rms(v):
@@ -337,8 +344,12 @@ def _open_video(path: Path, *, fps: float):
 def _cmd_bench(args) -> int:
     from echoguide.benchmarks import BENCHMARKS
 
+    from echoguide._progress import Progress
+
     fn = BENCHMARKS[args.name]
-    result = fn(quick=args.quick)
+    expected = "--quick: a few seconds" if args.quick else _BENCH_TIME.get(args.name)
+    with Progress(f"bench {args.name}", expected=expected, enabled=not args.quiet) as progress:
+        result = fn(quick=args.quick, progress=progress.stage)
     if args.json:
         print(json.dumps(result))
     else:
@@ -353,7 +364,7 @@ def _cmd_validate(args) -> int:
 
     out = _out_dir(args, "validate")
     volumes = load_labelled_folder(args.folder)
-    results = evaluate(volumes, ransac=not args.no_ransac, progress=not (args.quiet or args.json), gate=args.gate)
+    results = evaluate(volumes, ransac=not args.no_ransac, progress=not args.quiet, gate=args.gate)
     summary = summarize_by_field_of_view(results)
     out.mkdir(parents=True, exist_ok=True)
     (out / "validate.md").write_text(markdown_table(results, summary), encoding="utf-8")
@@ -388,7 +399,7 @@ def _cmd_experiment(args) -> int:
     if args.name == "tank":
         from echoguide.experiments.tank import run_tank_experiment
 
-        result = run_tank_experiment(out, quick=args.quick, seed=args.seed, progress=not (args.quiet or args.json))
+        result = run_tank_experiment(out, quick=args.quick, seed=args.seed, progress=not args.quiet)
         payload = {"experiment": "tank", "summary": result.summary, "paths": {k: str(v) for k, v in result.paths.items()}}
     elif args.name == "servo":
         from echoguide.experiments.servo import THESIS_CAM_STROKE_MM, run_servo_experiment
@@ -398,13 +409,13 @@ def _cmd_experiment(args) -> int:
                                       quick=args.quick, stroke_mm=args.stroke_mm or THESIS_CAM_STROKE_MM,
                                       variability=args.variability, premature_beat_rate=args.premature,
                                       probe_drift_mm_s=args.probe_drift, duration_s=args.duration,
-                                      registration=args.registration, progress=not (args.quiet or args.json))
+                                      registration=args.registration, progress=not args.quiet)
         payload = {"experiment": "servo", "predictors": result.figures,
                    "by_bpm": result.figures[predictors[0]], "settings": result.settings, "paths": result.paths}
     elif args.name == "bode":
         from echoguide.experiments.bode import run_bode_experiment
 
-        result = run_bode_experiment(out, quick=args.quick)
+        result = run_bode_experiment(out, quick=args.quick, progress=not args.quiet)
         s = result.summary
         payload = {"experiment": "bode", "bandwidth_hz": s["bandwidth_hz"], "peak_db": s["peak_db"],
                    "peak_hz": s["peak_hz"], "delay_ms_range_0p5_15hz": s["delay_ms_range_0p5_15hz"],
@@ -412,7 +423,7 @@ def _cmd_experiment(args) -> int:
     else:
         from echoguide.experiments.mitral_pca import run_mitral_pca_experiment
 
-        result = run_mitral_pca_experiment(out, seed=args.seed, progress=not (args.quiet or args.json))
+        result = run_mitral_pca_experiment(out, seed=args.seed, progress=not args.quiet)
         s = result.summary
         payload = {"experiment": "mitral-pca", **{k: s[k] for k in (
             "volumes", "n_lost", "eigenvalues_mm2", "eigenvalues_truth_mm2", "pc1_explained", "pc1_explained_truth",
@@ -452,6 +463,8 @@ def _json_default(v):
         return str(v)
     raise TypeError(f"not JSON-serialisable: {type(v).__name__}")
 
+
+_BENCH_TIME: dict[str, str] = {}  # filled in below, once measured
 
 _BENCH_HELP = {
     "sim": "simulator volumes/s at the thesis size and the modern preset, numba vs the numpy reference",
@@ -651,6 +664,7 @@ def build_parser() -> cli_args.ArgumentParser:
                    help=f"one of {', '.join(sorted(BENCHMARKS))} (see above)")
     b.add_argument("--json", action="store_true", help="compact one-line JSON")
     b.add_argument("--quick", action="store_true", help="few repetitions (smoke test)")
+    b.add_argument("--quiet", action="store_true", help="no progress line (on stderr: never in the JSON)")
     b.set_defaults(func=_cmd_bench)
     from echoguide.stream.commands import add_commands as _add_stream_commands
     _add_stream_commands(sub)

@@ -38,15 +38,21 @@ class BodeResult:
                 f"{s['delay_ms_range_0p5_15hz'][0]:.0f}-{s['delay_ms_range_0p5_15hz'][1]:.0f} ms between 0.5 and 15 Hz")
 
 
-def run_bode_experiment(out_dir, *, quick: bool = False, f_min_hz: float = 0.5, f_max_hz: float = 30.0) -> BodeResult:
-    """Sweep ``f_min_hz``..``f_max_hz`` (log-spaced; 40 points, 16 with ``quick``) and write the outputs."""
+def run_bode_experiment(out_dir, *, quick: bool = False, f_min_hz: float = 0.5, f_max_hz: float = 30.0,
+                        progress: bool = False) -> BodeResult:
+    """Sweep ``f_min_hz``..``f_max_hz`` (log-spaced; 40 points, 16 with ``quick``) and write the outputs.
+
+    ``progress``: a progress bar over the frequencies on stderr.
+    """
+    from echoguide._progress import Progress
     from echoguide.robot.response import closed_loop_response
 
     if not (0 < f_min_hz < f_max_hz and math.isfinite(f_max_hz)):
         raise ValueError(f"need 0 < f_min_hz < f_max_hz, got {f_min_hz}, {f_max_hz}")
     out = prepare_out_dir(out_dir)
     freqs = np.geomspace(f_min_hz, f_max_hz, 16 if quick else 40)
-    resp = closed_loop_response(freqs, periods=4 if quick else 6)
+    with Progress("bode", total=len(freqs), unit="freq", enabled=progress) as bar:
+        resp = closed_loop_response(freqs, periods=4 if quick else 6, on_frequency=lambda f_hz: bar.update(1))
     gain, phase = resp.gain_db, np.unwrap(np.radians(resp.phase_deg))
     delay_ms = -np.degrees(phase) / (360.0 * freqs) * 1e3
     band = (freqs >= 0.5) & (freqs <= 15.0)

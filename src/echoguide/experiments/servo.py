@@ -226,24 +226,21 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
                 "registration": registration, "tip_offset_us_mm": list(TIP_OFFSET_US_MM), "settle_s": SETTLE_S,
                 "timing": {"rate_hz": 25.0, "imaging_delay_s": 0.03, "tracking_s": 0.03, "control_hz": 1000.0},
                 "gains": {"kp_N_per_mm": 0.22, "kd_N_per_mm_s": 0.005}}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(bpms) * len(predictors), unit="run", desc="servo")
-    for pred in predictors:
-        figures[pred] = {}
-        for bpm in bpms:
-            dur = duration_s if duration_s is not None else SETTLE_S + (4.0 if quick else max(10.0, 4 * 60.0 / bpm))
-            case, _ = run_servo_case(bpm, predictor=pred, seed=seed, duration_s=dur, stroke_mm=stroke_mm,
-                                     variability=variability, premature_beat_rate=premature_beat_rate,
-                                     probe_drift_mm_s=probe_drift_mm_s,
-                                     registration=registration)
-            figures[pred][_bpm_key(bpm)] = case.metrics
-            cases.append(case)
-            if bar is not None:
+    from echoguide._progress import Progress
+
+    with Progress("servo", total=len(bpms) * len(predictors), unit="run", enabled=progress) as bar:
+        for pred in predictors:
+            figures[pred] = {}
+            for bpm in bpms:
+                dur = duration_s if duration_s is not None else SETTLE_S + (4.0 if quick else max(10.0, 4 * 60.0 / bpm))
+                bar.stage(f"predictor {pred}, {bpm:g} bpm, {dur:g} s simulated")
+                case, _ = run_servo_case(bpm, predictor=pred, seed=seed, duration_s=dur, stroke_mm=stroke_mm,
+                                         variability=variability, premature_beat_rate=premature_beat_rate,
+                                         probe_drift_mm_s=probe_drift_mm_s,
+                                         registration=registration)
+                figures[pred][_bpm_key(bpm)] = case.metrics
+                cases.append(case)
                 bar.update(1)
-    if bar is not None:
-        bar.close()
     thesis = thesis_figures("robot_servo")
     thesis_target = thesis_figures("target_tracking")
     paths = {"json": out / "servo.json", "markdown": out / "servo.md", "fig4_6": out / "fig4_6_target.png",

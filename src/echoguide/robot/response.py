@@ -43,8 +43,12 @@ class FrequencyResponse:
 
 
 def closed_loop_response(frequency_hz, *, plant: dict | None = None, controller: dict | None = None,
-                         amplitude_mm: float = 0.5, control_hz: float = 1000.0, periods: int = 6) -> FrequencyResponse:
-    """Simulate the PD loop against sinusoidal targets; see the module docstring."""
+                         amplitude_mm: float = 0.5, control_hz: float = 1000.0, periods: int = 6,
+                         on_frequency=None) -> FrequencyResponse:
+    """Simulate the PD loop against sinusoidal targets; see the module docstring.
+
+    ``on_frequency(f_hz)``: called after each frequency is done (progress).
+    """
     freqs = np.asarray(frequency_hz, dtype=float).reshape(-1)
     if np.any(freqs <= 0) or not np.all(np.isfinite(freqs)):
         raise ValueError("frequency_hz must be positive and finite")
@@ -71,4 +75,6 @@ def closed_loop_response(frequency_hz, *, plant: dict | None = None, controller:
         (a, b, _), *_ = np.linalg.lstsq(A, ys, rcond=None)
         gains.append(20 * math.log10(math.hypot(a, b) / amplitude_mm))
         phases.append(math.degrees(math.atan2(b, a)))
+        if on_frequency is not None:
+            on_frequency(float(f))
     return FrequencyResponse(freqs, np.asarray(gains), np.asarray(phases))

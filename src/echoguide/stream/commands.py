@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import logging
 import sys
+import threading
+import time
 
 from echoguide import _cli_args as cli_args
 from echoguide.stream.codec import DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT
@@ -31,6 +34,51 @@ def _logging(quiet: bool) -> None:
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+class _ServeStatus:
+    """Status lines for ``serve`` on stderr (waiting for a client, who connected or left, connecting out),
+    read from the server's public state a few times a second by a thread of its own."""
+
+    def __init__(self, server, status, *, interval_s: float = 0.2, retry_line_s: float = 2.0):
+        self.server, self.status = server, status
+        self.interval_s, self.retry_line_s = interval_s, retry_line_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="serve-status", daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _run(self) -> None:
+        ep, status = self.server.endpoint, self.status
+        where = f"{ep.host}:{ep.port}"
+        if self.server.mode == "connect":
+            status(f"connecting to {where} (OpenIGTLink)...")
+        else:
+            status(f"waiting for a client on {where} (OpenIGTLink)...")
+        peers: set = set()
+        failed, last_line = 0, float("-inf")
+        while not self._stop.wait(self.interval_s):
+            now_peers = {c.peer for c in ep.connections}
+            for peer in sorted(now_peers - peers):
+                status(f"connected to {where}" if self.server.mode == "connect" else f"client connected from {peer}")
+            for peer in sorted(peers - now_peers):
+                if self.server.mode == "connect":
+                    status(f"connection to {where} closed; reconnecting...")
+                else:
+                    status(f"client {peer} disconnected" + ("" if now_peers else "; waiting for a client..."))
+            peers = now_peers
+            attempts = getattr(ep, "failed_attempts", 0)
+            if attempts > failed and not peers and time.monotonic() - last_line >= self.retry_line_s:
+                last_line = time.monotonic()
+                status(f"connecting to {where}... no answer yet ({attempts} attempt{'s' if attempts > 1 else ''}), "
+                       "retrying")
+            failed = attempts
+
+
 def _cmd_serve(args) -> int:
     from echoguide.stream.serve import TrackingServer
 
@@ -46,7 +94,11 @@ def _cmd_serve(args) -> int:
         if server.mode == "playback":
             playing = f", playing {args.source}" + (" once a client is connected" if args.wait_client else "")
         print(f"echoguide serve: listening on {server.host}:{server.port}{playing}", flush=True)
-    stats = server.run(max_volumes=args.max_volumes, duration_s=args.seconds)
+    def status(text: str) -> None:
+        print(f"echoguide serve: {text}", file=sys.stderr, flush=True)
+
+    with contextlib.nullcontext() if args.quiet else _ServeStatus(server, status):
+        stats = server.run(max_volumes=args.max_volumes, duration_s=args.seconds)
     result = stats.as_dict()
     print(json.dumps(result) if args.json else "echoguide serve: " + json.dumps(result, indent=2), flush=True)
     return 0
@@ -133,7 +185,7 @@ def add_commands(subparsers) -> None:
                    help="playback: start playing when a first client connects (default; --no-wait-client: at once)")
     s.add_argument("--loop", action="store_true", help="playback: start over at the end instead of exiting")
     s.add_argument("--json", action="store_true", help="print the final statistics as one JSON line")
-    s.add_argument("--quiet", action="store_true", help="log warnings only")
+    s.add_argument("--quiet", action="store_true", help="no status lines; log warnings only")
     s.set_defaults(func=_cmd_serve)
 
     r = subparsers.add_parser("record", help="record a live OpenIGTLink stream to FILE.seq.nrrd + JSON sidecar",

@@ -243,3 +243,38 @@ def test_module_entry_point_reports_a_busy_port(capsys):
     with WebServer(LiveHub(), port=0) as busy:
         assert main(["--port", str(busy.port), "--duration", "1", "--quiet"]) == 2
     assert "cannot serve the viewer" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--scene", "moon"], "--scene must be one of beating-heart, servo-tank, tank (or heart = beating-heart), got moon"),
+    (["--port", "70000"], "--port must be an integer in [0, 65535], got 70000"),
+    (["--seed", "-1"], "--seed must be an integer >= 0, got -1"),
+    (["--duration", "0"], "--duration must be > 0 (s), got 0"),
+])
+def test_module_entry_point_checks_its_arguments_as_echoguide_does(argv, message, capsys):
+    from echoguide.web.__main__ import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.splitlines()) == 1 and message in err
+
+
+def test_module_entry_point_takes_the_same_scene_names_as_simulate():
+    from echoguide import _cli_args as A
+    from echoguide.web.__main__ import build_parser
+
+    parse = build_parser().parse_args
+    assert [parse(["--scene", name]).scene for name in A.SCENE_NAMES] == list(A.SCENE_NAMES)
+    assert parse(["--scene", "heart"]).scene == "beating-heart" and parse([]).scene == "beating-heart"
+
+
+@pytest.mark.parametrize("scene", ["beating-heart", "servo-tank", "tank"])
+def test_every_scene_name_streams_in_the_viewer(scene):
+    """Each name --scene accepts gives a feed that renders a frame (the feed's own scene construction)."""
+    from echoguide.web import SimulationFeed
+
+    feed = SimulationFeed(LiveHub(), scene=scene, seed=0)
+    assert feed.scene.name == scene
+    sim = feed.scene.simulate(0.0, 0)
+    assert sim.volume.voxels.size > 0

@@ -448,6 +448,73 @@ def test_an_interrupted_experiment_leaves_no_empty_folder_and_earlier_files_unch
         assert _listing(out) == ["servo.json"] and (out / "servo.json").read_text() == "an earlier run"
 
 
+def _recording(path: Path, n: int = 400) -> Path:
+    """A recording of ``n`` small random volumes (enough frames for a render to be interrupted midway)."""
+    import numpy as np
+
+    from echoguide import io
+    from echoguide.volume import Volume
+
+    rng = np.random.default_rng(0)
+    us_from_ijk = np.diag([0.5, 0.5, 0.5, 1.0])
+    io.write_sequence(path, [Volume(rng.integers(0, 255, (48, 32, 32), dtype=np.uint8), us_from_ijk,
+                                    timestamp_s=0.04 * k, frame_index=k) for k in range(n)])
+    return path
+
+
+# each long command: its arguments, its progress bar's name and the pattern that shows the work under way, an
+# earlier run's file in its output folder that the interrupted run (let into the folder by --force) must leave
+# as it was, and what it prints on stdout before the work starts
+LONG_COMMANDS = {
+    "bench": (["bench", "sim"], "bench sim:", r"bench sim: \d\d:\d\d elapsed", None, ""),
+    "demo --offline": (["demo", "--offline", "--seconds", "60", "--out", "{out}", "--force"], "simulating beating-heart:",
+                       r"simulating beating-heart:[^\r\n]*\b[1-9]\d*/1500", "demo.seq.nrrd",
+                       "echoguide demo: simulating 60 s of a beating heart at 60 bpm (1500 volumes of 128x48x204 voxels)"),
+    "render": (["render", "{rec}", "--width", "320", "--height", "240", "--out", "{out}", "--force"], "rendering mono:",
+               r"rendering mono:[^\r\n]*\b[1-9]\d*/400", "notes.txt", ""),
+    "validate": (["validate", "{physics}", "--out", "{out}", "--force"], "validate:", r"validate:[^\r\n]*\b[1-9]\d*/",
+                 "validate.json", ""),
+    "experiment tank": (["experiment", "tank", "--quick", "--out", "{out}", "--force"], "tank:",
+                        r"tank:[^\r\n]*\b[1-9]\d*/", "tank.json", ""),
+    "experiment bode": (["experiment", "bode", "--out", "{out}", "--force"], "bode:", r"bode:[^\r\n]*\b[1-9]\d*/40",
+                        "bode.json", ""),
+    "experiment mitral-pca": (["experiment", "mitral-pca", "--out", "{out}", "--force"], "mitral-pca:",
+                              r"mitral-pca:[^\r\n]*\b[1-9]\d*/", "mitral_pca.json", ""),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(LONG_COMMANDS))
+def test_ctrl_c_stops_each_long_command_with_one_line_and_leaves_earlier_output_unchanged(name, tmp_path):
+    """Issue 22: Ctrl-C on each long command: exit status 130, one line, no traceback, nothing on stdout
+    past what it printed before its work (no half-written JSON), and an earlier run's file in its output
+    folder unchanged. (simulate and experiment servo: the tests above; the live demo: the one below.)"""
+    from echoguide.benchmarks import physics_set_folder
+
+    argv, bar, started, keep, printed = LONG_COMMANDS[name]
+    out = tmp_path / "out"
+    out.mkdir()
+    if keep is not None:
+        (out / keep).write_text("an earlier run")
+    rec = _recording(tmp_path / "rec.seq.nrrd") if "{rec}" in argv else None
+    argv = [a.replace("{out}", str(out)).replace("{rec}", str(rec)).replace("{physics}", str(physics_set_folder()))
+            for a in argv]
+    proc, stdout, stderr = _start(*argv)
+    try:
+        stderr.wait_for(started)  # its progress line: the work is under way
+    except BaseException:
+        proc.kill()
+        raise
+    assert _stop(proc, signal.SIGINT) == 130
+    err = stderr.finish()
+    prefix = "echoguide " + " ".join(argv[:2] if argv[0] == "experiment" else argv[:1])
+    assert "Traceback" not in err and "leaked" not in err, err
+    assert _other_lines(err, bar) == [f"{prefix}: interrupted (Ctrl-C)"], err
+    assert stdout.finish().strip() == printed
+    if keep is not None:
+        assert (out / keep).read_text() == "an earlier run"
+
+
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_demo_stops_on_sigterm_and_frees_its_shared_memory(tmp_path):

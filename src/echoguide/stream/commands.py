@@ -120,8 +120,13 @@ def _cmd_record(args) -> int:
     if args.frames is None and args.seconds is None:
         status("recording until Ctrl-C")
     shown = [0]
+    seen = {"dropped": 0, "t": None, "busy_s": 0.0}  # the source's count while recording, the longest busy spell
 
     def progress(n):
+        now, dropped = time.monotonic(), int(getattr(source, "dropped", 0))
+        if dropped > seen["dropped"] and seen["t"] is not None:  # replaced while this volume was being handled
+            seen["busy_s"] = max(seen["busy_s"], now - seen["t"])
+        seen["dropped"], seen["t"] = dropped, now
         if not args.quiet and n % 25 == 0:
             shown[0] = n
             print(f"\r  {n} volumes", end="", file=sys.stderr, flush=True)
@@ -148,9 +153,42 @@ def _cmd_record(args) -> int:
             status("stopped before any volume was received; nothing written")
             return 0  # the exit status says how it was stopped (echoguide.cli.main)
         raise ValueError("no volume was received; nothing written")
-    print(json.dumps(result) if args.json else f"echoguide record: {result['frames']} volumes -> {result['path']} "
-          f"(skipped {result['skipped']}, dropped {result['dropped']}, {result['seconds']} s)", flush=True)
+    # the source keeps receiving while the file is finished: those volumes came after the recording stopped
+    result["arrived_after_stop"] = max(0, int(result["dropped"]) - seen["dropped"])
+    result["dropped"] = seen["dropped"]
+    rate = getattr(source, "measured_rate_hz", None)
+    result["dropped_reason"] = drop_reason(seen["dropped"], busy_s=seen["busy_s"],
+                                           interval_s=None if not rate else 1.0 / rate, track=args.track)
+    result["skipped_reason"] = SKIPPED_REASON if result["skipped"] else None
+    if args.json:
+        print(json.dumps(result), flush=True)
+    else:
+        def count(n, reason):
+            return f"{n}" + (f" ({reason})" if n else "")
+
+        print(f"echoguide record: {result['frames']} volumes -> {result['path']} in {result['seconds']} s; "
+              f"skipped {count(result['skipped'], SKIPPED_REASON)}, dropped "
+              f"{count(result['dropped'], result['dropped_reason'])}", flush=True)
     return 0
+
+
+SKIPPED_REASON = "their geometry differs from the first volume's; a sequence file holds one geometry"
+
+
+def drop_reason(dropped: int, *, busy_s: float, interval_s: float | None, track: bool) -> str | None:
+    """Why ``record`` dropped volumes, in the user's terms (None: none dropped).
+
+    The source hands the recorder the newest volume only: a volume is dropped when a newer one arrives
+    before the recorder has taken it, i.e. while the recorder is still busy with the previous one
+    (``busy_s``: its longest such spell; ``interval_s``: the sender's interval between volumes).
+    """
+    if not dropped:
+        return None
+    work = "tracking and writing" if track else "writing"
+    every = "" if interval_s is None else f", while volumes came every {1e3 * interval_s:.0f} ms"
+    busy = f" up to {1e3 * busy_s:.0f} ms" if busy_s > 0 else ""
+    cause = "tracking is slower than the stream" if track else "the disk or the CPU was slower than the stream"
+    return (f"{cause}: {work} one volume took{busy}{every}, and only the newest volume is kept")
 
 
 def add_commands(subparsers) -> None:

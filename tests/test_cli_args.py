@@ -5,6 +5,7 @@ stop every command with one line and exit status 130 / 143; status lines while w
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import signal
@@ -343,6 +344,39 @@ def test_one_set_of_scene_names_with_the_old_spellings_as_aliases(tmp_path):
 
     assert set(SCENES) <= set(SIM_SCENES) == set(A.SCENE_NAMES)
     assert set(SCENE_ALIASES.values()) <= set(SCENES)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# progress: on stderr for every long command, also with --json (stdout stays one JSON object), off with --quiet
+# ------------------------------------------------------------------------------------------------------------
+
+def test_bench_shows_its_phases_on_stderr_and_keeps_stdout_json(monkeypatch, capsys):
+    import echoguide.benchmarks as benchmarks
+
+    def fake(*, quick=False, progress=None):
+        progress("phase one")
+        progress("phase two")
+        return {"benchmark": "sim", "quick": quick}
+
+    monkeypatch.setitem(benchmarks.BENCHMARKS, "sim", fake)
+    rc, out, err = _run(["bench", "sim", "--json"], capsys)
+    assert rc == 0 and json.loads(out) == {"benchmark": "sim", "quick": False}
+    shown = [part for part in err.replace("\r", "\n").splitlines() if part.strip()]
+    assert "bench sim: 00:00 elapsed (about 15 s), phase one" in shown
+    assert shown[-1].startswith("bench sim: 00:0") and shown[-1].endswith("elapsed (about 15 s), phase two")
+    rc, out, err = _run(["bench", "sim", "--json", "--quick", "--quiet"], capsys)
+    assert rc == 0 and json.loads(out)["quick"] is True and err == ""
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_experiment_progress_goes_to_stderr_also_with_json(quiet, tmp_path, capsys):
+    rc, out, err = _run(["experiment", "bode", "--quick", "--json", "--out", str(tmp_path / "b"),
+                         *(["--quiet"] if quiet else [])], capsys)
+    assert rc == 0 and json.loads(out)["experiment"] == "bode"  # stdout: the JSON object only
+    if quiet:
+        assert err == ""
+    else:
+        assert re.search(r"bode: 100%[^\r\n]*16/16", err), err  # one step per frequency
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -58,6 +58,10 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{text} (default: {str(default).replace('%', '%%')})"
 
 
+class RawDescriptionHelpFormatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """:class:`HelpFormatter` that keeps the description's line breaks (a list, one item a line)."""
+
+
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with one-line errors in the user's terms and :class:`HelpFormatter`.
 

@@ -13,6 +13,7 @@ import json
 import logging
 import signal
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -464,15 +465,17 @@ def _json_default(v):
     raise TypeError(f"not JSON-serialisable: {type(v).__name__}")
 
 
-_BENCH_TIME: dict[str, str] = {}  # filled in below, once measured
+_BENCH_TIME = {  # wall clock of each full run on a 2-core machine (longer under load; --quick: a few seconds)
+    "sim": "about 15 s", "track": "about 70 s", "target": "about 25 s", "render": "about 35 s", "stream": "about 90 s",
+}
 
 _BENCH_HELP = {
     "sim": "simulator volumes/s at the thesis size and the modern preset, numba vs the numpy reference",
     "track": "instrument tracking speed and accuracy vs the thesis' exhaustive search and RANSAC, on the same "
-             "volumes (about 70 s; --quick: a few seconds)",
-    "target": "X-target tracking on the servo tank, with the instrument present",
+             "volumes, and accuracy on the physics validation set",
+    "target": "X-target tracking on the servo tank, with the instrument present and touching the target",
     "render": "stereo pairs per second at 640 x 480, numba vs the numpy reference",
-    "stream": "OpenIGTLink decode latency, sustained and maximum rate, fuzzing (about 90 s; --quick: a few seconds)",
+    "stream": "OpenIGTLink decode latency, sustained (60 s at 25 Hz) and maximum rate, fuzzing",
 }
 
 
@@ -657,9 +660,14 @@ def build_parser() -> cli_args.ArgumentParser:
     v.set_defaults(func=_cmd_validate)
 
     b = sub.add_parser("bench", help="run a benchmark and print one JSON object",
-                       description="Benchmarks (each times its baseline in the same run, on the same volumes): "
-                                   + "; ".join(f"{n}: {_BENCH_HELP.get(n, 'see echoguide.benchmarks')}"
-                                               for n in sorted(BENCHMARKS)) + ".")
+                       formatter_class=A.RawDescriptionHelpFormatter,
+                       description="Benchmarks, each timing its baseline in the same run, on the same volumes:\n"
+                                   + "".join(textwrap.fill(f"{n} ({_BENCH_TIME.get(n, 'time unknown')}): "
+                                                           f"{_BENCH_HELP.get(n, 'see echoguide.benchmarks')}", 88,
+                                                           initial_indent="  ", subsequent_indent="    ") + "\n"
+                                             for n in sorted(BENCHMARKS))
+                                   + "Times are for a 2-core machine (longer under load); --quick: a few seconds.\n"
+                                     "Progress goes to stderr (--quiet: none), the JSON to stdout.")
     b.add_argument("name", choices=sorted(BENCHMARKS), metavar="NAME",
                    help=f"one of {', '.join(sorted(BENCHMARKS))} (see above)")
     b.add_argument("--json", action="store_true", help="compact one-line JSON")

@@ -120,3 +120,29 @@ def save_shot(page, shots_dir, name, *, docs=False, full_page=False, locator="#v
     if docs:
         copy_to_docs(path, f"viewer-{name}.png")
     return path
+
+
+def inside(inner, outer, tol=0.5) -> bool:
+    """Whether box ``inner`` ({x, y, width, height}) lies inside box ``outer`` (within ``tol`` px)."""
+    return (inner["x"] >= outer["x"] - tol and inner["y"] >= outer["y"] - tol
+            and inner["x"] + inner["width"] <= outer["x"] + outer["width"] + tol
+            and inner["y"] + inner["height"] <= outer["y"] + outer["height"] + tol)
+
+
+def check_slices_whole(page, extent_mm, viewport) -> list:
+    """Assert that the three slice panels lie whole inside the slice canvas and the window, each showing its
+    slice's full extent (``extent_mm``: x, y, z of the volume) at one scale; returns the panels' boxes."""
+    import pytest
+
+    canvas = page.locator("#slices").bounding_box()
+    assert inside(canvas, viewport), (canvas, viewport)
+    rects = page.evaluate("window.echoguide.sliceRects()")
+    assert len(rects) == 3
+    for r in rects:
+        assert inside(r, canvas) and inside(r, viewport), (r, canvas)
+    scale = rects[0]["height"] / extent_mm[2]
+    for r, (u, v) in zip(rects, [(0, 2), (1, 2), (0, 1)]):
+        assert r["width"] == pytest.approx(extent_mm[u] * scale, abs=1.5)
+        assert r["height"] == pytest.approx(extent_mm[v] * scale, abs=1.5)
+    return rects
+

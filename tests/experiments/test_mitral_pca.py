@@ -140,3 +140,22 @@ def test_volumes_where_the_x_cannot_be_seen_are_counted_lost_and_left_out(tmp_pa
     data = json.loads((tmp_path / "mitral_pca.json").read_text())
     assert data["n_lost"] == 3 and data["tracked_positions_mm"][9] is None
     assert (tmp_path / "fig4_3_mitral_pca.png").stat().st_size > 1000
+
+
+def test_the_readmes_sentence_gives_what_the_command_gives(cli_run):
+    """README ("The simulator in one paragraph"): the figures `echoguide experiment mitral-pca` prints (seed 0),
+    to the digits the README quotes them."""
+    from pathlib import Path
+
+    _, s, _ = cli_run
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    text = " ".join(readme.split())
+    tracked = ", ".join(f"{v:.2f}" for v in s["eigenvalues_mm2"])
+    truth = ", ".join(f"{v:.2f}" for v in s["eigenvalues_truth_mm2"])
+    assert f"eigenvalues of {tracked} mm^2 (seed 0), against {truth} mm^2" in text, (tracked, truth)
+    assert f"its error is {s['tracking_rms_error_mm']:.2f} mm RMS" in text
+    assert f"PC1 explains {100 * s['pc1_explained']:.0f} % of the variance" in text
+    assert f"{s['pc1_rms_error_mm']:.2f} mm RMS ({s['pc1_max_error_mm']:.2f} mm at most)" in text
+    assert np.max(np.abs(np.array(s["eigenvalues_mm2"]) - s["eigenvalues_truth_mm2"])) < 0.05  # "under 0.05 mm^2"
+    ratio = np.array(s["eigenvalues_truth_mm2"]) / np.array([21.75, 5.49, 2.97])
+    assert np.all((ratio > 1.06) & (ratio < 1.11)), ratio  # "7-10 % above the thesis' figures"

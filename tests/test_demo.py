@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import threading
 
 import pytest
@@ -246,3 +247,18 @@ def test_a_run_that_keeps_up_is_not_flagged(monkeypatch, tmp_path):
                       report_dir=tmp_path / "rep", print_metrics=False)
     assert warnings == [] and m["degraded"] is False and m["degraded_reasons"] == []
     assert "kept up with real time" in (tmp_path / "rep" / "report.html").read_text()
+
+
+def test_demo_json_keeps_stdout_for_the_json_and_shows_the_live_lines_on_stderr(monkeypatch, capsys):
+    """Issue 22 item 8: progress (the live lines) on stderr with --json, stdout one JSON object; --quiet: none."""
+    import echoguide.demo as demo
+
+    monkeypatch.setattr(demo, "build_demo", lambda **kw: _StubLoop())
+    assert main(["demo", "--headless", "--duration", "2", "--json"]) == 0
+    out, err = capsys.readouterr()
+    m = json.loads(out)
+    assert m["frames"] > 0 and "degraded" in m
+    assert re.match(r"t +\d+\.\d s \| volumes +\d+ ", [ln for ln in err.splitlines() if ln.startswith("t ")][0])
+    assert main(["demo", "--headless", "--duration", "1", "--json", "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["frames"] > 0 and not [ln for ln in err.splitlines() if ln.startswith("t ")]

@@ -161,7 +161,8 @@ def _cmd_demo(args) -> int:
         m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,
                      seed=args.seed, predictor=args.predictor, imaging_delay_s=args.imaging_delay_ms / 1e3,
                      duration_s=args.duration, headless=args.headless, report_dir=args.report,
-                     print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process",
+                     print_metrics=not args.quiet, out=sys.stderr if args.json else None,
+                     tracker_process=args.trackers == "process",
                      simulator_process=args.simulator == "process",
                      status=None if args.quiet else _status_line("demo"),
                      warn=_status_line("demo", "warning: "))  # also with --quiet: the run is not what it should be

@@ -163,7 +163,7 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
              on_started=None, tracker_process: bool = True, simulator_process: bool = True,
-             until=None, status=None, warn=None, health_limits=None) -> dict:
+             until=None, status=None, warn=None, health_limits=None, out=None) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set, ``until`` holds or Ctrl-C; returns the final metrics.
 
     ``until(metrics) -> bool``: checked once a second on the live metrics (the dict the status line
@@ -176,7 +176,9 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
     ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
     ``on_started(url)``: called once the viewer serves (url None when headless).
     ``status(text)``: status lines for the waits (compiling the kernels on a first run, connecting to
-    or waiting for an OpenIGTLink sender); None: none.
+    or waiting for an OpenIGTLink sender); None: none. ``out``: where the viewer's URL, the live
+    lines (``print_metrics``) and the stop notice go (default: stdout; the CLI's ``--json`` sends them
+    to stderr, so that stdout holds the JSON object only).
 
     Real-time health (:mod:`echoguide.health`, limits ``health_limits``, default
     :class:`~echoguide.health.HealthLimits`): once a second the last seconds are judged
@@ -220,7 +222,7 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
         if hub is not None:
             server = WebServer(hub, host=host, port=port)
             server.start()
-            print(f"echoguide demo: viewer at {server.url}  (Ctrl-C to stop)", flush=True)
+            print(f"echoguide demo: viewer at {server.url}  (Ctrl-C to stop)", file=out, flush=True)
         if on_started is not None:
             on_started(None if server is None else server.url)
         loop.start()
@@ -247,8 +249,8 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
                     hinted = True
                     hint = _real_time_hint(m)
                     if hint:
-                        print(hint, flush=True)
-                print(_line(m, now - t0), flush=True)
+                        print(hint, file=out, flush=True)
+                print(_line(m, now - t0), file=out, flush=True)
             if loop.failed is not None:
                 raise RuntimeError(f"pipeline thread failed: {loop.failed!r}")
             if duration_s is not None and now - t0 >= duration_s - 1e-3:
@@ -256,7 +258,7 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
             if until is not None and until(m):
                 break
     except KeyboardInterrupt:
-        print("\nechoguide demo: stopping", flush=True)
+        print("\nechoguide demo: stopping", file=out, flush=True)
     finally:
         loop.stop()
         if server is not None:

@@ -297,7 +297,7 @@ def test_each_experiment_has_its_own_help(capsys):
         assert "--stroke-mm" not in text and "--predictor" not in text and "--out" in text, name
     assert "--quick" not in help_of("experiment", "mitral-pca") and "--seed" not in help_of("experiment", "bode")
     text = help_of("bench")
-    assert "track:" in text and "stream:" in text  # what each benchmark measures
+    assert "track (about 70 s): instrument tracking" in text and "stream (about 90 s):" in text  # what and how long
     assert "(default: 8)" in help_of("serve")
 
 

@@ -28,7 +28,7 @@ def test_headless_tank_demo_reports(tmp_path):
     def enough(m):  # registered, 40 volumes in, and tip errors counted (from demo.SETTLE_S on)
         return m["registered"] and m["frames"] >= 40 and m["tip_error_rms_mm_all"] is not None
 
-    m = run_demo(scene="tank", headless=True, duration_s=WAIT_S, until=enough, report_dir=tmp_path / "rep",
+    m = run_demo(scene="servo-tank", headless=True, duration_s=WAIT_S, until=enough, report_dir=tmp_path / "rep",
                  print_metrics=False)
     assert enough(m), m
     assert m["settle_s"] == 5.0  # README: the tip-error figures leave out the first 5 s

@@ -19,7 +19,7 @@ def live_demo():
 
     def run():
         try:
-            box["metrics"] = run_demo(scene="heart", port=0, stop_event=stop, print_metrics=False,
+            box["metrics"] = run_demo(scene="beating-heart", port=0, stop_event=stop, print_metrics=False,
                                       on_started=lambda url: (box.update(url=url), started.set()))
         except BaseException as exc:  # reported by the test, not lost in a thread
             box["error"] = exc

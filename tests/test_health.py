@@ -53,7 +53,7 @@ def test_control_overruns_as_a_fraction_of_the_steps():
     s = servo_samples(5, late_per_s=28.4)  # 142 late steps in 5 s
     h = assess(s[0], s[-1], rate_hz=RATE, control_hz=CONTROL)
     assert h.kinds == ("control loop",) and h.late_fraction == pytest.approx(142 / 5000)
-    assert "started 2.8 % of its steps late (limit 1 %)" in h.reasons[0]
+    assert "started 2.84 % of its steps late (limit 1 %)" in h.reasons[0]
     # no control loop (an outside sender): overruns are not judged
     assert not assess(s[0], s[-1], rate_hz=RATE, control_hz=None).degraded
 

@@ -206,7 +206,7 @@ def assess(start: LoopSample, end: LoopSample, *, rate_hz: float | None, control
         late = overruns / (span * float(control_hz))
         if late > limits.max_late_fraction:
             reasons.append(("control loop", f"the {control_hz / 1e3:g} kHz control loop started "
-                                            f"{100 * late:.1f} % of its steps late (limit "
+                                            f"{100 * late:.2f} % of its steps late (limit "
                                             f"{100 * limits.max_late_fraction:g} %)"))
     trips = _delta(start.watchdog_trips, end.watchdog_trips) or 0
     if trips > 0:

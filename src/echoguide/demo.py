@@ -240,6 +240,7 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
             last_frames, last_t = m["frames"], now
             change = health.update(_health_sample(loop, now - t0, m))
             m["degraded"] = bool(health.current is not None and health.current.degraded)
+            m["degraded_reasons"] = list(health.current.reasons) if m["degraded"] else []
             if change is not None and warn is not None:
                 warn(change)
             if hub is not None:

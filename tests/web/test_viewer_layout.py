@@ -184,3 +184,19 @@ def test_no_notice_with_a_hardware_renderer(hub_server, page, heart_volume):
     assert gpu["software"] is False and "NVIDIA" in gpu["renderer"]
     assert not page.locator("#gpu-notice").is_visible()
     assert not page.errors
+
+
+def test_readout_says_when_the_live_loop_is_below_real_time(hub_server, page, heart_volume):
+    """Issue 22 item 11 on screen: the demo's metrics carry ``degraded`` (echoguide.health); the readout says
+    "below real time", with the reasons as its tooltip, and says nothing once the run keeps up again."""
+    hub, server = hub_server
+    _publish_heart(hub, heart_volume)
+    reason = "6.0 volumes/s of the scanner's 25.0 (under 80 %: the loop is falling behind)"
+    hub.publish_metrics({"degraded": True, "degraded_reasons": [reason]})
+    page.goto(server.url)
+    page.wait_for_function("document.querySelector('#readout').textContent.startsWith('below real time')")
+    assert page.locator("#readout b.degraded").get_attribute("title") == reason
+    hub.publish_metrics({"degraded": False, "degraded_reasons": []})
+    page.wait_for_function("document.querySelector('#readout').textContent.startsWith('volumes')")
+    assert page.locator("#readout b.degraded").count() == 0
+    assert not page.errors

@@ -471,7 +471,11 @@ function updateReadout() {
   const st = app.status;
   const skipped = st && st.viewer ? st.viewer.skipped : null;
   const m = (st && st.metrics) || {};
-  $("#readout").innerHTML =
+  const esc = (t) => String(t).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
+  // the live loop's real-time health (echoguide.health): its reasons as the tooltip
+  const degraded = m.degraded === true
+    ? `<b class="degraded" title="${esc((m.degraded_reasons || []).join("; "))}">below real time</b> · ` : "";
+  $("#readout").innerHTML = degraded +
     `volumes <b>${f(rate(app.frameTimes), 1)}</b>/s · render <b>${f(rate(app.renderTimes), (rate(app.renderTimes) ?? 99) < 10 ? 1 : 0)}</b> fps · ` +
     `latency <b>${f(lat.length ? 1000 * lat[lat.length - 1] : null)}</b> ms (p50 ${f(1000 * pct(lat, 0.5))}, p95 ${f(1000 * pct(lat, 0.95))}) · ` +
     `frame ${app.lastFrameIndex ?? "–"} · skipped ${skipped ?? "–"}` +

@@ -5,6 +5,7 @@ stop every command with one line and exit status 130 / 143; status lines while w
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import signal
@@ -296,7 +297,7 @@ def test_each_experiment_has_its_own_help(capsys):
         assert "--stroke-mm" not in text and "--predictor" not in text and "--out" in text, name
     assert "--quick" not in help_of("experiment", "mitral-pca") and "--seed" not in help_of("experiment", "bode")
     text = help_of("bench")
-    assert "track:" in text and "stream:" in text  # what each benchmark measures
+    assert "track (about 70 s): instrument tracking" in text and "stream (about 90 s):" in text  # what and how long
     assert "(default: 8)" in help_of("serve")
 
 
@@ -343,6 +344,39 @@ def test_one_set_of_scene_names_with_the_old_spellings_as_aliases(tmp_path):
 
     assert set(SCENES) <= set(SIM_SCENES) == set(A.SCENE_NAMES)
     assert set(SCENE_ALIASES.values()) <= set(SCENES)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# progress: on stderr for every long command, also with --json (stdout stays one JSON object), off with --quiet
+# ------------------------------------------------------------------------------------------------------------
+
+def test_bench_shows_its_phases_on_stderr_and_keeps_stdout_json(monkeypatch, capsys):
+    import echoguide.benchmarks as benchmarks
+
+    def fake(*, quick=False, progress=None):
+        progress("phase one")
+        progress("phase two")
+        return {"benchmark": "sim", "quick": quick}
+
+    monkeypatch.setitem(benchmarks.BENCHMARKS, "sim", fake)
+    rc, out, err = _run(["bench", "sim", "--json"], capsys)
+    assert rc == 0 and json.loads(out) == {"benchmark": "sim", "quick": False}
+    shown = [part for part in err.replace("\r", "\n").splitlines() if part.strip()]
+    assert "bench sim: 00:00 elapsed (about 15 s), phase one" in shown
+    assert shown[-1].startswith("bench sim: 00:0") and shown[-1].endswith("elapsed (about 15 s), phase two")
+    rc, out, err = _run(["bench", "sim", "--json", "--quick", "--quiet"], capsys)
+    assert rc == 0 and json.loads(out)["quick"] is True and err == ""
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_experiment_progress_goes_to_stderr_also_with_json(quiet, tmp_path, capsys):
+    rc, out, err = _run(["experiment", "bode", "--quick", "--json", "--out", str(tmp_path / "b"),
+                         *(["--quiet"] if quiet else [])], capsys)
+    assert rc == 0 and json.loads(out)["experiment"] == "bode"  # stdout: the JSON object only
+    if quiet:
+        assert err == ""
+    else:
+        assert re.search(r"bode: 100%[^\r\n]*16/16", err), err  # one step per frequency
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -448,6 +482,73 @@ def test_an_interrupted_experiment_leaves_no_empty_folder_and_earlier_files_unch
         assert _listing(out) == ["servo.json"] and (out / "servo.json").read_text() == "an earlier run"
 
 
+def _recording(path: Path, n: int = 400) -> Path:
+    """A recording of ``n`` small random volumes (enough frames for a render to be interrupted midway)."""
+    import numpy as np
+
+    from echoguide import io
+    from echoguide.volume import Volume
+
+    rng = np.random.default_rng(0)
+    us_from_ijk = np.diag([0.5, 0.5, 0.5, 1.0])
+    io.write_sequence(path, [Volume(rng.integers(0, 255, (48, 32, 32), dtype=np.uint8), us_from_ijk,
+                                    timestamp_s=0.04 * k, frame_index=k) for k in range(n)])
+    return path
+
+
+# each long command: its arguments, its progress bar's name and the pattern that shows the work under way, an
+# earlier run's file in its output folder that the interrupted run (let into the folder by --force) must leave
+# as it was, and what it prints on stdout before the work starts
+LONG_COMMANDS = {
+    "bench": (["bench", "sim"], "bench sim:", r"bench sim: \d\d:\d\d elapsed", None, ""),
+    "demo --offline": (["demo", "--offline", "--seconds", "60", "--out", "{out}", "--force"], "simulating beating-heart:",
+                       r"simulating beating-heart:[^\r\n]*\b[1-9]\d*/1500", "demo.seq.nrrd",
+                       "echoguide demo: simulating 60 s of a beating heart at 60 bpm (1500 volumes of 128x48x204 voxels)"),
+    "render": (["render", "{rec}", "--width", "320", "--height", "240", "--out", "{out}", "--force"], "rendering mono:",
+               r"rendering mono:[^\r\n]*\b[1-9]\d*/400", "notes.txt", ""),
+    "validate": (["validate", "{physics}", "--out", "{out}", "--force"], "validate:", r"validate:[^\r\n]*\b[1-9]\d*/",
+                 "validate.json", ""),
+    "experiment tank": (["experiment", "tank", "--quick", "--out", "{out}", "--force"], "tank:",
+                        r"tank:[^\r\n]*\b[1-9]\d*/", "tank.json", ""),
+    "experiment bode": (["experiment", "bode", "--out", "{out}", "--force"], "bode:", r"bode:[^\r\n]*\b[1-9]\d*/40",
+                        "bode.json", ""),
+    "experiment mitral-pca": (["experiment", "mitral-pca", "--out", "{out}", "--force"], "mitral-pca:",
+                              r"mitral-pca:[^\r\n]*\b[1-9]\d*/", "mitral_pca.json", ""),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(LONG_COMMANDS))
+def test_ctrl_c_stops_each_long_command_with_one_line_and_leaves_earlier_output_unchanged(name, tmp_path):
+    """Issue 22: Ctrl-C on each long command: exit status 130, one line, no traceback, nothing on stdout
+    past what it printed before its work (no half-written JSON), and an earlier run's file in its output
+    folder unchanged. (simulate and experiment servo: the tests above; the live demo: the one below.)"""
+    from echoguide.benchmarks import physics_set_folder
+
+    argv, bar, started, keep, printed = LONG_COMMANDS[name]
+    out = tmp_path / "out"
+    out.mkdir()
+    if keep is not None:
+        (out / keep).write_text("an earlier run")
+    rec = _recording(tmp_path / "rec.seq.nrrd") if "{rec}" in argv else None
+    argv = [a.replace("{out}", str(out)).replace("{rec}", str(rec)).replace("{physics}", str(physics_set_folder()))
+            for a in argv]
+    proc, stdout, stderr = _start(*argv)
+    try:
+        stderr.wait_for(started)  # its progress line: the work is under way
+    except BaseException:
+        proc.kill()
+        raise
+    assert _stop(proc, signal.SIGINT) == 130
+    err = stderr.finish()
+    prefix = "echoguide " + " ".join(argv[:2] if argv[0] == "experiment" else argv[:1])
+    assert "Traceback" not in err and "leaked" not in err, err
+    assert _other_lines(err, bar) == [f"{prefix}: interrupted (Ctrl-C)"], err
+    assert stdout.finish().strip() == printed
+    if keep is not None:
+        assert (out / keep).read_text() == "an earlier run"
+
+
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_demo_stops_on_sigterm_and_frees_its_shared_memory(tmp_path):
@@ -510,6 +611,43 @@ def test_record_says_it_is_waiting_for_a_sender_and_who_connected(tmp_path):
             stderr.wait_for(r"echoguide record: sender connected from 127\.0\.0\.1:\d+")
         finally:
             client.close()
+    except BaseException:
+        proc.kill()
+        raise
+    assert _stop(proc, signal.SIGTERM) == 143
+    assert "Traceback" not in stderr.finish()
+
+
+@pytest.mark.realtime
+def test_serve_says_where_it_listens_and_who_connects_and_leaves():
+    from echoguide.stream.transport import IgtlClient
+
+    proc, stdout, stderr = _start("serve", "--port", "0")
+    try:
+        port = int(stdout.wait_for(r"echoguide serve: listening on 127\.0\.0\.1:(\d+)").group(1))
+        stderr.wait_for(rf"echoguide serve: waiting for a client on 127\.0\.0\.1:{port} \(OpenIGTLink\)\.\.\.")
+        client = IgtlClient("127.0.0.1", port, reconnect=False)
+        try:
+            assert client.wait_connected(WAIT_S)
+            peer = stderr.wait_for(r"echoguide serve: client connected from (127\.0\.0\.1:\d+)").group(1)
+        finally:
+            client.close()
+        stderr.wait_for(rf"echoguide serve: client {re.escape(peer)} disconnected; waiting for a client\.\.\.")
+    except BaseException:
+        proc.kill()
+        raise
+    assert _stop(proc, signal.SIGINT) == 130
+    assert "Traceback" not in stderr.finish()
+
+
+@pytest.mark.realtime
+def test_serve_says_it_is_connecting_to_a_sender_and_retrying():
+    port = _free_port()  # nothing listens there
+    proc, stdout, stderr = _start("serve", "--source", f"igtl://127.0.0.1:{port}", "--port", "0")
+    try:
+        stderr.wait_for(rf"echoguide serve: connecting to 127\.0\.0\.1:{port} \(OpenIGTLink\)\.\.\.")
+        stderr.wait_for(rf"echoguide serve: connecting to 127\.0\.0\.1:{port}\.\.\. no answer yet \(\d+ attempts?\), "
+                        "retrying")
     except BaseException:
         proc.kill()
         raise

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import logging
 import sys
+import threading
+import time
 
 from echoguide import _cli_args as cli_args
 from echoguide.stream.codec import DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT
@@ -31,6 +34,51 @@ def _logging(quiet: bool) -> None:
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+class _ServeStatus:
+    """Status lines for ``serve`` on stderr (waiting for a client, who connected or left, connecting out),
+    read from the server's public state a few times a second by a thread of its own."""
+
+    def __init__(self, server, status, *, interval_s: float = 0.2, retry_line_s: float = 2.0):
+        self.server, self.status = server, status
+        self.interval_s, self.retry_line_s = interval_s, retry_line_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="serve-status", daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _run(self) -> None:
+        ep, status = self.server.endpoint, self.status
+        where = f"{ep.host}:{ep.port}"
+        if self.server.mode == "connect":
+            status(f"connecting to {where} (OpenIGTLink)...")
+        else:
+            status(f"waiting for a client on {where} (OpenIGTLink)...")
+        peers: set = set()
+        failed, last_line = 0, float("-inf")
+        while not self._stop.wait(self.interval_s):
+            now_peers = {c.peer for c in ep.connections}
+            for peer in sorted(now_peers - peers):
+                status(f"connected to {where}" if self.server.mode == "connect" else f"client connected from {peer}")
+            for peer in sorted(peers - now_peers):
+                if self.server.mode == "connect":
+                    status(f"connection to {where} closed; reconnecting...")
+                else:
+                    status(f"client {peer} disconnected" + ("" if now_peers else "; waiting for a client..."))
+            peers = now_peers
+            attempts = getattr(ep, "failed_attempts", 0)
+            if attempts > failed and not peers and time.monotonic() - last_line >= self.retry_line_s:
+                last_line = time.monotonic()
+                status(f"connecting to {where}... no answer yet ({attempts} attempt{'s' if attempts > 1 else ''}), "
+                       "retrying")
+            failed = attempts
+
+
 def _cmd_serve(args) -> int:
     from echoguide.stream.serve import TrackingServer
 
@@ -47,7 +95,11 @@ def _cmd_serve(args) -> int:
         if server.mode == "playback":
             playing = f", playing {args.source}" + (" once a client is connected" if args.wait_client else "")
         print(f"echoguide serve: listening on {server.host}:{server.port}{playing}", flush=True)
-    stats = server.run(max_volumes=args.max_volumes, duration_s=args.seconds)
+    def status(text: str) -> None:
+        print(f"echoguide serve: {text}", file=sys.stderr, flush=True)
+
+    with contextlib.nullcontext() if args.quiet else _ServeStatus(server, status):
+        stats = server.run(max_volumes=args.max_volumes, duration_s=args.seconds)
     result = stats.as_dict()
     print(json.dumps(result) if args.json else "echoguide serve: " + json.dumps(result, indent=2), flush=True)
     return 0
@@ -71,8 +123,13 @@ def _cmd_record(args) -> int:
     if args.frames is None and args.seconds is None:
         status("recording until Ctrl-C")
     shown = [0]
+    seen = {"dropped": 0, "t": None, "busy_s": 0.0}  # the source's count while recording, the longest busy spell
 
     def progress(n):
+        now, dropped = time.monotonic(), int(getattr(source, "dropped", 0))
+        if dropped > seen["dropped"] and seen["t"] is not None:  # replaced while this volume was being handled
+            seen["busy_s"] = max(seen["busy_s"], now - seen["t"])
+        seen["dropped"], seen["t"] = dropped, now
         if not args.quiet and n % 25 == 0:
             shown[0] = n
             print(f"\r  {n} volumes", end="", file=sys.stderr, flush=True)
@@ -99,9 +156,42 @@ def _cmd_record(args) -> int:
             status("stopped before any volume was received; nothing written")
             return 0  # the exit status says how it was stopped (echoguide.cli.main)
         raise ValueError("no volume was received; nothing written")
-    print(json.dumps(result) if args.json else f"echoguide record: {result['frames']} volumes -> {result['path']} "
-          f"(skipped {result['skipped']}, dropped {result['dropped']}, {result['seconds']} s)", flush=True)
+    # the source keeps receiving while the file is finished: those volumes came after the recording stopped
+    result["arrived_after_stop"] = max(0, int(result["dropped"]) - seen["dropped"])
+    result["dropped"] = seen["dropped"]
+    rate = getattr(source, "measured_rate_hz", None)
+    result["dropped_reason"] = drop_reason(seen["dropped"], busy_s=seen["busy_s"],
+                                           interval_s=None if not rate else 1.0 / rate, track=args.track)
+    result["skipped_reason"] = SKIPPED_REASON if result["skipped"] else None
+    if args.json:
+        print(json.dumps(result), flush=True)
+    else:
+        def count(n, reason):
+            return f"{n}" + (f" ({reason})" if n else "")
+
+        print(f"echoguide record: {result['frames']} volumes -> {result['path']} in {result['seconds']} s; "
+              f"skipped {count(result['skipped'], SKIPPED_REASON)}, dropped "
+              f"{count(result['dropped'], result['dropped_reason'])}", flush=True)
     return 0
+
+
+SKIPPED_REASON = "their geometry differs from the first volume's; a sequence file holds one geometry"
+
+
+def drop_reason(dropped: int, *, busy_s: float, interval_s: float | None, track: bool) -> str | None:
+    """Why ``record`` dropped volumes, in the user's terms (None: none dropped).
+
+    The source hands the recorder the newest volume only: a volume is dropped when a newer one arrives
+    before the recorder has taken it, i.e. while the recorder is still busy with the previous one
+    (``busy_s``: its longest such spell; ``interval_s``: the sender's interval between volumes).
+    """
+    if not dropped:
+        return None
+    work = "tracking and writing" if track else "writing"
+    every = "" if interval_s is None else f", while volumes came every {1e3 * interval_s:.0f} ms"
+    busy = f" up to {1e3 * busy_s:.0f} ms" if busy_s > 0 else ""
+    cause = "tracking is slower than the stream" if track else "the disk or the CPU was slower than the stream"
+    return (f"{cause}: {work} one volume took{busy}{every}, and only the newest volume is kept")
 
 
 def add_commands(subparsers) -> None:
@@ -142,7 +232,7 @@ def add_commands(subparsers) -> None:
     s.add_argument("--loop", action="store_true", help="playback: start over at the end instead of exiting")
     cli_args.add_instrument_option(s)
     s.add_argument("--json", action="store_true", help="print the final statistics as one JSON line")
-    s.add_argument("--quiet", action="store_true", help="log warnings only")
+    s.add_argument("--quiet", action="store_true", help="no status lines; log warnings only")
     s.set_defaults(func=_cmd_serve)
 
     r = subparsers.add_parser("record", help="record a live OpenIGTLink stream to FILE.seq.nrrd + JSON sidecar",

@@ -153,8 +153,8 @@ def _cmd_demo(args) -> int:
     if not args.headless and args.port != 0:
         cli_args.check_listen_address(args.host, args.port)  # before the kernels compile
     from echoguide.demo import run_demo
-    from echoguide.scanner_process import ScannerProcessError
-    from echoguide.tracker_process import TrackerProcessError
+    from echoguide.runtime.scanner_process import ScannerProcessError
+    from echoguide.runtime.tracker_process import TrackerProcessError
 
     try:
         m = run_demo(scene=args.scene, source=args.source, host=args.host, port=args.port, bpm=args.bpm,

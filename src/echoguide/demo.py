@@ -1,23 +1,24 @@
 """``echoguide demo``: the closed loop in real time on the built-in simulator, shown in the browser viewer.
 
 The default scene is the simulated beating heart
-(:func:`echoguide.pipeline.servo_heart_rig`): the probe on the apex, the
+(:func:`echoguide.sim.rigs.servo_heart_rig`): the probe on the apex, the
 mitral annulus moving with the human valve motion, the X fiducial on the
 annuloplasty ring, and a robot-held anchor driver entering through the
 left-atrial wall that keeps its tip 5 mm from the fiducial.
 ``scene="servo-tank"`` runs the thesis' chapter 4 tank instead
-(:func:`echoguide.pipeline.servo_tank_rig`); ``"heart"`` and ``"tank"`` are
+(:func:`echoguide.sim.rigs.servo_tank_rig`); ``"heart"`` and ``"tank"`` are
 the older spellings of the two.
 Volumes come at 25 Hz with the 30 ms imaging delay; both trackers run in
 their own threads, then the registration filter, the EKG-aided motion
 predictor with feed-forward and the 1 kHz controller driving the simulated
-robot (:class:`echoguide.pipeline.RealtimeServo`). The viewer
+robot (:class:`echoguide.runtime.servo_loop.RealtimeServo`, on the simulated
+devices of :func:`echoguide.runtime.simulated.simulated_devices`). The viewer
 (:mod:`echoguide.web`) shows the live volume in stereo with the tracked
 instrument, target and port.
 
 ``source="igtl://HOST:PORT"`` takes volumes from an OpenIGTLink sender
 instead: the trackers and the viewer run on them
-(:class:`echoguide.pipeline.RealtimeTracking`); no simulated robot is in
+(:class:`echoguide.runtime.tracking_loop.RealtimeTracking`); no simulated robot is in
 those images, so the loop is open.
 """
 
@@ -55,16 +56,18 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
     """The real-time servo of the demo (not started); kernels are compiled before it returns.
 
     ``tracker_process``: the trackers run in child processes
-    (:class:`~echoguide.tracker_process.TrackerProcess`, started and warmed up
+    (:class:`~echoguide.runtime.tracker_process.TrackerProcess`, started and warmed up
     with the loop), else in a thread (warmed up here). ``simulator_process``:
     the simulated scanner renders in a child process
-    (:class:`~echoguide.scanner_process.ScannerProcess`), else in the loop's
-    acquisition thread.
+    (:class:`~echoguide.runtime.scanner_process.ScannerProcess`, started here),
+    else in the loop's acquisition thread. The loop's ``stop()`` closes it.
     """
     from echoguide.experiments.servo import PREDICTOR_LEAD_S, THESIS_CAM_STROKE_MM, TIP_OFFSET_US_MM
-    from echoguide.pipeline import PipelineTiming, RealtimeServo, servo_heart_rig, servo_tank_rig
     from echoguide.robot.predict import make_predictor
     from echoguide.robot.servo import UltrasoundServo
+    from echoguide.runtime.servo_loop import RealtimeServo
+    from echoguide.runtime.simulated import simulated_devices
+    from echoguide.sim.rigs import servo_heart_rig, servo_tank_rig
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
 
@@ -77,17 +80,23 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
     else:
         raise ValueError(f"unknown scene {scene!r}; choose from {', '.join(SCENES)} (or {', '.join(SCENE_ALIASES)})")
     rig = rig_factory()
+    devices = simulated_devices(rig, imaging_delay_s=imaging_delay_s,
+                                rig_factory=rig_factory if simulator_process else None)
     pred = None if predictor == "none" else make_predictor(predictor)
-    servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
+    servo = UltrasoundServo(devices.robot.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
                             lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
     itrack = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument))
     ttrack = TargetTracker()
-    if not tracker_process:  # the tracker processes warm up their own copies
-        _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
-    return RealtimeServo(rig, servo=servo, instrument_tracker=itrack, target_tracker=ttrack,
-                         timing=PipelineTiming(imaging_delay_s=imaging_delay_s), on_volume=on_volume,
-                         on_state=on_state, tracker_process=tracker_process,
-                         rig_factory=rig_factory if simulator_process else None)
+    try:
+        first = devices.source.prepare()  # starts the scanner process (simulator_process)
+        if not tracker_process:  # the tracker processes warm up their own copies
+            _warm_up(itrack, ttrack, first)
+    except BaseException:
+        devices.source.close()
+        raise
+    return RealtimeServo(devices.source, devices.robot, devices.ekg, servo=servo, instrument_tracker=itrack,
+                         target_tracker=ttrack, monitor=devices.monitor, on_volume=on_volume, on_state=on_state,
+                         tracker_process=tracker_process, warm_up=first)
 
 
 def kernels_cached() -> bool:
@@ -119,7 +128,7 @@ def _warm_up(itrack, ttrack, volume) -> None:
 
 
 def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True, status=None):
-    from echoguide.pipeline import RealtimeTracking
+    from echoguide.runtime.tracking_loop import RealtimeTracking
     from echoguide.sim import Instrument
     from echoguide.stream.sources import connection_status, open_source, waiting_line
     from echoguide.track import InstrumentModel, InstrumentTracker

@@ -1,8 +1,8 @@
 """HTML report of a live run (``echoguide demo --headless --report DIR``): plots and tables in one file.
 
 :func:`write_run_report` takes a run's final metrics (the dict
-:meth:`echoguide.pipeline.RealtimeServo.metrics` returns) and its logs
-(:meth:`~echoguide.pipeline.RealtimeServo.traces`) and writes, atomically:
+:meth:`echoguide.runtime.servo_loop.RealtimeServo.metrics` returns) and its logs
+(:meth:`~echoguide.runtime.servo_loop.RealtimeServo.traces`) and writes, atomically:
 
 ``report.html``
     Self-contained (plots embedded as PNG data URIs): the settings, the

@@ -7,7 +7,7 @@ import pytest
 
 from echoguide import geometry
 from echoguide.robot import registration_sample
-from echoguide.robot.kinematics import PortKinematics
+from echoguide.devices.port_kinematics import PortKinematics, load_port_calibration, save_port_calibration
 
 KIN = PortKinematics(np.array([10.0, -20.0, 30.0]), 150.0, 0.7)
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from echoguide.robot import PDController, SimulatedPhantom, TargetCommand, wrist_target_mm
-from echoguide.robot.response import closed_loop_response
+from echoguide.experiments.response import closed_loop_response
+from echoguide.robot import PDController, TargetCommand, wrist_target_mm
+from echoguide.sim.robot import SimulatedPhantom
 
 
 def test_port_kinematics_eq_4_14():

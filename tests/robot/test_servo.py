@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from echoguide import geometry
-from echoguide.robot import SimulatedPhantom
-from echoguide.robot.kinematics import PortKinematics
+from echoguide.devices.port_kinematics import PortKinematics
+from echoguide.sim.robot import SimulatedPhantom
 from echoguide.robot.servo import UltrasoundServo
 
 ROBOT_FROM_US = geometry.make_transform(geometry.axis_angle_to_rotation(np.array([0.0, 1.0, 1.0]), 0.5),

@@ -10,8 +10,8 @@ from multiprocessing import shared_memory
 import numpy as np
 import pytest
 
-from echoguide.pipeline import servo_tank_rig
-from echoguide.scanner_process import ScannerProcess, ScannerProcessError, rig_fingerprint
+from echoguide.sim.rigs import servo_tank_rig
+from echoguide.runtime.scanner_process import ScannerProcess, ScannerProcessError, rig_fingerprint
 from echoguide.sim import FrameTruth, SimulatedVolume
 from echoguide.volume import Volume
 

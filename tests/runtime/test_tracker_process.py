@@ -9,7 +9,7 @@ from multiprocessing import shared_memory
 import numpy as np
 import pytest
 
-from echoguide.tracker_process import TrackerProcess, TrackerProcessError, _current_cpu
+from echoguide.runtime.tracker_process import TrackerProcess, TrackerProcessError, _current_cpu
 from echoguide.volume import Volume
 
 HANG_S = 60.0  # without the reply timeout, a call would return (with no error) only after this
@@ -147,7 +147,7 @@ def test_bad_arguments():
 
 
 def test_real_trackers_give_the_same_poses_in_the_child():
-    from echoguide.pipeline import servo_heart_rig
+    from echoguide.sim.rigs import servo_heart_rig
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
 

@@ -1,7 +1,7 @@
 """Instrument tracking inside the closed-loop heart servo (the live demo's scene), replayed in simulated time.
 
 The robot holds the anchor driver's tip 5 mm from the X on the beating mitral annulus
-(:func:`echoguide.pipeline.servo_heart_rig`, EKG-aided predictor as in ``echoguide demo``): the
+(:func:`echoguide.sim.rigs.servo_heart_rig`, EKG-aided predictor as in ``echoguide demo``): the
 shaft pivots about its port in the atrial wall, moves up to ~5 mm and ~10 degrees between volumes
 at 25 Hz (twice that when the tracker sees only every second volume, as the real-time demo does
 when it falls behind), slides up to ~6 mm along itself, leaves the field's far edge at the deep

@@ -2,7 +2,7 @@
 
 Scenarios of the live demo (25 volumes/s, the valve moving 10-15 mm per beat): the scene's drifting
 instrument, and the instrument held with its tip 5 mm from the X on the atrial side, its shaft leaving
-through the atrium at 45 degrees (as ``echoguide.pipeline.servo_heart_rig`` holds it). Ground truth
+through the atrium at 45 degrees (as ``echoguide.sim.rigs.servo_heart_rig`` holds it). Ground truth
 from the simulator; the instrument pose given to the target tracker is the instrument tracker's.
 
 Tolerances (the demo's requirements): after the first detection the target is found in >= 95 % of

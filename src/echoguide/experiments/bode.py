@@ -4,7 +4,7 @@ A frequency sweep drives the wrist target with a 0.5 mm sinusoid along one
 axis (small enough that no force limit is reached, so the loop is linear),
 runs the 1 kHz loop past its transient and fits a sine to the wrist's true
 position: gain (dB) and phase (degrees) per frequency
-(:func:`echoguide.robot.response.closed_loop_response`). Reported: the
+(:func:`echoguide.experiments.response.closed_loop_response`). Reported: the
 -3 dB frequency (thesis: 7 Hz), the resonant peak, and the equivalent
 response delay ``-phase / (360 f)`` between 0.5 and 15 Hz (thesis: 30-50 ms).
 
@@ -40,7 +40,7 @@ class BodeResult:
 
 def run_bode_experiment(out_dir, *, quick: bool = False, f_min_hz: float = 0.5, f_max_hz: float = 30.0) -> BodeResult:
     """Sweep ``f_min_hz``..``f_max_hz`` (log-spaced; 40 points, 16 with ``quick``) and write the outputs."""
-    from echoguide.robot.response import closed_loop_response
+    from echoguide.experiments.response import closed_loop_response
 
     if not (0 < f_min_hz < f_max_hz and math.isfinite(f_max_hz)):
         raise ValueError(f"need 0 < f_min_hz < f_max_hz, got {f_min_hz}, {f_max_hz}")

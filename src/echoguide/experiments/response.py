@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from echoguide.robot.control import PDController, TargetCommand
-from echoguide.robot.plant import SimulatedPhantom
+from echoguide.sim.robot import SimulatedPhantom
 
 __all__ = ["FrequencyResponse", "closed_loop_response"]
 

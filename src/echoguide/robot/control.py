@@ -21,20 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from echoguide.devices.port_kinematics import wrist_target_mm
+
 __all__ = ["wrist_target_mm", "TargetCommand", "ControlOutput", "PDController"]
-
-
-def wrist_target_mm(target_mm, port_mm, shaft_length_mm: float) -> np.ndarray:
-    """Eq. 4.14: the wrist position that puts the tip of a shaft through the port on the target."""
-    p = np.asarray(target_mm, dtype=float).reshape(3)
-    port = np.asarray(port_mm, dtype=float).reshape(3)
-    if not (math.isfinite(shaft_length_mm) and shaft_length_mm > 0):
-        raise ValueError(f"shaft_length_mm must be positive, got {shaft_length_mm}")
-    v = port - p
-    n = float(np.linalg.norm(v))
-    if n < 1e-9:
-        raise ValueError("target coincides with the port: the shaft direction is undefined")
-    return p + shaft_length_mm * v / n
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,9 @@
 the registration filter fed by instrument poses (Eq. 4.2), the newest target
 mapped into the robot frame (Eq. 4.13) with the desired tip-to-target offset,
 the port kinematics (Eq. 4.14) and the PD controller (Eq. 4.16). It has no
-threads, clocks or sockets: :mod:`echoguide.pipeline` calls it from its
-workers (in simulated or real time), so both modes run the same algorithm.
+threads, clocks or sockets: :mod:`echoguide.pipeline` (simulated time) and
+:mod:`echoguide.runtime.servo_loop` (real time) call it from their workers,
+so both modes run the same algorithm.
 
 An optional motion predictor (issue 6; ``update(t_s, position_mm)`` and
 ``predict(t_s)`` returning an object with ``position_mm``, ``velocity_mm_s``
@@ -31,8 +32,8 @@ import numpy as np
 
 from echoguide import geometry
 from echoguide.robot.control import ControlOutput, PDController, TargetCommand
-from echoguide.robot.kinematics import PortKinematics
-from echoguide.robot.plant import RobotState
+from echoguide.devices.port_kinematics import PortKinematics
+from echoguide.devices.robot import RobotState
 from echoguide.robot.registration import RegistrationEstimate, RegistrationFilter
 
 __all__ = ["ServoTarget", "UltrasoundServo"]

@@ -10,7 +10,7 @@ process. Measured in the demo on a 2-core VM (two A/B pairs of 20 s runs):
 late control steps 3,400-3,500 with the simulator in a thread, 2,500 with
 it here; the receive-to-pose latency did not change measurably, and the
 rare 50-190 ms control stalls seen in either layout remained (their cause
-is not known; see :class:`~echoguide.pipeline.RealtimeServo`).
+is not known; see :class:`~echoguide.runtime.servo_loop.RealtimeServo`).
 
 Protocol (one :class:`multiprocessing.connection.Connection`, spawn
 context). The child builds its own rig with ``rig_factory()`` (the same
@@ -19,7 +19,7 @@ renders one volume to load its kernels and answers ``("ready", shape,
 dtype, fingerprint)``; the parent creates a shared-memory block of that
 size and sends ``("shm", name)``. Each ``("render", t_s, frame_index,
 wrist_mm)`` poses the instrument for that true wrist position
-(:meth:`~echoguide.pipeline.ServoRig.placement_for_wrist`), renders the
+(:meth:`~echoguide.sim.rigs.ServoRig.placement_for_wrist`), renders the
 scene at ``t_s``, writes the voxels into the block and answers
 ``("volume", us_from_ijk, truth, wall_s, field_of_view)``; the parent copies the voxels
 out before it asks for the next volume. A render exception travels back as
@@ -37,7 +37,7 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from echoguide import _child_process as child
+from echoguide.runtime import _child_process as child
 from echoguide.volume import Volume
 
 __all__ = ["ScannerProcess", "ScannerProcessError", "rig_fingerprint"]
@@ -63,7 +63,7 @@ class ScannerProcess:
     Parameters
     ----------
     rig_factory : callable
-        Picklable, no arguments, returns a :class:`~echoguide.pipeline.ServoRig`
+        Picklable, no arguments, returns a :class:`~echoguide.sim.rigs.ServoRig`
         (e.g. ``functools.partial(servo_heart_rig, bpm=60.0, seed=0)``).
     nice : int
         The child lowers its CPU priority by this much (Linux; 0 to 19).

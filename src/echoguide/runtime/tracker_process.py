@@ -40,8 +40,8 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from echoguide import _child_process as child
-from echoguide import _scheduling as scheduling
+from echoguide.runtime import _child_process as child
+from echoguide.runtime import scheduling
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)

@@ -1,4 +1,11 @@
-"""Real-time 3D ultrasound simulator: probe geometry, image formation, scenes, motion, sources.
+"""Real-time 3D ultrasound simulator: probe geometry, image formation, scenes, motion, and the devices it simulates.
+
+It implements each device interface of :mod:`echoguide.devices`: a volume
+source (:class:`SimulatedSource`), a robot (:class:`SimulatedPhantom`, paced
+on the host clock by :class:`PacedRobot`) and an EKG (:class:`SimulatedEkg`);
+the servo rigs (:mod:`echoguide.sim.rigs`) put the robot-held instrument
+into a scene. It imports no tracker, robot controller, renderer, stream or
+runtime module.
 
 Quick start::
 
@@ -15,7 +22,10 @@ from echoguide.sim.probe import MODERN_PROBE, THESIS_PROBE, ProbeGeometry, probe
 from echoguide.sim.scenes import (SCENES, BeatingHeartScene, FrameTruth, Scene, ServoTankScene, SimulatedVolume,
                                   TankScene, TankTrial, make_scene, tank_protocol)
 from echoguide.sim.simulator import SceneFrame, Simulator, TissuePrimitive
-from echoguide.sim.source import SimulatedSource, SourceFrame, VolumeSource
+from echoguide.sim.ekg import SimulatedEkg
+from echoguide.sim.rigs import ServoRig, servo_heart_rig, servo_tank_rig
+from echoguide.sim.robot import PacedRobot, SimulatedPhantom
+from echoguide.sim.source import SimulatedSource
 
 __all__ = [
     "Acoustics", "CardiacRhythm", "contraction", "leaflet_opening", "CamProfile", "MitralMotion",
@@ -23,5 +33,6 @@ __all__ = [
     "MODERN_PROBE", "THESIS_PROBE", "ProbeGeometry", "probe_preset",
     "SCENES", "BeatingHeartScene", "FrameTruth", "Scene", "ServoTankScene", "SimulatedVolume", "TankScene",
     "TankTrial", "make_scene", "tank_protocol", "SceneFrame", "Simulator", "TissuePrimitive",
-    "SimulatedSource", "SourceFrame", "VolumeSource",
+    "SimulatedSource", "SimulatedEkg", "ServoRig", "servo_heart_rig", "servo_tank_rig", "PacedRobot",
+    "SimulatedPhantom",
 ]

@@ -1,51 +1,25 @@
-"""The robot interface and a simulated Phantom-like plant (thesis section 4.2).
+"""The simulated robot: a Phantom-like plant (thesis section 4.2) behind the :class:`~echoguide.devices.Robot` interface.
 
-A :class:`Robot` reports its wrist position and velocity in its base frame and
-accepts a wrist force. :class:`SimulatedPhantom` stands in for the thesis'
-Phantom: a Cartesian point mass with viscous damping per axis, force
+:class:`SimulatedPhantom` stands in for the thesis' Phantom: a Cartesian point mass with viscous damping per axis, force
 saturation and quantised encoders, integrated in fixed sub-steps. With the
 thesis' gains (kp = 0.22 N/mm, kd = 0.005 N/(mm/s)) and the default mass the
 closed loop is underdamped (zeta ~ 0.35) with its -3 dB point at 7 Hz, as in
-Fig. 4.4.
+Fig. 4.4. It steps in simulated time (:meth:`SimulatedPhantom.advance`);
+:class:`PacedRobot` drives it on the host clock for the real-time loop.
 """
 
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
-from dataclasses import dataclass
+import threading
+import time
 
 import numpy as np
 
-__all__ = ["RobotState", "Robot", "SimulatedPhantom"]
+from echoguide.devices.port_kinematics import PortKinematics
+from echoguide.devices.robot import Robot, RobotState
 
-
-@dataclass(frozen=True)
-class RobotState:
-    """Wrist position (mm) and velocity (mm/s) in the robot base frame at ``t_s``."""
-
-    t_s: float
-    wrist_mm: np.ndarray
-    velocity_mm_s: np.ndarray
-
-    @property
-    def robot_from_wrist(self) -> np.ndarray:
-        """4x4 wrist pose (translation only: the port sets the instrument's orientation)."""
-        m = np.eye(4)
-        m[:3, 3] = self.wrist_mm
-        return m
-
-
-class Robot(ABC):
-    """A force-controlled robot arm: read the wrist state, command a wrist force."""
-
-    @abstractmethod
-    def read(self) -> RobotState:
-        """Current wrist state (encoder readings)."""
-
-    @abstractmethod
-    def command_force(self, force_N: np.ndarray) -> None:
-        """Set the wrist force (N, robot base frame) until the next command."""
+__all__ = ["SimulatedPhantom", "PacedRobot"]
 
 
 class SimulatedPhantom(Robot):
@@ -155,3 +129,73 @@ class SimulatedPhantom(Robot):
         self._x_mm = np.array(x)
         self._v_mm_s = np.array(v)
         self._t_s += dt_s
+
+
+class PacedRobot(Robot):
+    """A :class:`SimulatedPhantom` in real time: the plant integrates the host clock's elapsed time.
+
+    Each :meth:`read` first advances the plant from where it was to now
+    (``time.perf_counter()``), holding the last commanded force over the
+    interval (a zero-order hold, as a real amplifier holds it), so the
+    plant's time is the host clock's since :meth:`start`; a
+    :meth:`command_force` applies from that reading on (the loop commands
+    tens of microseconds after it reads). The plant's command watchdog
+    therefore sees the real gaps between commands.
+
+    Parameters
+    ----------
+    plant : SimulatedPhantom
+    kinematics : PortKinematics, optional
+        The port calibration the loop is to use (a simulated rig's true one).
+
+    Notes
+    -----
+    :attr:`true_wrist_mm` is ground truth for the simulator's side channel
+    (the simulated scanner images the instrument there); the loop uses only
+    the :class:`~echoguide.devices.Robot` interface.
+    """
+
+    def __init__(self, plant: SimulatedPhantom, *, kinematics: PortKinematics | None = None) -> None:
+        if not isinstance(plant, SimulatedPhantom):
+            raise TypeError(f"plant must be a SimulatedPhantom, got {type(plant).__name__}")
+        self.plant = plant
+        self.kinematics = kinematics
+        self._lock = threading.Lock()
+        self._epoch_s: float | None = None
+
+    @property
+    def command_timeout_s(self) -> float | None:
+        return self.plant.command_timeout_s
+
+    @property
+    def watchdog_trips(self) -> int:
+        return self.plant.watchdog_trips
+
+    @property
+    def true_wrist_mm(self) -> np.ndarray:
+        """The plant's exact wrist position as of its last step (ground truth: simulator side channel)."""
+        with self._lock:
+            return self.plant.true_wrist_mm
+
+    def start(self, epoch_s: float) -> None:
+        """Plant time 0 is host-clock ``epoch_s``; the plant has not moved before it."""
+        with self._lock:
+            self._epoch_s = float(epoch_s)
+            self.plant._t_command_s = self.plant._t_s  # the watchdog counts from the start
+
+    def _advance_to_now(self) -> None:
+        if self._epoch_s is None:
+            raise RuntimeError("PacedRobot.start(epoch_s) was not called")
+        dt = (time.perf_counter() - self._epoch_s) - self.plant._t_s
+        if dt > 1e-7:
+            self.plant.advance(dt)
+
+    def read(self) -> RobotState:
+        with self._lock:
+            self._advance_to_now()
+            s = self.plant.read()
+            return RobotState(self._epoch_s + s.t_s, s.wrist_mm, s.velocity_mm_s)
+
+    def command_force(self, force_N) -> None:
+        with self._lock:
+            self.plant.command_force(force_N)

@@ -1,53 +1,23 @@
-"""Volume sources: an iterator of volumes at the probe's rate, each with its ground truth.
+"""The simulator as a volume source: volumes at the probe's rate, each with its ground truth.
 
-:class:`VolumeSource` is the interface every source implements (the
-simulator here; the recording and OpenIGTLink sources of later modules):
-iterate it to get :class:`SourceFrame` objects, in acquisition order, until
-the source is exhausted or closed.
+:class:`SimulatedSource` implements :class:`echoguide.devices.VolumeSource`
+(the interface, with the recording and OpenIGTLink sources of
+:mod:`echoguide.stream.sources` beside it): iterate it to get
+:class:`~echoguide.devices.SourceFrame` objects, in acquisition order, until
+it is exhausted or closed. The truth rides on ``SourceFrame.truth`` (a
+:class:`~echoguide.sim.FrameTruth`), the side channel.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from abc import ABC, abstractmethod
 from collections.abc import Iterator
-from dataclasses import dataclass
 
-from echoguide.sim.scenes import FrameTruth, Scene
-from echoguide.volume import Volume
+from echoguide.devices.volume_source import SourceFrame, VolumeSource
+from echoguide.sim.scenes import Scene
 
-__all__ = ["SourceFrame", "VolumeSource", "SimulatedSource"]
-
-
-@dataclass(frozen=True)
-class SourceFrame:
-    """One acquired volume; ``truth`` is None for sources without ground truth."""
-
-    volume: Volume
-    truth: FrameTruth | None = None
-
-
-class VolumeSource(ABC):
-    """A stream of volumes. Use as an iterator, ideally in a ``with`` block."""
-
-    @property
-    @abstractmethod
-    def rate_hz(self) -> float:
-        """Nominal volume rate."""
-
-    @abstractmethod
-    def __iter__(self) -> Iterator[SourceFrame]:
-        ...
-
-    def close(self) -> None:
-        """Release resources; iteration stops. Idempotent."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+__all__ = ["SimulatedSource"]
 
 
 class SimulatedSource(VolumeSource):
@@ -65,6 +35,8 @@ class SimulatedSource(VolumeSource):
         Pace the iteration with the wall clock (sleep until each volume's
         time is due); False yields as fast as volumes render (simulated time).
     """
+
+    waits_only = False  # it renders in the iterating thread
 
     def __init__(self, scene: Scene, *, n_frames: int | None = None, start_s: float = 0.0,
                  realtime: bool = False) -> None:
@@ -93,16 +65,20 @@ class SimulatedSource(VolumeSource):
         return self.n_frames
 
     def __iter__(self) -> Iterator[SourceFrame]:
-        t_wall0 = time.monotonic()
+        t_wall0 = time.perf_counter()
         n = 0
         while not self._closed and (self.n_frames is None or n < self.n_frames):
             t_s = self.time_of(n)
+            due = t_wall0 + n / self.rate_hz
             if self.realtime:
-                delay = t_wall0 + n / self.rate_hz - time.monotonic()
+                delay = due - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
             sim = self.scene.simulate(t_s, n)
-            yield SourceFrame(sim.volume, sim.truth)
+            if self.realtime:  # paced on the host clock: the volume depicts the instant it was due
+                yield SourceFrame(sim.volume, sim.truth, acquired_s=due, received_s=time.perf_counter())
+            else:
+                yield SourceFrame(sim.volume, sim.truth)
             n += 1
 
     def close(self) -> None:

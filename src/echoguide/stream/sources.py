@@ -28,7 +28,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from echoguide import io
-from echoguide.sim.source import SourceFrame, VolumeSource
+from echoguide.devices.volume_source import SourceFrame, VolumeSource
 from echoguide.stream.codec import DEFAULT_PORT, ImageMessage, TransformMessage, image_to_volume
 from echoguide.stream.transport import Connection, IgtlClient, IgtlServer, LatestSlot
 from echoguide.volume import Volume
@@ -181,7 +181,7 @@ class IgtlVolumeSource(VolumeSource):
 
     def __iter__(self) -> Iterator[SourceFrame]:
         for item in self.received_volumes():
-            yield SourceFrame(item.volume, None)
+            yield SourceFrame(item.volume, None, received_s=item.received_s)
 
     def wait_connected(self, timeout: float) -> bool:
         """Client mode: wait until connected. Server mode: wait until a sender connected."""

@@ -40,7 +40,7 @@ from collections.abc import Callable
 from echoguide.stream.codec import (DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT, Message, MessageReader, ProtocolError,
                                     encode_buffers)
 
-from echoguide.slots import LatestSlot  # noqa: F401  (re-exported: newest-value hand-off)
+from echoguide.runtime.slots import LatestSlot  # noqa: F401  (re-exported: newest-value hand-off)
 
 logger = logging.getLogger(__name__)
 

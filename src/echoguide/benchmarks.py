@@ -1033,6 +1033,6 @@ def bench_render(*, quick: bool = False) -> dict:
 
 BENCHMARKS["render"] = bench_render
 
-from echoguide.stream.bench import bench_stream  # noqa: E402
+from echoguide.stream_bench import bench_stream  # noqa: E402
 
 BENCHMARKS["stream"] = bench_stream

@@ -255,7 +255,7 @@ def test_cli_serve_playback_and_record_errors(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_bench_stream_quick_smoke():
-    from echoguide.stream.bench import bench_stream
+    from echoguide.stream_bench import bench_stream
 
     r = bench_stream(quick=True)
     assert r["benchmark"] == "stream" and r["sustained"]["received"] > 0 and r["sustained"]["lost"] == 0

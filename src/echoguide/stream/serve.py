@@ -114,10 +114,12 @@ class ServeStats:
 
 
 def _default_trackers():
-    from echoguide.sim import Instrument
+    from echoguide.markers import MarkerLayout
     from echoguide.track import InstrumentModel, InstrumentTracker, TargetTracker
 
-    return InstrumentTracker(InstrumentModel.from_instrument(Instrument.anchor_driver())), TargetTracker()
+    # the chapter 3 anchor driver (2.1 mm, the thesis' markers), described here, not taken from the simulator:
+    # stream/ never imports sim/ (issue 19 item 3 replaces this with the shipped instrument file)
+    return InstrumentTracker(InstrumentModel(diameter_mm=2.1, markers=MarkerLayout())), TargetTracker()
 
 
 _STREAMED = {"TRANSFORM": "TRANSFORM", "TDATA": "TRANSFORM", "STATUS": "STATUS", "IMAGE": "IMAGE"}

@@ -1,4 +1,4 @@
-"""Plumbing shared by the pipeline's child processes (trackers, simulated scanner).
+"""Plumbing shared by the runtime's child processes (trackers, simulated scanner).
 
 Spawned (never forked: the parent runs threads), one
 :class:`multiprocessing.connection.Connection` each. Every wait is bounded;

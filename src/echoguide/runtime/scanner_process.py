@@ -10,7 +10,7 @@ process. Measured in the demo on a 2-core VM (two A/B pairs of 20 s runs):
 late control steps 3,400-3,500 with the simulator in a thread, 2,500 with
 it here; the receive-to-pose latency did not change measurably, and the
 rare 50-190 ms control stalls seen in either layout remained (their cause
-is not known; see :class:`~echoguide.runtime.servo_loop.RealtimeServo`).
+is not known; see ``docs/runtime.md``).
 
 Protocol (one :class:`multiprocessing.connection.Connection`, spawn
 context). The child builds its own rig with ``rig_factory()`` (the same

@@ -1,4 +1,4 @@
-"""A newest-value hand-off between threads, shared by the pipeline and the stream transports.
+"""A newest-value hand-off between threads, shared by the runtime and the stream transports.
 
 Latest-value semantics (docs/ARCHITECTURE.md, "Real time"): a producer never blocks
 and nothing queues; a slow consumer gets the newest value and the ones it

@@ -158,7 +158,7 @@ def test_realtime_servo_and_simulated_devices_reject_bad_settings():
             loop(tracking_priority=bad, control_priority=control)
     with pytest.raises(TypeError, match="source must be a VolumeSource"):
         RealtimeServo(rig.scene, devices.robot, servo=servo, instrument_tracker=None, target_tracker=None)
-    with pytest.raises(TypeError, match="robot must be a Robot"):
+    with pytest.raises(TypeError, match="robot must be a Robot or a PositionRobot"):
         RealtimeServo(devices.source, rig, servo=servo, instrument_tracker=None, target_tracker=None)
 
 
@@ -300,3 +300,43 @@ def test_realtime_servo_runs_on_any_devices_with_their_clock_converted():
     res = tr["results"]  # acquired 30 ms before received, for every result
     np.testing.assert_allclose(res[:, 1] - res[:, 0], 0.03, atol=1e-6)
     assert tr["t_s"].size == 0  # no monitor, no truth trace
+
+
+def _wait(cond, what):
+    deadline = time.monotonic() + WAIT_S
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"not within {WAIT_S:g} s: {what}")
+
+
+@pytest.mark.realtime
+def test_a_silent_robot_stops_the_loop_and_its_watchdog_stops_the_arm():
+    """RealtimeServo on the bridge: the robot stops reporting, read() raises, the loop stops, the arm brakes."""
+    from echoguide.devices import PortKinematics, RobotLinkError
+    from echoguide.runtime.sim_robot_server import SimulatedRobotServer
+    from echoguide.stream.robot_bridge import IgtlRobot
+
+    server = SimulatedRobotServer(wrist0_mm=(0.0, 0.0, 0.0)).start()
+    kin = PortKinematics(np.array([0.0, 0.0, -100.0]), 150.0)
+    robot = IgtlRobot("127.0.0.1", server.port, kinematics=kin, stale_after_s=0.1)
+    rt = RealtimeServo(_ScriptedSource(Volume(np.zeros((8, 8, 8), np.uint8), np.eye(4))), robot,
+                       servo=UltrasoundServo(kin), instrument_tracker=_LostTracker(), target_tracker=_LostTracker(),
+                       parallel_trackers=False)
+    rt.start()
+    try:
+        # no target: the loop holds the wrist where it is, one set point per control step
+        _wait(lambda: server.log()["set_points"] > 100, "the loop's set points arriving")
+        server.mute(True)  # the robot's reports stall
+        _wait(lambda: rt.failed is not None, "the loop to stop on the silent robot")
+        assert isinstance(rt.failed, RobotLinkError)
+        log = _wait(lambda: (lambda g: g if g["braking"] and (g["brake_started_s"] or 0) > g["last_set_point_s"]
+                             else None)(server.log()), "the robot's watchdog braking")
+        assert 0.025 - 2e-4 <= log["brake_started_s"] - log["last_set_point_s"] <= 0.025 + 1e-9
+    finally:
+        rt.stop()
+        server.close()
+
+

@@ -6,7 +6,8 @@ contract (units, frames, timing) in its docstring:
 - :class:`~echoguide.devices.volume_source.VolumeSource`: volumes with their
   acquisition and arrival times (:class:`SourceFrame`).
 - :class:`~echoguide.devices.robot.Robot`: read the wrist state, command a
-  wrist force; its port geometry is a measured calibration
+  wrist force (or :class:`~echoguide.devices.robot.PositionRobot`: command a
+  wrist set point that the robot's own controller tracks); its port geometry is a measured calibration
   (:class:`~echoguide.devices.port_kinematics.PortKinematics`, loaded from a
   JSON file by :func:`~echoguide.devices.port_kinematics.load_port_calibration`).
 - :class:`~echoguide.devices.ekg.EkgSource`: the times of the patient's R-peaks.
@@ -32,8 +33,9 @@ and :mod:`echoguide.volume` only.
 
 from echoguide.devices.ekg import EkgSource
 from echoguide.devices.port_kinematics import PortKinematics, load_port_calibration, save_port_calibration
-from echoguide.devices.robot import Robot, RobotState
+from echoguide.devices.robot import PositionRobot, Robot, RobotLinkError, RobotState
 from echoguide.devices.volume_source import SourceFrame, VolumeSource
 
-__all__ = ["EkgSource", "PortKinematics", "load_port_calibration", "save_port_calibration", "Robot", "RobotState",
+__all__ = ["EkgSource", "PortKinematics", "load_port_calibration", "save_port_calibration", "PositionRobot", "Robot",
+           "RobotLinkError", "RobotState",
            "SourceFrame", "VolumeSource"]

@@ -15,7 +15,7 @@ import numpy as np
 
 from echoguide.devices.port_kinematics import PortKinematics
 
-__all__ = ["RobotState", "Robot"]
+__all__ = ["RobotState", "Robot", "PositionRobot", "RobotLinkError"]
 
 
 @dataclass(frozen=True)
@@ -73,3 +73,49 @@ class Robot(ABC):
 
     def start(self, epoch_s: float) -> None:
         """The loop's clock starts at host-clock ``epoch_s`` (s); default: nothing to do."""
+
+
+class RobotLinkError(RuntimeError):
+    """The robot cannot be read or commanded (its link is down or it stopped answering)."""
+
+
+class PositionRobot(ABC):
+    """A position-commanded robot arm: read the wrist state, command the wrist set point its controller tracks.
+
+    The variant of :class:`Robot` for arms with their own servo controller
+    (most surgical and research robots behind OpenIGTLink or ROS): the loop
+    sends where the wrist should be, the robot's controller gets it there.
+
+    Contract
+    --------
+    - Frames and units as for :class:`Robot` (mm, mm/s, robot base frame).
+    - :meth:`command_wrist` is called from the loop's control thread at its
+      rate (1 kHz) with the newest set point and never blocks (a link
+      sends the newest set point, replacing an unsent one).
+    - :meth:`read` returns the newest reading without waiting; it raises
+      :class:`RobotLinkError` when the robot has not reported for longer
+      than its link allows (the loop then stops, and the robot's own
+      watchdog, which must brake the wrist when set points stop arriving,
+      stops the arm).
+    - :meth:`start` as for :class:`Robot`; :meth:`close` releases the link.
+    """
+
+    kinematics: PortKinematics | None = None
+    """The port calibration, robot frame; None: not known here."""
+
+    watchdog_trips: int | None = None
+    """How often the robot's watchdog braked it (None: the robot does not say)."""
+
+    @abstractmethod
+    def read(self) -> RobotState:
+        """Current wrist state; raises :class:`RobotLinkError` when the robot has gone silent."""
+
+    @abstractmethod
+    def command_wrist(self, wrist_mm: np.ndarray, velocity_mm_s: np.ndarray | None = None) -> None:
+        """Set the wrist set point (mm) and its feed-forward velocity (mm/s), robot base frame."""
+
+    def start(self, epoch_s: float) -> None:
+        """The loop's clock starts at host-clock ``epoch_s`` (s); default: nothing to do."""
+
+    def close(self) -> None:
+        """Release the link. Idempotent."""

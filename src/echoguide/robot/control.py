@@ -43,11 +43,18 @@ class TargetCommand:
 
 @dataclass(frozen=True)
 class ControlOutput:
-    """The commanded force and why."""
+    """The commanded force and why; the wrist set point it servos toward (for a position-commanded robot).
+
+    ``wrist_goal_mm`` / ``wrist_goal_velocity_mm_s``: the (workspace-clamped)
+    wrist target, or the held point, and its feed-forward velocity (robot
+    frame); None where the caller built the output by hand.
+    """
 
     force_N: np.ndarray
     mode: str  # "tracking" | "hold"
     reason: str = ""
+    wrist_goal_mm: np.ndarray | None = None
+    wrist_goal_velocity_mm_s: np.ndarray | None = None
 
 
 class PDController:
@@ -119,4 +126,5 @@ class PDController:
         n = float(np.linalg.norm(f))
         if n > self.max_force_N:
             f = f * (self.max_force_N / n)
-        return ControlOutput(f, mode, reason)
+        v_out = np.zeros(3) if np.isscalar(v_goal) else np.asarray(v_goal, dtype=float)
+        return ControlOutput(f, mode, reason, np.asarray(goal, dtype=float).copy(), v_out)

@@ -27,7 +27,7 @@ import numpy as np
 
 from echoguide import geometry
 from echoguide.devices.ekg import EkgSource
-from echoguide.devices.robot import Robot
+from echoguide.devices.robot import PositionRobot, Robot
 from echoguide.devices.volume_source import VolumeSource
 from echoguide.robot.servo import UltrasoundServo
 from echoguide.runtime import scheduling
@@ -67,8 +67,12 @@ class RealtimeServo(ThreadedLoop):
     ----------
     source : VolumeSource
         Volumes of the instrument and the target (us frame).
-    robot : Robot
-        The arm holding the instrument; ``servo.kinematics`` is its port calibration.
+    robot : Robot or PositionRobot
+        The arm holding the instrument; ``servo.kinematics`` is its port
+        calibration. A :class:`~echoguide.devices.Robot` gets the PD
+        controller's wrist force; a :class:`~echoguide.devices.PositionRobot`
+        the wrist set point that force servos toward (its own controller
+        tracks it).
     ekg : EkgSource or None
         R-peaks for the motion predictor (None: none).
     servo : UltrasoundServo
@@ -132,10 +136,11 @@ class RealtimeServo(ThreadedLoop):
       encoder reading at its volume's acquisition), stamped ``published``.
     - Control thread (``echoguide-control``): every ``1 / control_hz`` s it
       polls the EKG, reads the robot, asks the servo for the force and
-      commands it, all under one lock that the tracking workers take only
-      for their short servo calls. A late step is counted
-      (``control_overruns``); more than 50 ms behind, the schedule restarts
-      from now. On :meth:`stop` it commands zero force.
+      commands it (a force, or a position robot's wrist set point), all
+      under one lock that the tracking workers take only for their short
+      servo calls. A late step is counted (``control_overruns``); more than
+      50 ms behind, the schedule restarts from now. On :meth:`stop` it
+      commands zero force (a position robot: to stay at its last reading).
     - The loop reads no ground truth: ``SourceFrame.truth`` goes to
       ``on_volume`` unread; the monitor only receives.
     - :meth:`start` moves every object alive to the garbage collector's
@@ -155,8 +160,8 @@ class RealtimeServo(ThreadedLoop):
                  control_priority: int = 10, tracking_priority: int = 5) -> None:
         if not isinstance(source, VolumeSource):
             raise TypeError(f"source must be a VolumeSource, got {type(source).__name__}")
-        if not isinstance(robot, Robot):
-            raise TypeError(f"robot must be a Robot, got {type(robot).__name__}")
+        if not isinstance(robot, (Robot, PositionRobot)):
+            raise TypeError(f"robot must be a Robot or a PositionRobot, got {type(robot).__name__}")
         if ekg is not None and not isinstance(ekg, EkgSource):
             raise TypeError(f"ekg must be an EkgSource or None, got {type(ekg).__name__}")
         if not isinstance(servo, UltrasoundServo):
@@ -170,6 +175,7 @@ class RealtimeServo(ThreadedLoop):
                              f"(got {tracking_priority!r}, control_priority {control_priority})")
         self.source = source
         self.robot = robot
+        self._position_robot = isinstance(robot, PositionRobot)
         self.ekg = ekg
         self.servo = servo
         self.instrument_tracker = instrument_tracker
@@ -240,6 +246,8 @@ class RealtimeServo(ThreadedLoop):
         self._close_tracker_process()
         if self.ekg is not None:
             self.ekg.close()
+        if self._position_robot:
+            self.robot.close()
 
     def _wrist_at(self, t_s: float) -> np.ndarray:
         with self._lock:
@@ -336,7 +344,7 @@ class RealtimeServo(ThreadedLoop):
         next_t = self.now()
         last = next_t
         k = 0
-        monitor, ekg, epoch = self.monitor, self.ekg, self._epoch_s
+        monitor, ekg, epoch, position = self.monitor, self.ekg, self._epoch_s, self._position_robot
         while not self._stop.is_set():
             next_t += dt
             wait = next_t - self.now()
@@ -359,7 +367,10 @@ class RealtimeServo(ThreadedLoop):
                     self.servo.observe_r_peak(p - epoch)
                 state = self.robot.read()
                 out = self.servo.command(t, state)
-                self.robot.command_force(out.force_N)
+                if position:
+                    self.robot.command_wrist(out.wrist_goal_mm, out.wrist_goal_velocity_mm_s)
+                else:
+                    self.robot.command_force(out.force_N)
                 self._state = state
                 i = self._hist_i % self._hist_t.size
                 self._hist_t[i] = t
@@ -368,8 +379,11 @@ class RealtimeServo(ThreadedLoop):
             k += 1
             if monitor is not None and k % 10 == 0:
                 monitor.on_control(t, state)
-        with self._lock:  # stopping: no force left on the robot
-            self.robot.command_force(np.zeros(3))
+        with self._lock:  # stopping: no force left on the robot (a position robot stays where it is)
+            if not position:
+                self.robot.command_force(np.zeros(3))
+            elif self._state is not None:
+                self.robot.command_wrist(self._state.wrist_mm, np.zeros(3))
 
     def metrics(self, *, window_s: float = 5.0, settle_s: float = 0.0) -> dict:
         """Snapshot of the run so far.

@@ -59,6 +59,9 @@ class SimulatedPhantom(Robot):
         """How many times the command watchdog took over (counted once per silent interval)."""
         self._t_command_s = 0.0
         self._tripped = False
+        self._braking = False
+        self.brake_started_s: float | None = None
+        """Plant time at which the newest brake (watchdog or :meth:`brake`) took over; None: never."""
         self.mass_kg = float(mass_kg)
         self.damping = float(damping_N_s_per_m)
         self.max_force_N = float(max_force_N)
@@ -92,6 +95,17 @@ class SimulatedPhantom(Robot):
         self._force = np.clip(f, -self.max_force_N, self.max_force_N)
         self._t_command_s = self._t_s
         self._tripped = False
+        self._braking = False
+
+    def brake(self) -> None:
+        """Brake the wrist to rest from now until the next :meth:`command_force` (the watchdog's brake).
+
+        A velocity-opposing force within the saturation, that never reverses
+        the motion (what a robot controller does when its commands stop).
+        """
+        if not self._braking:
+            self.brake_started_s = self._t_s
+        self._braking = True
 
     def advance(self, dt_s: float) -> None:
         """Integrate the plant over ``dt_s`` (semi-implicit Euler in ``substeps`` steps).
@@ -102,14 +116,15 @@ class SimulatedPhantom(Robot):
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be positive, got {dt_s}")
         h = dt_s / self.substeps
-        n_commanded = self.substeps
-        if self.command_timeout_s is not None:
+        n_commanded = 0 if self._braking else self.substeps
+        if self.command_timeout_s is not None and not self._braking:
             left = self._t_command_s + self.command_timeout_s - self._t_s
             if left < dt_s:
                 n_commanded = max(0, min(self.substeps, int(left / h)))
                 if not self._tripped:
                     self.watchdog_trips += 1
                     self._tripped = True
+                    self.brake_started_s = self._t_s + n_commanded * h
         # F [N] = m [kg] a [m/s^2]; positions in mm: a_mm = 1000 F / m - (b / m) v_mm. Per axis on
         # Python floats: this runs at 1 kHz in the control thread, where numpy's per-call overhead on
         # 3-vectors (10 substeps) took 36 us of the 55 us tick, and held the GIL against the trackers.

@@ -9,7 +9,9 @@ have.
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import logging
 import signal
 import sys
@@ -140,7 +142,38 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _robot_spec(text: str) -> str:
+    from echoguide.stream.robot_bridge import parse_robot_spec
+
+    try:
+        parse_robot_spec(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _ekg_spec(text: str) -> str:
+    if not text.startswith("lsl://") or not text[6:].strip():
+        raise argparse.ArgumentTypeError(f"must be lsl://STREAM_NAME, got {text}")
+    return text
+
+
+def _vector3(text: str) -> tuple:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"must be three numbers X,Y,Z (mm), got {text}")
+    return v
+
+
 def _cmd_demo(args) -> int:
+    outside = [o for o, v in (("--robot", args.robot), ("--ekg", args.ekg), ("--port-calibration",
+                                                                           args.port_calibration)) if v is not None]
+    if outside and (args.offline or args.source is None or args.robot is None or args.port_calibration is None):
+        raise UsageError(f"{', '.join(outside)}: the outside-device loop needs --source, --robot and "
+                         "--port-calibration together (and no --offline)")
     if args.offline:
         live = [o for o, v in (("--source", args.source), ("--report", args.report), ("--duration", args.duration))
                 if v is not None]
@@ -153,6 +186,7 @@ def _cmd_demo(args) -> int:
     if not args.headless and args.port != 0:
         cli_args.check_listen_address(args.host, args.port)  # before the kernels compile
     from echoguide.demo import run_demo
+    from echoguide.devices.robot import RobotLinkError
     from echoguide.runtime.scanner_process import ScannerProcessError
     from echoguide.runtime.tracker_process import TrackerProcessError
 
@@ -162,8 +196,9 @@ def _cmd_demo(args) -> int:
                      duration_s=args.duration, headless=args.headless, report_dir=args.report,
                      print_metrics=not (args.quiet or args.json), tracker_process=args.trackers == "process",
                      simulator_process=args.simulator == "process",
-                     status=None if args.quiet else _status_line("demo"))
-    except (ValueError, OSError, TrackerProcessError, ScannerProcessError) as exc:
+                     status=None if args.quiet else _status_line("demo"), robot=args.robot, ekg=args.ekg,
+                     port_calibration=args.port_calibration, tip_offset_mm=args.tip_offset_mm)
+    except (ValueError, OSError, TrackerProcessError, ScannerProcessError, RobotLinkError) as exc:
         print(f"echoguide demo: {exc}", file=sys.stderr)
         return 2
     if args.report and not args.json:
@@ -499,6 +534,15 @@ def build_parser() -> cli_args.ArgumentParser:
     d.add_argument("--source", type=A.igtl_source(playback=False),
                    help="igtl://HOST:PORT (or igtl://:PORT?listen): track volumes from an OpenIGTLink sender "
                         "instead of the simulator (default: the simulator)")
+    d.add_argument("--robot", type=_robot_spec, metavar="igtl://HOST:PORT",
+                   help="with --source: close the loop on a robot over OpenIGTLink (wrist set points out as "
+                        "TRANSFORM TargetPose, its CurrentPose read back); needs --port-calibration")
+    d.add_argument("--port-calibration", metavar="FILE", type=A.existing_file,
+                   help="with --robot: the robot's port calibration (JSON: port_mm, shaft_length_mm, roll_rad)")
+    d.add_argument("--ekg", type=_ekg_spec, metavar="lsl://NAME",
+                   help="with --robot: R-peaks from an EKG streamed over Lab Streaming Layer (needs pylsl, neurokit2)")
+    d.add_argument("--tip-offset-mm", type=_vector3, default=(0.0, 0.0, 5.0), metavar="X,Y,Z",
+                   help="with --robot: the tip's desired position relative to the target, us frame (default 0,0,5)")
     d.add_argument("--bpm", type=bpm, default=60.0, help="heart rate, or the tank's cam rate, per minute (20-200)")
     d.add_argument("--seed", type=A.seed, default=0, help="scene and speckle seed")
     d.add_argument("--predictor", default="ekg-fourier", choices=("none", "fourier-ekf", "ekg-fourier"),

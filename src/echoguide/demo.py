@@ -19,7 +19,11 @@ instrument, target and port.
 ``source="igtl://HOST:PORT"`` takes volumes from an OpenIGTLink sender
 instead: the trackers and the viewer run on them
 (:class:`echoguide.runtime.tracking_loop.RealtimeTracking`); no simulated robot is in
-those images, so the loop is open.
+those images, so the loop is open. With ``robot="igtl://HOST:PORT"`` as well
+(and the robot's port calibration file) the loop closes on outside devices
+only: the robot over OpenIGTLink (:class:`echoguide.stream.robot_bridge.IgtlRobot`)
+and, with ``ekg="lsl://NAME"``, the R-peaks of an EKG streamed over Lab
+Streaming Layer (:class:`echoguide.lsl.LslEkgSource`).
 """
 
 from __future__ import annotations
@@ -145,6 +149,55 @@ def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_pro
                             on_state=on_state, tracker_process=tracker_process)
 
 
+def _build_outside_servo(source_spec: str, robot_spec: str, *, port_calibration, ekg_spec=None,
+                         tip_offset_mm=(0.0, 0.0, 5.0), predictor: str = "none", on_volume=None, on_state=None,
+                         tracker_process: bool = True, status=None):
+    """RealtimeServo on outside devices: volumes, a position-commanded robot and an EKG, none simulated here."""
+    from echoguide.devices.port_kinematics import load_port_calibration
+    from echoguide.markers import MarkerLayout
+    from echoguide.robot.predict import make_predictor
+    from echoguide.robot.servo import UltrasoundServo
+    from echoguide.runtime.servo_loop import RealtimeServo
+    from echoguide.stream.robot_bridge import IgtlRobot, parse_robot_spec
+    from echoguide.stream.sources import connection_status, open_source, waiting_line
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.target import TargetTracker
+
+    if not source_spec.startswith("igtl://"):
+        raise ValueError(f"--source must be igtl://HOST:PORT or igtl://:PORT?listen, got {source_spec!r}")
+    if port_calibration is None:
+        raise ValueError("--robot needs --port-calibration FILE (the robot's measured port geometry)")
+    kin = load_port_calibration(port_calibration)
+    host, port = parse_robot_spec(robot_spec)
+    ekg = source = None
+    try:
+        if ekg_spec is not None:
+            from echoguide.lsl import LslEkgSource, parse_lsl_spec
+
+            name = parse_lsl_spec(ekg_spec)
+            if status is not None:
+                status(f"looking for the LSL stream {name!r}...")
+            ekg = LslEkgSource(name)
+        source = open_source(source_spec, **({} if status is None else connection_status(source_spec, status)))
+        if status is not None and waiting_line(source):
+            status(waiting_line(source))
+        robot = IgtlRobot(host, port, kinematics=kin)
+    except BaseException:
+        for device in (ekg, source):
+            if device is not None:
+                device.close()
+        raise
+    pred = None if predictor == "none" else make_predictor(predictor)
+    from echoguide.experiments.servo import PREDICTOR_LEAD_S
+
+    servo = UltrasoundServo(kin, tip_offset_us_mm=tip_offset_mm, predictor=pred,
+                            lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
+    # the chapter 3 anchor driver (issue 19 item 3 makes this an --instrument file)
+    itrack = InstrumentTracker(InstrumentModel(diameter_mm=2.1, markers=MarkerLayout()))
+    return RealtimeServo(source, robot, ekg, servo=servo, instrument_tracker=itrack, target_tracker=TargetTracker(),
+                         on_volume=on_volume, on_state=on_state, tracker_process=tracker_process)
+
+
 def _line(m: dict, t_s: float) -> str:
     def f(v, fmt):
         return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
@@ -171,7 +224,8 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
              on_started=None, tracker_process: bool = True, simulator_process: bool = True,
-             until=None, status=None) -> dict:
+             until=None, status=None, robot: str | None = None, ekg: str | None = None, port_calibration=None,
+             tip_offset_mm=(0.0, 0.0, 5.0)) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set, ``until`` holds or Ctrl-C; returns the final metrics.
 
     ``until(metrics) -> bool``: checked once a second on the live metrics (the dict the status line
@@ -180,6 +234,11 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
 
     ``tracker_process``: the trackers run in child processes (default) or in a thread.
     ``simulator_process``: the built-in simulator renders in a child process (default) or in a thread.
+
+    ``robot`` (``igtl://HOST:PORT``, with ``source`` and ``port_calibration``, a JSON file read by
+    :func:`~echoguide.devices.load_port_calibration`) closes the loop on outside devices; ``ekg``
+    (``lsl://NAME``) adds an EKG over Lab Streaming Layer; ``tip_offset_mm``: the tip's desired
+    position relative to the target, us frame (mm).
 
     ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
     ``on_started(url)``: called once the viewer serves (url None when headless).
@@ -207,7 +266,13 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
 
     if status is not None and not kernels_cached():
         status("compiling kernels (first run only; 30-60 s)...")
-    if source is not None:
+    if robot is not None or ekg is not None:
+        if robot is None or source is None:
+            raise ValueError("--robot needs --source (the volumes that show its instrument); --ekg needs --robot")
+        loop = _build_outside_servo(source, robot, ekg_spec=ekg, port_calibration=port_calibration,
+                                    tip_offset_mm=tip_offset_mm, predictor=predictor, on_volume=on_volume,
+                                    on_state=on_state, tracker_process=tracker_process, status=status)
+    elif source is not None:
         loop = _build_tracking(source, on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,
                                status=status)
     else:

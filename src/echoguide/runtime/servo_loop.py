@@ -205,6 +205,7 @@ class RealtimeServo(ThreadedLoop):
         # per pose result: (tracker, acquired_s, received_s, published_s, found); bounded (2 per volume at 25 Hz)
         self._results: collections.deque = collections.deque(maxlen=max(1, int(trace_s * 25.0 * 2)))
         self.frames = 0
+        self.r_peaks = 0  # R-peaks the EKG source reported
         self.control_overruns = 0
         self.control_step_max_s = 0.0
         self.t0_unix_s = math.nan
@@ -365,6 +366,7 @@ class RealtimeServo(ThreadedLoop):
             with self._lock:
                 for p in peaks:
                     self.servo.observe_r_peak(p - epoch)
+                    self.r_peaks += 1
                 state = self.robot.read()
                 out = self.servo.command(t, state)
                 if position:
@@ -398,7 +400,7 @@ class RealtimeServo(ThreadedLoop):
         ``control_real_time`` / ``tracking_real_time``: whether the control
         thread, and the tracker processes with their feeding thread, run
         under ``SCHED_FIFO``; ``robot_watchdog_trips``: the robot's own count
-        (None: not reported). ``tracker_compute_ms``: with
+        (None: not reported); ``ekg_r_peaks``: R-peaks the EKG source reported. ``tracker_compute_ms``: with
         ``tracker_process``, each tracker's own time per volume in its
         process (median, p99), else None. The monitor adds its figures (a
         simulated run: ``imaging_delay_ms``, ``tip_error_rms_mm`` over the
@@ -423,7 +425,7 @@ class RealtimeServo(ThreadedLoop):
              "control_step_max_ms": 1e3 * self.control_step_max_s,
              "control_real_time": self.control_real_time,
              "tracking_real_time": self.tracking_real_time,
-             "robot_watchdog_trips": self.robot.watchdog_trips,
+             "robot_watchdog_trips": self.robot.watchdog_trips, "ekg_r_peaks": self.r_peaks,
              "tracker_compute_ms": self._compute_percentiles()}
         if self.monitor is not None:
             m.update(self.monitor.metrics(window_s=window_s, settle_s=settle_s))

@@ -98,7 +98,7 @@ def test_the_graph_sees_the_known_imports():
 
 
 ABOVE_SIM = {"track", "robot", "render", "stream", "web", "runtime", "pipeline", "demo", "cli", "experiments",
-             "validation", "benchmarks", "report", "preview", "stream_bench", "_cli_args"}
+             "validation", "benchmarks", "report", "preview", "stream_bench", "_cli_args", "lsl"}
 
 
 def test_sim_imports_nothing_above_it():

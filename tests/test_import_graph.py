@@ -127,3 +127,13 @@ def test_importing_stream_loads_no_simulator_and_no_numba():
             "print(repr(bad))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_the_real_time_loops_and_device_bridges_load_no_simulator():
+    """A lab's loop (RealtimeServo on its own devices) runs without the simulator or numba loaded."""
+    code = ("import sys, echoguide.runtime.servo_loop, echoguide.runtime.tracking_loop, echoguide.stream.robot_bridge,"
+            " echoguide.lsl, echoguide.devices\n"
+            "bad = sorted(m for m in sys.modules if m == 'numba' or m.startswith(('echoguide.sim', 'numba.')))\n"
+            "print(repr(bad))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -153,7 +153,7 @@ def _build_outside_servo(source_spec: str, robot_spec: str, *, port_calibration,
                          tip_offset_mm=(0.0, 0.0, 5.0), predictor: str = "none", on_volume=None, on_state=None,
                          tracker_process: bool = True, status=None):
     """RealtimeServo on outside devices: volumes, a position-commanded robot and an EKG, none simulated here."""
-    from echoguide.devices.port_kinematics import load_port_calibration
+    from echoguide.devices.port_calibration import load_port_calibration
     from echoguide.markers import MarkerLayout
     from echoguide.robot.predict import make_predictor
     from echoguide.robot.servo import UltrasoundServo

@@ -9,7 +9,7 @@ contract (units, frames, timing) in its docstring:
   wrist force (or :class:`~echoguide.devices.robot.PositionRobot`: command a
   wrist set point that the robot's own controller tracks); its port geometry is a measured calibration
   (:class:`~echoguide.devices.port_kinematics.PortKinematics`, loaded from a
-  JSON file by :func:`~echoguide.devices.port_kinematics.load_port_calibration`).
+  JSON file by :func:`~echoguide.devices.port_calibration.load_port_calibration`).
 - :class:`~echoguide.devices.ekg.EkgSource`: the times of the patient's R-peaks.
 
 Clock. Every time a device reports is in seconds on the *host clock*,
@@ -32,7 +32,8 @@ and :mod:`echoguide.volume` only.
 """
 
 from echoguide.devices.ekg import EkgSource
-from echoguide.devices.port_kinematics import PortKinematics, load_port_calibration, save_port_calibration
+from echoguide.devices.port_calibration import load_port_calibration, save_port_calibration
+from echoguide.devices.port_kinematics import PortKinematics
 from echoguide.devices.robot import PositionRobot, Robot, RobotLinkError, RobotState
 from echoguide.devices.volume_source import SourceFrame, VolumeSource
 

@@ -542,7 +542,8 @@ def build_parser() -> cli_args.ArgumentParser:
     d.add_argument("--ekg", type=_ekg_spec, metavar="lsl://NAME",
                    help="with --robot: R-peaks from an EKG streamed over Lab Streaming Layer (needs pylsl, neurokit2)")
     d.add_argument("--tip-offset-mm", type=_vector3, default=(0.0, 0.0, 5.0), metavar="X,Y,Z",
-                   help="with --robot: the tip's desired position relative to the target, us frame (default 0,0,5)")
+                   help="with --robot: the tip's desired position relative to the target, us frame (default 0,0,5; "
+                        "write --tip-offset-mm=-4,0,-5 for a negative first value)")
     d.add_argument("--bpm", type=bpm, default=60.0, help="heart rate, or the tank's cam rate, per minute (20-200)")
     d.add_argument("--seed", type=A.seed, default=0, help="scene and speckle seed")
     d.add_argument("--predictor", default="ekg-fourier", choices=("none", "fourier-ekf", "ekg-fourier"),

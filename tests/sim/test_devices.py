@@ -51,3 +51,19 @@ def test_paced_robot_integrates_the_host_clock_and_its_watchdog_brakes_a_silent_
     assert 2.5 < robot.true_wrist_mm[0] < 4.0
     with pytest.raises(TypeError, match="SimulatedPhantom"):
         PacedRobot(object())
+
+
+def test_paced_robot_never_commanded_holds_still_without_a_watchdog_trip():
+    """Before the loop's first command (threads still starting) the arm is held: no trip is counted."""
+    plant = SimulatedPhantom(wrist_mm=(1.0, 2.0, 3.0), command_timeout_s=0.025)
+    robot = PacedRobot(plant)
+    robot.start(time.perf_counter() - 0.5)  # the first reading comes 0.5 s after the clock started
+    state = robot.read()
+    assert robot.watchdog_trips == 0 and plant._t_s >= 0.5
+    np.testing.assert_array_equal(robot.true_wrist_mm, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(state.velocity_mm_s, 0.0)
+    robot.command_force([1.0, 0.0, 0.0])  # from the first command on, the plant moves and its watchdog counts
+    for _ in range(10):
+        robot._epoch_s -= 0.001
+        robot.read()
+    assert robot.true_wrist_mm[0] > 1.0 and robot.watchdog_trips == 0

@@ -224,6 +224,7 @@ class RealtimeServo(ThreadedLoop):
         except BaseException:
             self.source.close()
             raise
+        self._freeze_heap()  # before the clock starts: it takes tens of milliseconds, the robot would wait
         self._epoch_s = time.perf_counter()
         self.t0_unix_s = time.time()
         for device in (self.robot, self.ekg, self.source):
@@ -231,7 +232,7 @@ class RealtimeServo(ThreadedLoop):
                 device.start(self._epoch_s)
         self._switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        self._start_threads((("acquire", self._acquire), *self._trackers, ("control", self._control)))
+        self._start_threads((("acquire", self._acquire), *self._trackers, ("control", self._control)), freeze=False)
         return self
 
     def stop(self, timeout_s: float = 5.0) -> None:

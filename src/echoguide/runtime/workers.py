@@ -42,13 +42,19 @@ class ThreadedLoop:
         self._threads: list[threading.Thread] = []
         self._errors: list[BaseException] = []
 
-    def _start_threads(self, workers) -> None:
+    def _freeze_heap(self) -> None:
+        """Move every object alive now to the collector's permanent generation (see :meth:`_start_threads`)."""
         # Every object alive now (numba, numpy, the scene: hundreds of thousands) moves to the
         # collector's permanent generation: a full collection otherwise scans them all, holding the
         # GIL for ~85 ms, and the stalled 1 kHz loop lets the robot run open loop (9-24 mm tip
         # excursions measured on 2 cores). The collector still runs, on what the loop allocates.
         gc.collect()
         gc.freeze()
+
+    def _start_threads(self, workers, *, freeze: bool = True) -> None:
+        """Start the named worker threads; first (``freeze``) freeze the heap, which takes a while."""
+        if freeze:
+            self._freeze_heap()
         for name, fn in workers:
             th = threading.Thread(target=self._guard(fn), name=f"echoguide-{name}", daemon=True)
             th.start()

@@ -193,10 +193,15 @@ class PacedRobot(Robot):
             return self.plant.true_wrist_mm
 
     def start(self, epoch_s: float) -> None:
-        """Plant time 0 is host-clock ``epoch_s``; the plant has not moved before it."""
+        """Plant time 0 is host-clock ``epoch_s``; the plant has not moved before it.
+
+        Until the first :meth:`command_force` the arm is held braked (at rest, it stays there), as a
+        robot controller holds an arm that was never commanded; its watchdog counts from that command.
+        """
         with self._lock:
             self._epoch_s = float(epoch_s)
-            self.plant._t_command_s = self.plant._t_s  # the watchdog counts from the start
+            self.plant._t_command_s = self.plant._t_s
+            self.plant._tripped = True  # braked, not counted: nothing was commanded yet
 
     def _advance_to_now(self) -> None:
         if self._epoch_s is None:

@@ -1060,11 +1060,11 @@ def bench_render(*, quick: bool = False, progress=None) -> dict:
 
 BENCHMARKS["render"] = bench_render
 
-from echoguide.stream.bench import bench_stream  # noqa: E402
+from echoguide.stream_bench import bench_stream  # noqa: E402
 
 
 def _bench_stream(*, quick: bool = False, progress=None) -> dict:
-    """:func:`echoguide.stream.bench.bench_stream`, its phases named once (it reports none itself)."""
+    """:func:`echoguide.stream_bench.bench_stream`, its phases named once (it reports none itself)."""
     _stage(progress, "sustained 25 Hz for 1 s, maximum rate 1 s, fuzzing 2000 messages" if quick else
            "sustained 25 Hz for 60 s, then maximum rate for 5 s, then fuzzing 100000 messages")
     return bench_stream(quick=quick)

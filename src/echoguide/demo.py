@@ -1,17 +1,18 @@
 """``echoguide demo``: the closed loop in real time on the built-in simulator, shown in the browser viewer.
 
 The default scene is the simulated beating heart
-(:func:`echoguide.pipeline.servo_heart_rig`): the probe on the apex, the
+(:func:`echoguide.sim.rigs.servo_heart_rig`): the probe on the apex, the
 mitral annulus moving with the human valve motion, the X fiducial on the
 annuloplasty ring, and a robot-held anchor driver entering through the
 left-atrial wall that keeps its tip 5 mm from the fiducial.
 ``scene="servo-tank"`` runs the thesis' chapter 4 tank instead
-(:func:`echoguide.pipeline.servo_tank_rig`); ``"heart"`` and ``"tank"`` are
+(:func:`echoguide.sim.rigs.servo_tank_rig`); ``"heart"`` and ``"tank"`` are
 the older spellings of the two.
 Volumes come at 25 Hz with the 30 ms imaging delay; both trackers run in
 their own threads, then the registration filter, the EKG-aided motion
 predictor with feed-forward and the 1 kHz controller driving the simulated
-robot (:class:`echoguide.pipeline.RealtimeServo`). The viewer
+robot (:class:`echoguide.runtime.servo_loop.RealtimeServo`, on the simulated
+devices of :func:`echoguide.runtime.simulated.simulated_devices`). The viewer
 (:mod:`echoguide.web`) shows the live volume in stereo with the tracked
 instrument, target and port.
 
@@ -21,8 +22,12 @@ length and markers in the scene's own instrument's materials.
 
 ``source="igtl://HOST:PORT"`` takes volumes from an OpenIGTLink sender
 instead: the trackers and the viewer run on them
-(:class:`echoguide.pipeline.RealtimeTracking`); no simulated robot is in
-those images, so the loop is open.
+(:class:`echoguide.runtime.tracking_loop.RealtimeTracking`); no simulated robot is in
+those images, so the loop is open. With ``robot="igtl://HOST:PORT"`` as well
+(and the robot's port calibration file) the loop closes on outside devices
+only: the robot over OpenIGTLink (:class:`echoguide.stream.robot_bridge.IgtlRobot`)
+and, with ``ekg="lsl://NAME"``, the R-peaks of an EKG streamed over Lab
+Streaming Layer (:class:`echoguide.lsl.LslEkgSource`).
 """
 
 from __future__ import annotations
@@ -63,16 +68,18 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
     and markers in the scene's own instrument's materials); None: the scene's own instrument.
 
     ``tracker_process``: the trackers run in child processes
-    (:class:`~echoguide.tracker_process.TrackerProcess`, started and warmed up
+    (:class:`~echoguide.runtime.tracker_process.TrackerProcess`, started and warmed up
     with the loop), else in a thread (warmed up here). ``simulator_process``:
     the simulated scanner renders in a child process
-    (:class:`~echoguide.scanner_process.ScannerProcess`), else in the loop's
-    acquisition thread.
+    (:class:`~echoguide.runtime.scanner_process.ScannerProcess`, started here),
+    else in the loop's acquisition thread. The loop's ``stop()`` closes it.
     """
     from echoguide.experiments.servo import PREDICTOR_LEAD_S, THESIS_CAM_STROKE_MM, TIP_OFFSET_US_MM
-    from echoguide.pipeline import PipelineTiming, RealtimeServo, servo_heart_rig, servo_tank_rig
     from echoguide.robot.predict import make_predictor
     from echoguide.robot.servo import UltrasoundServo
+    from echoguide.runtime.servo_loop import RealtimeServo
+    from echoguide.runtime.simulated import simulated_devices
+    from echoguide.sim.rigs import servo_heart_rig, servo_tank_rig
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
 
@@ -87,18 +94,24 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
     if instrument is not None:
         rig_factory = functools.partial(_rig_drawing, rig_factory, instrument)
     rig = rig_factory()
+    devices = simulated_devices(rig, imaging_delay_s=imaging_delay_s,
+                                rig_factory=rig_factory if simulator_process else None)
     pred = None if predictor == "none" else make_predictor(predictor)
-    servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
+    servo = UltrasoundServo(devices.robot.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
                             lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
     itrack = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument if instrument is None
                                                                else instrument))
     ttrack = TargetTracker()
-    if not tracker_process:  # the tracker processes warm up their own copies
-        _warm_up(itrack, ttrack, rig.scene.simulate(0.0, 0).volume)
-    return RealtimeServo(rig, servo=servo, instrument_tracker=itrack, target_tracker=ttrack,
-                         timing=PipelineTiming(imaging_delay_s=imaging_delay_s), on_volume=on_volume,
-                         on_state=on_state, tracker_process=tracker_process,
-                         rig_factory=rig_factory if simulator_process else None)
+    try:
+        first = devices.source.prepare()  # starts the scanner process (simulator_process)
+        if not tracker_process:  # the tracker processes warm up their own copies
+            _warm_up(itrack, ttrack, first)
+    except BaseException:
+        devices.source.close()
+        raise
+    return RealtimeServo(devices.source, devices.robot, devices.ekg, servo=servo, instrument_tracker=itrack,
+                         target_tracker=ttrack, monitor=devices.monitor, on_volume=on_volume, on_state=on_state,
+                         tracker_process=tracker_process, warm_up=first)
 
 
 def drawn_instrument(description, like=None):
@@ -152,7 +165,7 @@ def _warm_up(itrack, ttrack, volume) -> None:
 def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True, status=None,
                     instrument=None):
     from echoguide.instruments import load_instrument
-    from echoguide.pipeline import RealtimeTracking
+    from echoguide.runtime.tracking_loop import RealtimeTracking
     from echoguide.stream.sources import connection_status, open_source, waiting_line
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
@@ -167,6 +180,56 @@ def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_pro
     ttrack = TargetTracker()
     return RealtimeTracking(source, instrument_tracker=itrack, target_tracker=ttrack, on_volume=on_volume,
                             on_state=on_state, tracker_process=tracker_process)
+
+
+def _build_outside_servo(source_spec: str, robot_spec: str, *, port_calibration, ekg_spec=None,
+                         tip_offset_mm=(0.0, 0.0, 5.0), predictor: str = "none", on_volume=None, on_state=None,
+                         tracker_process: bool = True, status=None, instrument=None):
+    """RealtimeServo on outside devices: volumes, a position-commanded robot and an EKG, none simulated here."""
+    from echoguide.devices.port_calibration import load_port_calibration
+    from echoguide.robot.predict import make_predictor
+    from echoguide.robot.servo import UltrasoundServo
+    from echoguide.runtime.servo_loop import RealtimeServo
+    from echoguide.stream.robot_bridge import IgtlRobot, parse_robot_spec
+    from echoguide.stream.sources import connection_status, open_source, waiting_line
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    from echoguide.track.target import TargetTracker
+
+    if not source_spec.startswith("igtl://"):
+        raise ValueError(f"--source must be igtl://HOST:PORT or igtl://:PORT?listen, got {source_spec!r}")
+    if port_calibration is None:
+        raise ValueError("--robot needs --port-calibration FILE (the robot's measured port geometry)")
+    kin = load_port_calibration(port_calibration)
+    host, port = parse_robot_spec(robot_spec)
+    ekg = source = None
+    try:
+        if ekg_spec is not None:
+            from echoguide.lsl import LslEkgSource, parse_lsl_spec
+
+            name = parse_lsl_spec(ekg_spec)
+            if status is not None:
+                status(f"looking for the LSL stream {name!r}...")
+            ekg = LslEkgSource(name)
+        source = open_source(source_spec, **({} if status is None else connection_status(source_spec, status)))
+        if status is not None and waiting_line(source):
+            status(waiting_line(source))
+        robot = IgtlRobot(host, port, kinematics=kin)
+    except BaseException:
+        for device in (ekg, source):
+            if device is not None:
+                device.close()
+        raise
+    pred = None if predictor == "none" else make_predictor(predictor)
+    from echoguide.experiments.servo import PREDICTOR_LEAD_S
+
+    servo = UltrasoundServo(kin, tip_offset_us_mm=tip_offset_mm, predictor=pred,
+                            lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
+    from echoguide.instruments import load_instrument
+
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(load_instrument("anchor-driver") if instrument is None
+                                                               else instrument))
+    return RealtimeServo(source, robot, ekg, servo=servo, instrument_tracker=itrack, target_tracker=TargetTracker(),
+                         on_volume=on_volume, on_state=on_state, tracker_process=tracker_process)
 
 
 def _line(m: dict, t_s: float) -> str:
@@ -196,7 +259,9 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
              duration_s: float | None = None, headless: bool = False, report_dir=None,
              print_metrics: bool = True, stop_event: threading.Event | None = None,
              on_started=None, tracker_process: bool = True, simulator_process: bool = True,
-             until=None, status=None, warn=None, health_limits=None, out=None, instrument=None) -> dict:
+             until=None, status=None, warn=None, health_limits=None, out=None, instrument=None,
+             robot: str | None = None, ekg: str | None = None, port_calibration=None,
+             tip_offset_mm=(0.0, 0.0, 5.0)) -> dict:
     """Run until ``duration_s`` passes, ``stop_event`` is set, ``until`` holds or Ctrl-C; returns the final metrics.
 
     ``until(metrics) -> bool``: checked once a second on the live metrics (the dict the status line
@@ -209,6 +274,11 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
 
     ``tracker_process``: the trackers run in child processes (default) or in a thread.
     ``simulator_process``: the built-in simulator renders in a child process (default) or in a thread.
+
+    ``robot`` (``igtl://HOST:PORT``, with ``source`` and ``port_calibration``, a JSON file read by
+    :func:`~echoguide.devices.load_port_calibration`) closes the loop on outside devices; ``ekg``
+    (``lsl://NAME``) adds an EKG over Lab Streaming Layer; ``tip_offset_mm``: the tip's desired
+    position relative to the target, us frame (mm).
 
     ``report_dir``: also write the HTML report there (:func:`echoguide.report.write_run_report`).
     ``on_started(url)``: called once the viewer serves (url None when headless).
@@ -245,7 +315,14 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
 
     if status is not None and not kernels_cached():
         status("compiling kernels (first run only; 30-60 s)...")
-    if source is not None:
+    if robot is not None or ekg is not None:
+        if robot is None or source is None:
+            raise ValueError("--robot needs --source (the volumes that show its instrument); --ekg needs --robot")
+        loop = _build_outside_servo(source, robot, ekg_spec=ekg, port_calibration=port_calibration,
+                                    tip_offset_mm=tip_offset_mm, predictor=predictor, on_volume=on_volume,
+                                    on_state=on_state, tracker_process=tracker_process, status=status,
+                                    instrument=instrument)
+    elif source is not None:
         loop = _build_tracking(source, on_volume=on_volume, on_state=on_state, tracker_process=tracker_process,
                                status=status, instrument=instrument)
     else:

@@ -21,20 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from echoguide.devices.port_kinematics import wrist_target_mm
+
 __all__ = ["wrist_target_mm", "TargetCommand", "ControlOutput", "PDController"]
-
-
-def wrist_target_mm(target_mm, port_mm, shaft_length_mm: float) -> np.ndarray:
-    """Eq. 4.14: the wrist position that puts the tip of a shaft through the port on the target."""
-    p = np.asarray(target_mm, dtype=float).reshape(3)
-    port = np.asarray(port_mm, dtype=float).reshape(3)
-    if not (math.isfinite(shaft_length_mm) and shaft_length_mm > 0):
-        raise ValueError(f"shaft_length_mm must be positive, got {shaft_length_mm}")
-    v = port - p
-    n = float(np.linalg.norm(v))
-    if n < 1e-9:
-        raise ValueError("target coincides with the port: the shaft direction is undefined")
-    return p + shaft_length_mm * v / n
 
 
 @dataclass(frozen=True)
@@ -54,11 +43,18 @@ class TargetCommand:
 
 @dataclass(frozen=True)
 class ControlOutput:
-    """The commanded force and why."""
+    """The commanded force and why; the wrist set point it servos toward (for a position-commanded robot).
+
+    ``wrist_goal_mm`` / ``wrist_goal_velocity_mm_s``: the (workspace-clamped)
+    wrist target, or the held point, and its feed-forward velocity (robot
+    frame); None where the caller built the output by hand.
+    """
 
     force_N: np.ndarray
     mode: str  # "tracking" | "hold"
     reason: str = ""
+    wrist_goal_mm: np.ndarray | None = None
+    wrist_goal_velocity_mm_s: np.ndarray | None = None
 
 
 class PDController:
@@ -130,4 +126,5 @@ class PDController:
         n = float(np.linalg.norm(f))
         if n > self.max_force_N:
             f = f * (self.max_force_N / n)
-        return ControlOutput(f, mode, reason)
+        v_out = np.zeros(3) if np.isscalar(v_goal) else np.asarray(v_goal, dtype=float)
+        return ControlOutput(f, mode, reason, np.asarray(goal, dtype=float).copy(), v_out)

@@ -17,6 +17,9 @@ wrist gimbal (``roll_rad``, measured in the robot frame). The wrist frame
 ("wrist") has the instrument's orientation and its origin at the wrist
 connection, so ``instr_from_wrist`` is the constant translation ``(0, 0, L)``
 that the thesis measures a priori.
+
+The port geometry is the robot's calibration, measured once per set-up and
+kept in a file (:mod:`echoguide.devices.port_calibration`).
 """
 
 from __future__ import annotations
@@ -27,9 +30,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from echoguide import geometry
-from echoguide.robot.control import wrist_target_mm
 
-__all__ = ["PortKinematics"]
+__all__ = ["PortKinematics", "wrist_target_mm"]
+
+
+def wrist_target_mm(target_mm, port_mm, shaft_length_mm: float) -> np.ndarray:
+    """Eq. 4.14: the wrist position that puts the tip of a shaft through the port on the target."""
+    p = np.asarray(target_mm, dtype=float).reshape(3)
+    port = np.asarray(port_mm, dtype=float).reshape(3)
+    if not (math.isfinite(shaft_length_mm) and shaft_length_mm > 0):
+        raise ValueError(f"shaft_length_mm must be positive, got {shaft_length_mm}")
+    v = port - p
+    n = float(np.linalg.norm(v))
+    if n < 1e-9:
+        raise ValueError("target coincides with the port: the shaft direction is undefined")
+    return p + shaft_length_mm * v / n
 
 
 @dataclass(frozen=True)
@@ -100,3 +115,4 @@ class PortKinematics:
     def wrist_from_robot(self, wrist_mm) -> np.ndarray:
         """(4, 4) inverse of :meth:`robot_from_wrist`, as used in Eq. 4.2."""
         return geometry.invert_transform(self.robot_from_wrist(wrist_mm))
+

@@ -7,7 +7,7 @@ import pytest
 
 from echoguide import geometry
 from echoguide.robot import registration_sample
-from echoguide.robot.kinematics import PortKinematics
+from echoguide.devices.port_kinematics import PortKinematics
 
 KIN = PortKinematics(np.array([10.0, -20.0, 30.0]), 150.0, 0.7)
 
@@ -51,3 +51,4 @@ def test_bad_inputs():
         PortKinematics(np.zeros(3), 0.0)
     with pytest.raises(ValueError, match="port"):
         KIN.shaft_direction(KIN.port_mm)
+

@@ -115,16 +115,24 @@ class SimulatedPhantom(Robot):
         """
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be positive, got {dt_s}")
-        h = dt_s / self.substeps
-        n_commanded = 0 if self._braking else self.substeps
-        if self.command_timeout_s is not None and not self._braking:
+        if self.command_timeout_s is not None and not self._braking and not self._tripped:
             left = self._t_command_s + self.command_timeout_s - self._t_s
             if left < dt_s:
-                n_commanded = max(0, min(self.substeps, int(left / h)))
-                if not self._tripped:
-                    self.watchdog_trips += 1
-                    self._tripped = True
-                    self.brake_started_s = self._t_s + n_commanded * h
+                # The watchdog's deadline falls inside this interval: integrate the commanded force up to
+                # it exactly, then brake (not at a substep of the interval: a host-clock interval can be
+                # tens of ms long under load, and the brake would start up to a substep early).
+                if left > 1e-9:
+                    self._integrate(left, self.substeps)
+                    dt_s -= left
+                self.watchdog_trips += 1
+                self._tripped = True
+                self.brake_started_s = self._t_s
+        self._integrate(dt_s, 0 if (self._braking or self._tripped) else self.substeps)
+
+    def _integrate(self, dt_s: float, n_commanded: int) -> None:
+        """``substeps`` semi-implicit Euler steps over ``dt_s``: the first ``n_commanded`` under the commanded
+        force, the rest under the watchdog's brake."""
+        h = dt_s / self.substeps
         # F [N] = m [kg] a [m/s^2]; positions in mm: a_mm = 1000 F / m - (b / m) v_mm. Per axis on
         # Python floats: this runs at 1 kHz in the control thread, where numpy's per-call overhead on
         # 3-vectors (10 substeps) took 36 us of the 55 us tick, and held the GIL against the trackers.

@@ -30,6 +30,7 @@ searches again around the last pose, then re-detects.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import logging
@@ -42,6 +43,7 @@ from echoguide.track import _radon_kernels as _k
 from echoguide.track import _search_kernels as _sk
 from echoguide.track.instrument import InstrumentPose
 from echoguide.track.intensity import tracking_voxels
+from echoguide.track.psf import estimate_psf
 from echoguide.track.radon import _SERIAL_BELOW, BACKENDS, RadonSampler, check_tracking_volume, sample_numpy
 from echoguide.track.search import (Line, _cross, _norm, _parabolic_offset, coarse_candidates, fit_ridge_line,
                                     perturbation_bases, perturbation_basis, refine_line, ridge_contrast)
@@ -49,7 +51,10 @@ from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TargetModel", "TargetPose", "TargetTracker"]
+__all__ = ["TargetModel", "TargetPose", "TargetTracker", "StringEcho", "CALIBRATIONS"]
+
+#: how the tracker's side-line offsets, fit windows and extent limits are set (``TargetModel.calibration``)
+CALIBRATIONS = ("measured", "thesis")
 
 
 @dataclass(frozen=True)
@@ -108,6 +113,16 @@ class TargetModel:
         when it leaves, or something hides it, the best match nearby scores far lower).
     min_string_extent_mm : a detected string's ridge (see ``max_string_extent_mm``) must be at
         least this long (mm); tracking does not ask for it.
+    calibration : {"measured", "thesis"}
+        ``"measured"`` (default): the strings' echo widths are measured on each candidate
+        (:class:`StringEcho`: a string is a line scatterer, so its echo *is* the imaging
+        system's PSF cross-section, log-compressed) and set every distance that depends on the
+        PSF: the side lines of the ridge tests and of the X score, the windows of the crossing
+        fit and the longest echo a string may have; never less than the fixed values above
+        (those of a sharp PSF). The crossing is located by a two-line fit over the whole X
+        (:meth:`TargetTracker._fit_pair`). ``"thesis"``: the fixed values above and per-slice
+        ridge centres, whatever the imaging system (the tracker as it was tuned on a sharp PSF),
+        kept so that the difference can be shown.
     """
 
     string_length_mm: float = 14.0
@@ -137,8 +152,11 @@ class TargetModel:
     track_relative: float = 0.4
     contrast_offset_mm: float = 2.0
     contrast_offset_across_mm: float = 3.0
+    calibration: str = "measured"
 
     def __post_init__(self) -> None:
+        if self.calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {self.calibration!r}")
         for name in ("string_length_mm", "segment_length_mm", "max_gap_mm", "search_radius_mm", "search_step_mm",
                      "side_offset_mm", "normal_offset_mm", "partner_step_deg", "roi_radius_mm", "max_reacquire_mm",
                      "contrast_offset_mm", "contrast_offset_across_mm"):
@@ -155,6 +173,105 @@ class TargetModel:
             raise ValueError(f"perpendicular_tol_deg must be in (0, 45), got {self.perpendicular_tol_deg}")
         if self.segment_length_mm > self.string_length_mm:
             raise ValueError("segment_length_mm must not exceed string_length_mm")
+
+
+@dataclass(frozen=True)
+class StringEcho:
+    """How wide the X's strings image: half widths (mm) at half height of a string's echo.
+
+    A thin string is a line scatterer: its image is the PSF integrated along the string, i.e.
+    the PSF's cross-section, sharp along the beam (the pulse length) and as wide as the lateral /
+    elevation beam across it, then widened by log compression (a Gaussian echo of amplitude
+    sigma ``s`` falls by ``(255 / DR) 4.34 (r / s)^2`` grey levels at ``r``: a parabola, which
+    meets the background at ``sqrt(2)`` times its half width at half height). Measured on the
+    grey-level display, half way between the echo's peak and the background beside it, on
+    cross-sections of both strings away from the crossing (mean profiles; see
+    :meth:`TargetTracker._measure_echo`).
+
+    Attributes
+    ----------
+    across_mm : across each string, in the X's plane (the wider of the two strings).
+    axial_mm : along the X's normal, i.e. roughly along the beam.
+    """
+
+    across_mm: float
+    axial_mm: float
+
+    def wide(self, model: "TargetModel") -> bool:
+        """Whether the echo reaches (``sqrt(2)`` half widths) past the fixed in-plane side lines of the X
+        score (``model.side_offset_mm``): the fixed geometry's side lines then lie in the strings' own
+        echo, and the measured geometry, the in-plane turn and the two-line fit take over."""
+        return math.sqrt(2.0) * self.across_mm > model.side_offset_mm
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """The tracker's PSF-dependent distances (mm), from a measured :class:`StringEcho` or fixed.
+
+    ``contrast_axial`` / ``contrast_across``: side lines of the ridge tests (along the beam /
+    across in the X's plane); ``side`` / ``normal``: side lines of the X score (in the X's plane,
+    past the other string / off it); ``fit_radius``: how far from each string the crossing fit
+    takes samples; ``max_extent``: the longest echo a string may have; ``arms``: whether the
+    ridge tests of a pair are taken on its four arms (away from the crossing) instead of on
+    segments centred on it (a side line across a string, in the X's plane, crosses the other
+    string); ``clearance`` / ``shadow``: how far from the excluded instrument's axis a line is
+    the instrument, and how far its acoustic shadow reaches (the instrument's echo and its
+    shadow's edge widen with the PSF as a string's do).
+    """
+
+    contrast_axial: float
+    contrast_across: float
+    side: float
+    normal: float
+    fit_radius: float
+    max_extent: float
+    arms: bool
+    clearance: float
+    shadow: float
+
+    @classmethod
+    def fixed(cls, m: "TargetModel") -> "_Geometry":
+        return cls(m.contrast_offset_mm, m.contrast_offset_across_mm, m.side_offset_mm, m.normal_offset_mm,
+                   _FIT_RADIUS_MIN_MM, m.max_string_extent_mm, False, m.instrument_clearance_mm,
+                   m.shadow_half_width_mm)
+
+    @classmethod
+    def of(cls, m: "TargetModel", echo: "StringEcho | None", pooled_voxel_mm: float) -> "_Geometry":
+        """Distances for strings whose echo is ``echo`` (None or ``calibration="thesis"``: the fixed ones).
+
+        Side lines must lie where the string's echo has met the background: ``sqrt(2)`` half widths
+        at half height out for a log-compressed Gaussian PSF; on the 2x pooled volume (the X score)
+        one pooled voxel further. The in-plane side lines of the X score sample the quadrants between
+        the arms: past the echo, but within the X's own reach (half a string length minus 1 mm). The
+        crossing fit takes the whole echo of each string, the longest echo of a string is its length
+        plus its echo's reach at both ends. None of these is less than the fixed value of a sharp PSF.
+        """
+        if echo is None or m.calibration == "thesis" or not echo.wide(m):
+            return cls.fixed(m)
+        reach_across = math.sqrt(2.0) * echo.across_mm
+        reach_axial = math.sqrt(2.0) * echo.axial_mm
+        across = max(m.contrast_offset_across_mm, reach_across)
+        wider = across - m.contrast_offset_across_mm  # how much further the echo reaches than a sharp PSF's
+        return cls(contrast_axial=max(m.contrast_offset_mm, reach_axial),
+                   contrast_across=across,
+                   side=min(max(m.side_offset_mm, echo.across_mm), max(m.side_offset_mm, 0.5 * m.string_length_mm - 1.0)),
+                   normal=max(m.normal_offset_mm, reach_axial + pooled_voxel_mm),
+                   fit_radius=max(_FIT_RADIUS_MIN_MM, reach_across),
+                   max_extent=max(m.max_string_extent_mm, m.string_length_mm + 2.0 * reach_across + 2.0),
+                   arms=True, clearance=m.instrument_clearance_mm + wider, shadow=m.shadow_half_width_mm + wider)
+
+
+#: smallest reach (mm) of the crossing fit around each string: a sharp PSF's echo down to the background
+_FIT_RADIUS_MIN_MM = 2.5
+
+#: widest display dynamic range (dB) a B-mode scanner shows
+_MAX_DYNAMIC_RANGE_DB = 60.0
+#: A string's echo can be no wider than the PSF allows: half its width at half height is at most this
+#: many speckle-measured PSF sigmas. A Gaussian amplitude PSF of sigma s falls by 8.69 (r / s)^2 dB at r
+#: (two-way), so the echo of a string at the top of a display of DR dB is half way down (DR / 2) at
+#: ``s sqrt(DR / 8.69)``, 2.63 s at 60 dB; the speckle estimate reads ~25 % low on log-compressed
+#: displays (:mod:`echoguide.track.psf`).
+_HW50_PER_SPECKLE_SIGMA = math.sqrt(_MAX_DYNAMIC_RANGE_DB / (20.0 / math.log(10.0))) / 0.75
 
 
 @dataclass(frozen=True)
@@ -235,6 +352,9 @@ class TargetTracker:
         self._last_lines: tuple[Line, Line] | None = None  # its strings
         self._scores: list[tuple[float, float]] = []  # (X score, pose score) of the last found poses
         self._x_last = 0.0
+        self._echo: StringEcho | None = None  # the tracked X's strings' echo (measured when detected)
+        self._fit_excess_deg = 0.0  # how far from perpendicular the last fit's free directions were
+        self._speckle = None  # (geometry key, SpeckleSize or None): measured once per stream geometry
 
     def reset(self) -> None:
         self._last = None
@@ -244,6 +364,12 @@ class TargetTracker:
         self._history = []
         self._ever_found = False
         self.reinit_count = 0
+        self._echo = None
+
+    @property
+    def string_echo(self) -> StringEcho | None:
+        """The echo widths of the X found last (``calibration="measured"``; None before a detection)."""
+        return self._echo
 
     # ------------------------------------------------------------------ public
     def detect(self, volume: Volume, *, exclude: InstrumentPose | None = None,
@@ -327,6 +453,89 @@ class TargetTracker:
         vox = tracking_voxels(volume)  # other scalar types on the uint8 display scale
         return RadonSampler(volume, backend=self.backend, _voxels=vox, _ijk_from_us=volume.ijk_from_us)
 
+    def _geometry(self, sampler, echo: StringEcho | None = None) -> _Geometry:
+        """The PSF-dependent distances for ``echo`` (default: the tracked X's)."""
+        echo = self._echo if echo is None else echo
+        if echo is None or self.model.calibration == "thesis":
+            return _Geometry.fixed(self.model)
+        # one pooled voxel along the beam (+z): the X score's lattice samples the 2x pooled volume
+        us_from_ijk = np.linalg.inv(sampler.ijk_from_us)
+        pooled = 2.0 * float(np.sum(np.abs(us_from_ijk[2, :3])))
+        return _Geometry.of(self.model, echo, pooled)
+
+    def _measure_echo(self, sampler, a: Line, b: Line) -> StringEcho:
+        """The :class:`StringEcho` of the pair (a, b), measured on the X itself.
+
+        Across: along the four bisectors of the arms out of the crossing, a point at radius ``r``
+        lies ``r / sqrt(2)`` from both strings and, out to ``sqrt(2)`` half string lengths,
+        beside them rather than past their ends, so the mean bisector profile (the brightest
+        sample within 1 mm of the X's plane, at each radius) is the string's echo across itself
+        stretched by ``sqrt(2)`` (both strings add the same amount). A profile across one string
+        would not do: the other string's echo lies along it. Along the normal: the mean profile on
+        cross-sections of both strings 0.3 to 0.45 string lengths out of the crossing. Half widths
+        at half height above the profiles' lowest values.
+        """
+        t1, t2, _ = _closest_points(a.center_mm, a.direction, b.center_mm, b.direction)
+        x = 0.5 * ((a.center_mm + t1 * a.direction) + (b.center_mm + t2 * b.direction))
+        da, db = a.direction / _norm(a.direction), b.direction / _norm(b.direction)
+        n = _cross(da, db)
+        n /= _norm(n)
+        L = self.model.string_length_mm
+        r = np.arange(0.0, 0.85 * L + 1e-9, 0.25)
+        bis = np.array([da + db, da - db, -da + db, -da - db])
+        bis /= np.linalg.norm(bis, axis=1, keepdims=True)
+        u = np.arange(-1.0, 1.0 + 1e-9, 0.25)
+        base = x[None] + u[:, None] * n[None]  # (len(u), 3)
+        offs = (bis[:, None, :] * r[None, :, None]).reshape(-1, 3)
+        diag = sampler.sample_offsets(base, offs).reshape(len(u), 4, len(r)).max(axis=0).mean(axis=0)
+        across = _half_width(np.concatenate([diag[::-1], diag[1:]]), 0.25) / math.sqrt(2.0)
+        s = np.arange(0.3 * L, 0.45 * L + 1e-9, 0.5)
+        s = np.concatenate([-s, s])
+        a_n = np.arange(-4.0, 4.0 + 1e-9, 0.1)
+        axial = 0.0
+        for d in (da, db):
+            prof = sampler.sample_offsets(x[None] + s[:, None] * d[None], a_n[:, None] * n[None]).mean(axis=0)
+            axial = max(axial, _half_width(prof, 0.1))
+        echo = StringEcho(across, axial)
+        if echo.wide(self.model):
+            # wider than a sharp PSF's: it must also be no wider than the volume's own PSF allows (tissue
+            # whose echoes cross reads wide through a sharp PSF; a string's echo cannot)
+            speckle = self._speckle_psf(sampler)
+            if speckle is not None:
+                limit = _HW50_PER_SPECKLE_SIGMA * max(speckle.along(da), speckle.along(db))
+                echo = StringEcho(min(across, limit), axial)
+        return echo
+
+    def _speckle_psf(self, sampler):
+        """The PSF measured from the volume's speckle (:func:`~echoguide.track.psf.estimate_psf`; None
+        where it has too little), once per stream geometry (a scanner's PSF is steady)."""
+        vol = sampler.volume
+        key = (vol.voxels.shape, vol.us_from_ijk.tobytes())
+        if self._speckle is None or self._speckle[0] != key:
+            self._speckle = (key, estimate_psf(sampler.voxels, vol.spacing_mm))
+        return self._speckle[1]
+
+    def _line_echo(self, sampler, line: Line) -> StringEcho:
+        """:meth:`_measure_echo` for one candidate line: cross-sections along its segment, across it
+        (perpendicular to the beam) and toward the probe."""
+        e1, e2 = perturbation_basis(line.direction)
+        half = 0.4 * self.model.segment_length_mm
+        s = np.arange(-half, half + 1e-9, 1.0)
+        return StringEcho(*self._echo_widths(sampler, line.center_mm[None] + s[:, None] * line.direction[None],
+                                             e2, e1))
+
+    def _echo_widths(self, sampler, bases: np.ndarray, w: np.ndarray, n: np.ndarray) -> tuple[float, float]:
+        """Half widths at half height (mm) of the mean echo profiles across (``w``) and along (``n``) a
+        string, on cross-sections through ``bases`` (k, 3)."""
+        reach = 0.85 * self.model.string_length_mm
+        b = np.arange(-reach, reach + 1e-9, 0.25)
+        u = np.arange(-1.5, 1.5 + 1e-9, 0.3)
+        grid = (u[:, None, None] * n[None, None] + b[None, :, None] * w[None, None]).reshape(-1, 3)
+        prof_w = sampler.sample_offsets(bases, grid).reshape(len(bases), len(u), len(b)).max(axis=1).mean(axis=0)
+        a = np.arange(-4.0, 4.0 + 1e-9, 0.1)
+        prof_n = sampler.sample_offsets(bases, a[:, None] * n[None]).mean(axis=0)
+        return _half_width(prof_w, 0.25), _half_width(prof_n, 0.1)
+
     def _remember(self, pose: TargetPose) -> None:
         if pose.found:
             self._last = pose
@@ -338,34 +547,73 @@ class TargetTracker:
             self._lines = None
             self._history = []
 
-    def _is_instrument(self, sampler, line: Line, exclude: InstrumentPose | None, detecting: bool = False) -> bool:
+    def _is_instrument(self, sampler, line: Line, exclude: InstrumentPose | None, detecting: bool = False,
+                       geo: _Geometry | None = None) -> bool:
         m = self.model
+        geo = self._geometry(sampler) if geo is None else geo
         if exclude is not None and exclude.found:
             ang = math.degrees(math.acos(min(1.0, abs(float(np.dot(line.direction, exclude.direction))))))
             v = line.center_mm - exclude.tip_mm
             s = float(np.dot(v, exclude.direction))
             dist = _norm(v - s * exclude.direction)
-            if ang < m.instrument_angle_deg and dist < m.instrument_clearance_mm + 2.0 and s > -m.string_length_mm:
+            if ang < m.instrument_angle_deg and dist < geo.clearance + 2.0 and s > -m.string_length_mm:
                 return True  # along the shaft
-            if s > m.tip_margin_mm and dist < m.instrument_clearance_mm:
+            if s > m.tip_margin_mm and dist < geo.clearance:
                 return True  # on the shaft's body: its markers and rim make short ridges in any direction
-            if detecting and _norm(v) < m.instrument_clearance_mm + 1.0:
+            if detecting and _norm(v) < geo.clearance + 1.0:
                 return True  # centred on the tip's echo (its end cap); a string touched by the tip is
                 # still found through candidates centred elsewhere along it
         # shaft-like: a long ridge, or one that runs to the field's boundary
-        return self._extent_mm(sampler, line) > m.max_string_extent_mm
+        return self._extent_mm(sampler, line, geo) > geo.max_extent
 
-    def _extent_mm(self, sampler, line: Line) -> float:
-        """Length of the ridge along the line through the segment (mm); inf if it runs to the field's edge."""
+    def _instrument_reach(self, sampler, exclude: InstrumentPose) -> float:
+        """How far (mm) the excluded instrument's echo reaches from its axis, across it: ``sqrt(2)``
+        half widths at half height of its mean cross-section profile over its first 12 mm (as for
+        a string: :class:`StringEcho`; the shaft's own radius is in it)."""
+        d = exclude.direction / _norm(exclude.direction)
+        e1, e2 = perturbation_basis(d)
+        s = np.arange(2.0, 12.0 + 1e-9, 1.0)
+        return math.sqrt(2.0) * self._echo_widths(sampler, exclude.tip_mm[None] + s[:, None] * d[None], e2, e1)[0]
+
+    def _on_instrument(self, line: Line, exclude: InstrumentPose | None, geo: _Geometry) -> bool:
+        """The geometric part of :meth:`_is_instrument` (along the excluded shaft, on its body, or
+        centred on its tip's echo), without the extent test."""
+        if exclude is None or not exclude.found:
+            return False
+        m = self.model
+        ang = math.degrees(math.acos(min(1.0, abs(float(np.dot(line.direction, exclude.direction))))))
+        v = line.center_mm - exclude.tip_mm
+        s = float(np.dot(v, exclude.direction))
+        dist = _norm(v - s * exclude.direction)
+        return bool((ang < m.instrument_angle_deg and dist < geo.clearance + 2.0 and s > -m.string_length_mm)
+                    or (s > m.tip_margin_mm and dist < geo.clearance) or _norm(v) < geo.clearance + 1.0)
+
+    def _extent_mm(self, sampler, line: Line, geo: _Geometry | None = None) -> float:
+        """Length of the ridge along the line through the segment (mm); inf if it runs to the field's edge
+        (the voxel box's, or where the volume's source says so, the sector's).
+
+        The side samples lie ``contrast_axial`` (+ 0.5 mm) toward / away from the probe and, with the
+        fixed geometry, ``contrast_offset_across_mm`` (+ 0.5 mm) across. With a measured geometry
+        only the samples along the beam: across a string, in the X's plane, lies the other string,
+        whose echo is as wide as the lateral beam (a ridge that runs on in the plane is a surface,
+        and reads long: shaft-like).
+        """
+        geo = self._geometry(sampler) if geo is None else geo
         step = 0.5
         s = np.arange(-60.0, 60.0 + step, step)
         pts = line.center_mm[None] + s[:, None] * line.direction[None]
         nz, ny, nx = sampler.voxels.shape
         ijk = sampler.to_ijk(pts)
         inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
+        fov = sampler.volume.field_of_view if isinstance(sampler.volume, Volume) else None
+        if self.model.calibration == "measured" and fov is not None and fov.half_angles_deg is not None:
+            inside &= fov.contains(pts)  # a sector the source knows (an inferred one may be the echoes' extent)
         e1, e2 = perturbation_basis(line.direction)
-        o1, o2 = self.model.contrast_offset_mm + 0.5, self.model.contrast_offset_across_mm + 0.5
-        offs = np.stack([np.zeros(3), o1 * e1, -o1 * e1, o2 * e2, -o2 * e2])  # the line, then its 4 sides
+        o1, o2 = geo.contrast_axial + 0.5, self.model.contrast_offset_across_mm + 0.5
+        if geo.arms:  # measured: the sides along the beam only (across, in the X's plane, lies the other string)
+            offs = np.stack([np.zeros(3), o1 * e1, -o1 * e1])
+        else:
+            offs = np.stack([np.zeros(3), o1 * e1, -o1 * e1, o2 * e2, -o2 * e2])  # the line, then its 4 sides
         vals = sampler.sample_offsets(line.center_mm[None] + offs, s[:, None] * line.direction[None])  # (5, s)
         q, side = vals[0], vals[1:].max(axis=0)
         ridge = np.convolve(q - side, np.ones(5) / 5, mode="same")  # 2.5 mm box: noise must not bridge gaps
@@ -376,12 +624,30 @@ class TargetTracker:
                     float(np.median(ridge[c0 - 10: c0 - 3])))
         if level <= 0:
             return 0.0
+        if geo.arms:
+            # A string's echo reaches half its length plus the echo's reach (across) out of its centre;
+            # a field edge closer than that may cut it. There the edge ends the ridge (it cannot tell a
+            # string from a shaft coming in), samples past it reading 0.
+            reach = 0.5 * self.model.string_length_mm + geo.contrast_across + 2.0
+            inside = inside | self._edge_within(inside, s, reach)
         run = _sk.string_extent if sampler.backend == "numba" else _string_extent_python
         return run(ridge, inside, 0.5 * level, c0, int(round(2.0 / step)), step)
+
+    @staticmethod
+    def _edge_within(inside: np.ndarray, s: np.ndarray, reach: float) -> np.ndarray:
+        """Bool (len(s),): True on the side(s) of the centre (``s == 0``) where the line leaves the field
+        within ``reach`` (mm) of it."""
+        out = np.zeros(len(s), dtype=bool)
+        for side in (s > 0, s < 0):
+            gone = side & (np.abs(s) <= reach) & ~inside
+            if gone.any():
+                out |= side
+        return out
 
     def _detect(self, sampler, t_s, exclude, status, center=None, radius=None) -> TargetPose:
         m = self.model
         L = m.segment_length_mm
+        measured = m.calibration == "measured"
         if center is not None:
             # pool only what the candidates, their partners and the refinement can reach
             reach = radius + 1.5 * m.string_length_mm + 6.0
@@ -392,26 +658,30 @@ class TargetTracker:
         else:
             cands = coarse_candidates(sampler, L, max_keep=m.detect_candidates, ridge_offset_mm=2.0,
                                       ridge_offset_across_mm=self._coarse_across_mm())
+        fixed = _Geometry.fixed(m)
         contrast: dict[int, float] = {}
         instrument: dict[int, bool] = {}
+        geos: dict[int, _Geometry] = {}  # each candidate line's, from its own echo ("measured")
 
         def is_instrument(line: Line) -> bool:  # checked once per line, and only when needed
             if id(line) not in instrument:
-                instrument[id(line)] = self._is_instrument(sampler, line, exclude, True)
+                instrument[id(line)] = self._is_instrument(sampler, line, exclude, True, geos.get(id(line), fixed))
             return instrument[id(line)]
 
         lines = []
         for c in cands:
             r = refine_line(sampler, c, L, self._levels)
-            contrast[id(r)] = self._contrast(sampler, r)
+            geos[id(r)] = self._geometry(sampler, self._line_echo(sampler, r)) if measured else fixed
+            contrast[id(r)] = self._contrast(sampler, r, geos[id(r)])
             if contrast[id(r)] >= m.min_contrast:
                 lines.append(r)
         pairs = [(a, b) for a, b in itertools.combinations(lines, 2) if self._pair_geometry(a, b) is not None]
         for r in lines[:self._partner_lines]:  # one string among the candidates is enough: look for its partner
             if is_instrument(r):
                 continue
-            for p in self._partners(sampler, r):
-                contrast[id(p)] = self._contrast(sampler, p)
+            for p in self._partners(sampler, r, geos[id(r)]):
+                geos[id(p)] = geos[id(r)]
+                contrast[id(p)] = self._contrast(sampler, p, geos[id(p)])
                 if contrast[id(p)] >= m.min_contrast and self._pair_geometry(r, p) is not None:
                     pairs.append((r, p))
         # Strongest pairs first (by the weaker string's contrast); polishing and checking a pair
@@ -424,36 +694,55 @@ class TargetTracker:
             if is_instrument(a) or is_instrument(b):
                 continue
             tried += 1
-            a2, b2 = self._polish(sampler, a, b, exclude)
-            pose = self._pair_pose(sampler, a2, b2, t_s, status)
+            wide = measured and self._measure_echo(sampler, a, b).wide(m)
+            if wide:
+                a2, b2 = self._centre_pair(sampler, a, b, self._unshadowed(exclude, geos.get(id(a), fixed)))
+                echo = self._measure_echo(sampler, a2, b2)
+                geo = self._geometry(sampler, echo)
+                for _ in range(2):  # fitted, then fitted again with the echo measured on the fitted strings
+                    a2, b2 = self._fit_pair(sampler, a2, b2, geo, exclude)
+                    echo = self._measure_echo(sampler, a2, b2)
+                    geo = self._geometry(sampler, echo)
+                if self._fit_excess_deg > m.perpendicular_tol_deg:
+                    continue
+                if not geo.arms:
+                    continue  # no longer wide once fitted: left to the fixed geometry's pairs
+            else:
+                echo, geo = None, fixed
+                a2, b2 = self._polish(sampler, a, b, exclude)
+            pose = self._pair_pose(sampler, a2, b2, t_s, status, geo)
             if pose is None or pose.score < m.min_contrast:
                 continue
             if center is not None and float(np.linalg.norm(pose.position_mm - center)) > radius:
                 continue
-            if not (self._detectable(sampler, a2, exclude) and self._detectable(sampler, b2, exclude)):
+            if not (self._detectable(sampler, a2, exclude, geo) and self._detectable(sampler, b2, exclude, geo)):
                 continue
-            x_score = self._x_score(sampler, pose)
+            x_score = self._x_score(sampler, pose, geo)
             if x_score < m.min_x_score:
                 continue
             passed += 1
             if best is None or pose.score > best[0].score:
-                best = (pose, (a2, b2), x_score)
+                best = (pose, (a2, b2), x_score, echo)
         if best is None:
             return TargetPose("lost", float(t_s))
-        # Polish the winning pair once more as tracking would (fine local search, crossing-centred refit).
-        a, b = (refine_line(sampler, x, L, self._track_levels) for x in best[1])
-        a, b = self._polish(sampler, a, b, exclude)
-        pose = self._pair_pose(sampler, a, b, t_s, status)
-        x_score = None if pose is None else self._x_score(sampler, pose)
-        if pose is None or pose.score < m.min_contrast or not (
-                self._detectable(sampler, a, exclude) and self._detectable(sampler, b, exclude)) or \
-                x_score < m.min_x_score:
-            pose, (a, b), x_score = best
+        if best[3] is not None:  # a wide X: the two-line fit over the whole X is final
+            pose, (a, b), x_score, self._echo = best
+        else:
+            self._echo = None
+            # Polish the winning pair once more as tracking would (fine local search, crossing-centred refit).
+            a, b = (refine_line(sampler, x, L, self._track_levels) for x in best[1])
+            a, b = self._polish(sampler, a, b, exclude)
+            pose = self._pair_pose(sampler, a, b, t_s, status)
+            x_score = None if pose is None else self._x_score(sampler, pose)
+            if pose is None or pose.score < m.min_contrast or not (
+                    self._detectable(sampler, a, exclude) and self._detectable(sampler, b, exclude)) or \
+                    x_score < m.min_x_score:
+                pose, (a, b), x_score, _ = best
         self._lines = (a, b)
         self._x_last = x_score
         return pose
 
-    def _x_score(self, sampler, pose: TargetPose) -> float:
+    def _x_score(self, sampler, pose: TargetPose, geo: _Geometry | None = None) -> float:
         """The tracking score (see :meth:`_lattice_search`) of the X at ``pose``, best within 1.5 mm.
 
         Tissue edges that happen to cross (on the atrial wall, say) lie on a surface, which
@@ -462,9 +751,10 @@ class TargetTracker:
         """
         own = RadonSampler(sampler.volume, backend=sampler.backend, _voxels=sampler.voxels,
                            _ijk_from_us=sampler.ijk_from_us)
-        return self._lattice_search(own, pose.position_mm, pose.direction1, pose.direction2, radius_mm=1.5)[1]
+        return self._lattice_search(own, pose.position_mm, pose.direction1, pose.direction2, radius_mm=1.5,
+                                    geo=geo)[1]
 
-    def _detectable(self, sampler, line: Line, exclude) -> bool:
+    def _detectable(self, sampler, line: Line, exclude, geo: _Geometry | None = None) -> bool:
         """A detected, crossing-centred string: not the instrument, and a ridge at least
         ``min_string_extent_mm`` long.
 
@@ -472,17 +762,19 @@ class TargetTracker:
         it and the shaft would otherwise make an X.) The tip may touch the crossing: the
         tip-echo test of the candidates does not apply here.
         """
-        if self._is_instrument(sampler, line, exclude):
+        if self._is_instrument(sampler, line, exclude, geo=geo):
             return False
-        return self._extent_mm(sampler, line) >= self.model.min_string_extent_mm
+        return self._extent_mm(sampler, line, geo) >= self.model.min_string_extent_mm
 
-    def _partners(self, sampler, line: Line, n_keep: int = 1) -> list[Line]:
+    def _partners(self, sampler, line: Line, geo: _Geometry | None = None, n_keep: int = 1) -> list[Line]:
         """The best lines perpendicular to ``line`` that cross it near its centre (refined).
 
         Every direction perpendicular to the axis (``partner_step_deg`` apart) at crossings
         every 1.5 mm within half a string length of the centre, ranked by ridge contrast
-        on the pooled volume; the ``n_keep`` best distinct ones are refined.
+        on the pooled volume (side lines from ``geo``, the candidate's echo); the ``n_keep`` best
+        distinct ones are refined.
         """
+        geo = _Geometry.fixed(self.model) if geo is None else geo
         m = self.model
         L = m.segment_length_mm
         coarse = sampler.coarse()
@@ -494,8 +786,8 @@ class TargetTracker:
         cents = np.repeat(line.center_mm[None] + t[:, None] * line.direction[None], len(dirs), axis=0)
         ds = np.tile(dirs, (len(t), 1))
         vals = coarse.segment_means(cents, ds, L, 1.5)
-        ridge = ridge_contrast(coarse, cents, ds, vals, L, offset_mm=2.0, step_mm=1.5,
-                               offset_across_mm=self._coarse_across_mm())
+        ridge = ridge_contrast(coarse, cents, ds, vals, L, offset_mm=geo.contrast_axial, step_mm=1.5,
+                               offset_across_mm=self._coarse_across_mm(geo))
         out: list[Line] = []
         for i in np.argsort(-ridge):
             if len(out) >= n_keep or ridge[i] < 0.5 * m.min_contrast:
@@ -506,9 +798,9 @@ class TargetTracker:
             out.append(refine_line(sampler, cand, L, self._levels))
         return out
 
-    def _coarse_across_mm(self) -> float:
+    def _coarse_across_mm(self, geo: _Geometry | None = None) -> float:
         """Across offset of the side lines on the pooled volume (its ridges are ~1 mm wider)."""
-        return self.model.contrast_offset_across_mm + 1.0
+        return (self.model.contrast_offset_across_mm if geo is None else geo.contrast_across) + 1.0
 
     def _predicted(self, t_s: float) -> np.ndarray:
         p1 = self._history[-1][1]
@@ -519,7 +811,7 @@ class TargetTracker:
         return p1
 
     def _lattice_search(self, sampler, centre: np.ndarray, d1: np.ndarray, d2: np.ndarray,
-                        radius_mm: float | None = None) -> tuple[np.ndarray, float]:
+                        radius_mm: float | None = None, geo: _Geometry | None = None) -> tuple[np.ndarray, float]:
         """Translation of the X (mm, us frame) from ``centre`` that maximises its X score, and the score.
 
         The pooled volume is sampled once on an oblique lattice spanned by the two string
@@ -532,9 +824,11 @@ class TargetTracker:
         string in the plane, past the other string (its echo is as wide as the beam). Score
         (grey levels): the weakest arm minus the brightest side line. A compact blob (a marker,
         the tip) lights at most the arms it lies on, a tissue surface its side lines. The
-        maximum is refined by a parabola on each lattice axis.
+        maximum is refined by a parabola on each lattice axis. ``geo`` (default: the tracked X's)
+        sets the side lines' offsets (``side``, ``normal``).
         """
         m = self.model
+        geo = self._geometry(sampler) if geo is None else geo
         h = m.search_step_mm
         hn = 0.5 * h
         n = _cross(d1, d2)
@@ -543,8 +837,8 @@ class TargetTracker:
         R = max(1, round(radius / h))
         Rn = max(1, round(radius / hn))
         w = max(2, round((0.5 * m.string_length_mm - 1.0) / h))  # arm reach, lattice steps
-        q = max(1, round(m.side_offset_mm / h))
-        qn = max(1, round(m.normal_offset_mm / hn))
+        q = max(1, round(geo.side / h))
+        qn = max(1, round(geo.normal / hn))
         A = R + max(w, q)
         Cn = Rn + qn
         ia = np.arange(-A, A + 1) * h
@@ -574,7 +868,7 @@ class TargetTracker:
             return (c1[i, A - R + hi + 1:A + R + hi + 2, k] - c1[i, A - R + lo:A + R + lo + 1, k]) / (hi - lo + 1)
 
         g = 1  # the arms start one lattice step out of the crossing
-        g2 = max(g, round(0.5 * m.side_offset_mm / h))  # in-plane side lines skip the other string
+        g2 = max(g, round(0.5 * geo.side / h))  # in-plane side lines skip the other string
         sides = functools.reduce(np.maximum, (
             mean0(g2, w, q), mean0(-w, -g2, q), mean0(g2, w, -q), mean0(-w, -g2, -q),
             mean0(-w, w, 0, qn), mean0(-w, w, 0, -qn),
@@ -598,14 +892,20 @@ class TargetTracker:
     def _track(self, sampler, t_s, exclude, *, lines=None, last=None, predicted=None,
                status: str = "tracking") -> TargetPose:
         """Lattice search + local refinement from ``lines`` (default: the current pair) whose
-        crossing was at ``last``, around ``predicted`` (default: from the last two poses)."""
+        crossing was at ``last``, around ``predicted`` (default: from the last two poses).
+
+        ``calibration="measured"``: the shifted pair is fitted by :meth:`_fit_pair` (the two-line
+        fit over the whole X, windows from the echo measured at detection) and then tested;
+        ``"thesis"``: each string is refined by a local Radon search, tested, then polished.
+        """
         m = self.model
         L = m.segment_length_mm
         a, b = self._lines if lines is None else lines
         last = self._history[-1][1] if last is None else last
         predicted = self._predicted(t_s) if predicted is None else predicted
+        geo = self._geometry(sampler)
         # Translate the whole X on a lattice around the prediction: both strings move together.
-        shift, score = self._lattice_search(sampler, predicted, a.direction, b.direction)
+        shift, score = self._lattice_search(sampler, predicted, a.direction, b.direction, geo=geo)
         min_x, min_c = m.track_min_x_score, m.track_min_contrast
         if self._scores:  # the X scores about the same from one volume to the next: a collapse is a loss
             min_x = max(min_x, m.track_relative * float(np.median([x for x, _ in self._scores])))
@@ -613,21 +913,31 @@ class TargetTracker:
         if score < min_x:
             return TargetPose("lost", float(t_s))
         offset = predicted + shift - last
-        ra = refine_line(sampler, Line(a.center_mm + offset, a.direction, -math.inf), L, self._track_levels)
-        rb = refine_line(sampler, Line(b.center_mm + offset, b.direction, -math.inf), L, self._track_levels)
-        if float(np.min(self._contrasts(sampler, ra, rb))) < min_c or self._pair_geometry(ra, rb) is None:
-            return TargetPose("lost", float(t_s))
-        if self._is_instrument(sampler, ra, exclude) or self._is_instrument(sampler, rb, exclude):
-            return TargetPose("lost", float(t_s))
-        ra, rb = self._polish(sampler, ra, rb, exclude)
-        pose = self._pair_pose(sampler, ra, rb, t_s, status)
+        moved_a = Line(a.center_mm + offset, a.direction, -math.inf)
+        moved_b = Line(b.center_mm + offset, b.direction, -math.inf)
+        if geo.arms:  # a wide X (measured at detection)
+            ra, rb = self._fit_pair(sampler, moved_a, moved_b, geo, exclude)
+            if self._fit_excess_deg > m.perpendicular_tol_deg or self._pair_geometry(ra, rb) is None:
+                return TargetPose("lost", float(t_s))
+            if self._is_instrument(sampler, ra, exclude, geo=geo) or self._is_instrument(sampler, rb, exclude, geo=geo):
+                return TargetPose("lost", float(t_s))
+        else:
+            ra = refine_line(sampler, moved_a, L, self._track_levels)
+            rb = refine_line(sampler, moved_b, L, self._track_levels)
+            if float(np.min(self._contrasts(sampler, ra, rb))) < min_c or self._pair_geometry(ra, rb) is None:
+                return TargetPose("lost", float(t_s))
+            if self._is_instrument(sampler, ra, exclude) or self._is_instrument(sampler, rb, exclude):
+                return TargetPose("lost", float(t_s))
+            ra, rb = self._polish(sampler, ra, rb, exclude)
+        pose = self._pair_pose(sampler, ra, rb, t_s, status, geo)
         if pose is None or pose.score < min_c:
             return TargetPose("lost", float(t_s))
         self._lines = (ra, rb)
         self._x_last = score
         return pose
 
-    def _ridge(self, sampler, centers, directions, values, length_mm: float, step_mm: float = 0.5) -> np.ndarray:
+    def _ridge(self, sampler, centers, directions, values, length_mm: float, step_mm: float = 0.5,
+               geo: _Geometry | None = None) -> np.ndarray:
         """Segment values minus the brightest of four parallel segments beside them, (N,).
 
         As :func:`~echoguide.track.search.ridge_contrast`, but the side segments lie
@@ -635,24 +945,42 @@ class TargetTracker:
         across: a thin string is sharp along the beam (the pulse length) but as wide as the
         lateral / elevation beam across it, and log compression widens its grey-level profile
         further, so at 2 mm across the string's own echo is still ~3/4 of its peak grey level.
+        ``geo`` (default: fixed) sets the offsets (``contrast_axial``, ``contrast_across``).
         """
-        m = self.model
+        geo = _Geometry.fixed(self.model) if geo is None else geo
         e1, e2 = perturbation_bases(directions)
-        o1, o2 = m.contrast_offset_mm, m.contrast_offset_across_mm
+        o1, o2 = geo.contrast_axial, geo.contrast_across
         offs = np.concatenate([centers + o1 * e1, centers - o1 * e1, centers + o2 * e2, centers - o2 * e2])
         side = sampler.segment_means(offs, np.tile(directions, (4, 1)), length_mm, step_mm).reshape(4, len(centers))
         return values - side.max(axis=0)
 
-    def _contrasts(self, sampler, *lines: Line) -> np.ndarray:
-        """:meth:`_contrast` of several lines in one evaluation, (N,)."""
-        return self._ridge(sampler, np.array([x.center_mm for x in lines]), np.array([x.direction for x in lines]),
-                           np.array([x.value for x in lines]), self.model.segment_length_mm)
+    def _contrasts(self, sampler, a: Line, b: Line, geo: _Geometry | None = None) -> np.ndarray:
+        """Ridge contrast of the two strings of a pair, (2,): of the segments through them
+        (:meth:`_contrast`), or, where ``geo.arms``, of the weaker of each string's two arms.
 
-    def _contrast(self, sampler, line: Line) -> float:
+        An arm runs from 1 mm out of the crossing to 0.5 mm short of the string's end; its side
+        lines (``geo.contrast_axial`` along the beam, ``geo.contrast_across`` across in the X's
+        plane) then run beside the other string's arms rather than across its echo.
+        """
+        geo = _Geometry.fixed(self.model) if geo is None else geo
+        if not geo.arms:
+            return self._ridge(sampler, np.array([a.center_mm, b.center_mm]), np.array([a.direction, b.direction]),
+                               np.array([a.value, b.value]), self.model.segment_length_mm, geo=geo)
+        t1, t2, _ = _closest_points(a.center_mm, a.direction, b.center_mm, b.direction)
+        x = 0.5 * ((a.center_mm + t1 * a.direction) + (b.center_mm + t2 * b.direction))
+        lo, hi = 1.0, 0.5 * self.model.string_length_mm - 0.5
+        length, mid = hi - lo, 0.5 * (lo + hi)
+        dirs = np.array([a.direction, a.direction, b.direction, b.direction])
+        centers = x[None] + mid * np.array([1.0, -1.0, 1.0, -1.0])[:, None] * dirs
+        values = sampler.segment_means(centers, dirs, length, 0.5)
+        arms = self._ridge(sampler, centers, dirs, values, length, geo=geo)
+        return np.array([min(arms[0], arms[1]), min(arms[2], arms[3])])
+
+    def _contrast(self, sampler, line: Line, geo: _Geometry | None = None) -> float:
         return float(self._ridge(sampler, line.center_mm[None], line.direction[None], np.array([line.value]),
-                                 self.model.segment_length_mm)[0])
+                                 self.model.segment_length_mm, geo=geo)[0])
 
-    def _unshadowed(self, exclude: InstrumentPose | None):
+    def _unshadowed(self, exclude: InstrumentPose | None, geo: _Geometry | None = None):
         """Mask function: True for points neither under the excluded shaft (beams along +z of the
         us frame) nor next to the instrument.
 
@@ -665,8 +993,9 @@ class TargetTracker:
         if exclude is None or not exclude.found:
             return None
         tip, d = exclude.tip_mm, exclude.direction
-        reach = self.model.shadow_half_width_mm
-        clearance = self.model.instrument_clearance_mm
+        geo = _Geometry.fixed(self.model) if geo is None else geo
+        reach = geo.shadow
+        clearance = geo.clearance
 
         def keep(points: np.ndarray) -> np.ndarray:
             # closest approach between the vertical beam through each point and the shaft axis
@@ -708,6 +1037,188 @@ class TargetTracker:
                 out.append(Line(fit.center_mm, fit.direction, this.value))
         return out[0], out[1]
 
+    def _centre_pair(self, sampler, a: Line, b: Line, keep=None) -> tuple[Line, Line]:
+        """A detected pair made an X before it is fitted: put in the plane of its echo
+        (:meth:`_level_pair`) and turned in it (:meth:`_turn_in_plane`)."""
+        return self._turn_in_plane(sampler, *self._level_pair(sampler, a, b), keep=keep)
+
+    def _level_pair(self, sampler, a: Line, b: Line, iterations: int = 2) -> tuple[Line, Line]:
+        """The pair (a, b) tilted, about its crossing, into the plane of the echo around it.
+
+        Two Radon segments inside a wide, blurred X span its plane loosely (their directions are
+        off by tens of degrees, and so is their cross product); the X's echo, though, is sharp
+        along the beam and wide across it: a thin patch. On a grid of the pair's plane (out to
+        0.85 string lengths), each point takes the position of its brightest sample within 4 mm
+        along the normal, weighted by its level above the neighbourhood's median; the weighted
+        least-squares plane through those points is the X's.
+        """
+        t1, t2, _ = _closest_points(a.center_mm, a.direction, b.center_mm, b.direction)
+        x = 0.5 * ((a.center_mm + t1 * a.direction) + (b.center_mm + t2 * b.direction))
+        n = _cross(a.direction, b.direction)
+        n /= _norm(n)
+        half = 0.85 * self.model.string_length_mm
+        g = np.arange(-half, half + 1e-9, 1.0)
+        w = np.arange(-4.0, 4.0 + 1e-9, 0.25)
+        for _ in range(iterations):
+            e1, e2 = perturbation_basis(n)
+            uu, vv = (m.ravel() for m in np.meshgrid(g, g, indexing="ij"))
+            plane = x[None] + uu[:, None] * e1[None] + vv[:, None] * e2[None]
+            G = sampler.sample_offsets(plane, w[:, None] * n[None])
+            k = np.argmax(G, axis=1)
+            wt = np.clip(G[np.arange(len(G)), k] - float(np.median(G)), 0.0, None)
+            if not wt.sum() > 0:
+                break
+            P = plane + w[k][:, None] * n[None]
+            c = (wt @ P) / wt.sum()
+            q = P - c
+            new = np.linalg.eigh((q * wt[:, None]).T @ q)[1][:, 0]
+            n = new if float(new @ n) >= 0 else -new
+            x = x + float((c - x) @ n) * n  # onto the plane
+        da = a.direction - float(a.direction @ n) * n
+        db = b.direction - float(b.direction @ n) * n
+        return Line(x, da / _norm(da), a.value), Line(x, db / _norm(db), b.value)
+
+    def _turn_in_plane(self, sampler, a: Line, b: Line, step_deg: float = 3.0,
+                       keep=None) -> tuple[Line, Line]:
+        """The pair (a, b) turned about its normal, through its crossing, to where it scores most as an X.
+
+        A wide lateral PSF blurs the X into a four-lobed patch in which a Radon segment's
+        direction is loose (tens of degrees); the lobes are not: the four arms (1 mm out of the
+        crossing to 0.5 mm short of the strings' ends) are brighter than the four bisectors
+        between them. Every in-plane turn over 90 degrees (the X's symmetry) in ``step_deg``
+        steps is scored by its weakest arm's mean minus its brightest bisector's (each sample
+        the brightest within 1 mm of the plane; samples that ``keep`` (see :meth:`_unshadowed`)
+        rejects, by the excluded instrument, left out), and the best is kept.
+        """
+        t1, t2, _ = _closest_points(a.center_mm, a.direction, b.center_mm, b.direction)
+        x = 0.5 * ((a.center_mm + t1 * a.direction) + (b.center_mm + t2 * b.direction))
+        da = a.direction / _norm(a.direction)
+        n = _cross(da, b.direction)
+        n /= _norm(n)
+        e2 = _cross(n, da)
+        half = 0.5 * self.model.string_length_mm
+        r = np.arange(1.0, half - 0.5 + 1e-9, 0.5)
+        psi = np.radians(np.arange(0.0, 90.0, step_deg))
+        # 8 rays per turn: 4 arms (0, 90, 180, 270 degrees) and 4 bisectors (45, ...)
+        ang = psi[:, None] + np.radians(np.arange(0.0, 360.0, 45.0))[None]  # (turns, 8)
+        rays = np.cos(ang)[..., None] * da + np.sin(ang)[..., None] * e2  # (turns, 8, 3)
+        u = np.arange(-1.0, 1.0 + 1e-9, 0.25)
+        offs = (rays[:, :, None, :] * r[None, None, :, None]).reshape(-1, 3)
+        vals = sampler.sample_offsets(x[None] + u[:, None] * n[None], offs).max(axis=0)
+        if keep is None:
+            means = vals.reshape(len(psi), 8, len(r)).mean(axis=2)
+        else:
+            ok = keep(x[None] + offs).reshape(len(psi), 8, len(r))
+            means = (np.where(ok, vals.reshape(ok.shape), 0.0).sum(axis=2) / np.maximum(ok.sum(axis=2), 1))
+        score = means[:, 0::2].min(axis=1) - means[:, 1::2].max(axis=1)
+        k = int(np.argmax(score))
+        d1, d2 = rays[k, 0], rays[k, 2]
+        if float(d1 @ da) < 0:
+            d1 = -d1
+        if float(d2 @ b.direction) < 0:
+            d2 = -d2
+        return Line(x, d1, a.value), Line(x, d2, b.value)
+
+    def _fit_pair(self, sampler, a: Line, b: Line, geo: _Geometry, exclude: InstrumentPose | None = None,
+                  passes: int = 2) -> tuple[Line, Line]:
+        """:meth:`_fit_pair_once`, ``passes`` times: each pass samples the X in the frame of the last."""
+        for _ in range(passes):
+            a, b = self._fit_pair_once(sampler, a, b, geo, exclude)
+        return a, b
+
+    def _fit_pair_once(self, sampler, a: Line, b: Line, geo: _Geometry, exclude: InstrumentPose | None = None,
+                       iterations: int = 8) -> tuple[Line, Line]:
+        """Both strings refitted together: weighted total-least-squares lines through the X's whole echo.
+
+        The X's neighbourhood is sampled once, in the frame of the pair (a, b): on a grid of the X's
+        plane, every point within ``geo.fit_radius`` of either string (the string's whole echo,
+        down to the background), out to that reach past the strings' ends; along the normal,
+        within ``geo.contrast_axial`` (at least 1.5 mm) of the plane, where each grid point takes
+        its brightest sample (a parabolic peak: the strings are sharp along the beam). Each point
+        weighs its grey level above the neighbourhood's median (a log-compressed echo: a speckle
+        grain's weight grows with its level in dB, not its power, so the few bright grains of a
+        string do not pull its line). Then, alternately, every
+        sample is shared between the two lines by a Gaussian of its distance to each (sigma
+        ``fit_radius / 2.5``, so that the crossing, where both strings' echoes overlap, is split
+        between them) and each line is refitted through its share (within ``fit_radius`` of it
+        and half a string length plus that sigma of the crossing), then both lines are turned to
+        the nearest perpendicular pair (the X's design; their free directions' excess over 90
+        degrees is kept in ``_fit_excess_deg`` for the pair tests). Samples within the fixed
+        ``instrument_clearance_mm`` of the excluded instrument are left out. The lines' values are
+        their segment means.
+        """
+        m = self.model
+        half_len = 0.5 * m.string_length_mm
+        R = geo.fit_radius
+        sig = R / 2.5
+        t1, t2, _ = _closest_points(a.center_mm, a.direction, b.center_mm, b.direction)
+        x = 0.5 * ((a.center_mm + t1 * a.direction) + (b.center_mm + t2 * b.direction))
+        da = a.direction / _norm(a.direction)
+        n = _cross(da, b.direction)
+        n /= _norm(n)
+        e2 = _cross(n, da)
+        h = min(0.5, 0.2 * R)
+        g = np.arange(-(half_len + R), half_len + R + 1e-9, h)
+        uu, vv = np.meshgrid(g, g, indexing="ij")
+        plus = (np.abs(uu) <= R) | (np.abs(vv) <= R)
+        uu, vv = uu[plus], vv[plus]
+        reach_n = max(1.5, geo.contrast_axial)
+        w = np.arange(-reach_n, reach_n + 1e-9, 0.25)
+        plane = x[None] + uu[:, None] * da[None] + vv[:, None] * e2[None]
+        G = sampler.sample_offsets(plane, w[:, None] * n[None])  # (cells, len(w)): along the normal
+        # each cell's echo: its brightest sample along the normal (parabolic peak), weighted by its level
+        k = np.clip(np.argmax(G, axis=1), 1, len(w) - 2)
+        rows = np.arange(len(G))
+        fm, f0, fp = G[rows, k - 1], G[rows, k], G[rows, k + 1]
+        den = fm - 2.0 * f0 + fp
+        frac = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1.0), -0.5, 0.5), 0.0)
+        P = plane + ((w[k] + frac * (w[1] - w[0]))[:, None] * n[None])
+        intensity = np.clip(f0 - float(np.median(G)), 0.0, None)
+        # only the instrument's own echo is left out, as far as a sharp PSF's (its shadow dims the X's
+        # samples there, but leaving them out would not make the rest symmetric)
+        keep = self._unshadowed(exclude, dataclasses.replace(_Geometry.fixed(self.model), shadow=0.0))
+        if keep is not None:
+            intensity = np.where(keep(P), intensity, 0.0)
+        lines = [(x, da), (x, b.direction / _norm(b.direction))]
+        for _ in range(iterations):
+            (ca, dla), (cb, dlb) = lines
+            qa, qb = P - ca, P - cb
+            ta, tb = qa @ dla, qb @ dlb
+            dist_a = np.einsum("ij,ij->i", qa, qa) - ta * ta
+            dist_b = np.einsum("ij,ij->i", qb, qb) - tb * tb
+            ra = np.exp(-0.5 * dist_a / (sig * sig))
+            rb = np.exp(-0.5 * dist_b / (sig * sig))
+            share = ra / np.maximum(ra + rb, 1e-300)
+            s1, s2, _ = _closest_points(ca, dla, cb, dlb)
+            xc = 0.5 * ((ca + s1 * dla) + (cb + s2 * dlb))
+            along_a, along_b = np.abs((P - xc) @ dla), np.abs((P - xc) @ dlb)
+            wa = intensity * share * ((dist_a < R * R) & (along_a < half_len + sig))
+            wb = intensity * (1.0 - share) * ((dist_b < R * R) & (along_b < half_len + sig))
+            new = []
+            for wt, (c0, d0) in ((wa, lines[0]), (wb, lines[1])):
+                tot = float(wt.sum())
+                if not tot > 0:
+                    return a, b
+                c = (wt @ P) / tot
+                q = P - c
+                cov = (q * wt[:, None]).T @ q
+                d = np.linalg.eigh(cov)[1][:, -1]
+                new.append((c, d if float(d @ d0) >= 0 else -d))
+            # the X's strings are perpendicular (its design): the nearest perpendicular pair, each line
+            # turned by half their excess angle about their bisectors, so that a poor start cannot
+            # let both lines settle on one string; the excess itself is kept for the pair tests
+            p1, p2 = new[0][1], new[1][1]
+            self._fit_excess_deg = abs(90.0 - math.degrees(math.acos(max(-1.0, min(1.0, float(p1 @ p2))))))
+            u, v = p1 + p2, p1 - p2
+            u, v = u / _norm(u), v / _norm(v)
+            lines = [(new[0][0], (u + v) / math.sqrt(2.0)), (new[1][0], (u - v) / math.sqrt(2.0))]
+        L = m.segment_length_mm
+        (ca, dla), (cb, dlb) = lines
+        s1, s2, _ = _closest_points(ca, dla, cb, dlb)
+        ca, cb = ca + s1 * dla, cb + s2 * dlb  # centred on the crossing
+        vals = sampler.segment_means(np.array([ca, cb]), np.array([dla, dlb]), L, 0.5)
+        return Line(ca, dla, float(vals[0])), Line(cb, dlb, float(vals[1]))
+
     def _pair_geometry(self, a: Line, b: Line):
         """(t1, t2, gap) of two lines that could be the X (perpendicular, intersecting near both
         segments' centres), else None."""
@@ -721,7 +1232,7 @@ class TargetTracker:
             return None
         return t1, t2, gap
 
-    def _pair_pose(self, sampler, a: Line, b: Line, t_s, status) -> TargetPose | None:
+    def _pair_pose(self, sampler, a: Line, b: Line, t_s, status, geo: _Geometry | None = None) -> TargetPose | None:
         geometry = self._pair_geometry(a, b)
         if geometry is None:
             return None
@@ -735,7 +1246,7 @@ class TargetTracker:
         y /= _norm(y)
         us_from_target[:3, 0], us_from_target[:3, 1], us_from_target[:3, 2] = d1, y, n
         us_from_target[:3, 3] = p
-        score = float(np.min(self._contrasts(sampler, a, b)))
+        score = float(np.min(self._contrasts(sampler, a, b, geo)))
         return TargetPose(status, float(t_s), position_mm=p, normal=n, direction1=d1, direction2=d2,
                           us_from_target=us_from_target, score=score, gap_mm=gap)
 
@@ -749,6 +1260,26 @@ class TargetTracker:
         if _cross(d1, d2)[2] > 0:
             d2 = -d2
         return d1, d2
+
+
+def _half_width(profile: np.ndarray, step_mm: float) -> float:
+    """Half the width (mm) of the run around the peak of a sampled ``profile`` (``step_mm`` apart) that
+    stands above half way between its peak and its lowest value (edges interpolated); 0 if flat."""
+    p = np.asarray(profile, dtype=np.float64)
+    k = int(np.argmax(p))
+    lo = float(p.min())
+    half = lo + 0.5 * (float(p[k]) - lo)
+    if not p[k] > lo:
+        return 0.0
+    left = k
+    while left > 0 and p[left - 1] >= half:
+        left -= 1
+    right = k
+    while right < len(p) - 1 and p[right + 1] >= half:
+        right += 1
+    x0 = left - (p[left] - half) / (p[left] - p[left - 1]) if left > 0 else 0.0
+    x1 = right + (p[right] - half) / (p[right] - p[right + 1]) if right < len(p) - 1 else float(len(p) - 1)
+    return 0.5 * (x1 - x0) * step_mm
 
 
 def _string_extent_python(ridge, inside, thr: float, c0: int, edge: int, step_mm: float) -> float:

@@ -192,10 +192,12 @@ class StringEcho:
     ----------
     across_mm : across each string, in the X's plane (the wider of the two strings).
     axial_mm : along the X's normal, i.e. roughly along the beam.
+    height : grey levels of the weaker string's echo above the background beside it.
     """
 
     across_mm: float
     axial_mm: float
+    height: float = 255.0
 
     def wide(self, model: "TargetModel") -> bool:
         """Whether the echo reaches (``sqrt(2)`` half widths) past the fixed in-plane side lines of the X
@@ -216,7 +218,9 @@ class _Geometry:
     segments centred on it (a side line across a string, in the X's plane, crosses the other
     string); ``clearance`` / ``shadow``: how far from the excluded instrument's axis a line is
     the instrument, and how far its acoustic shadow reaches (the instrument's echo and its
-    shadow's edge widen with the PSF as a string's do).
+    shadow's edge widen with the PSF as a string's do); ``scale``: the factor on the grey-level
+    thresholds (1 for the fixed geometry, whose thresholds are grey levels on a display where the
+    strings' echo is at the top; a wide X's are the same fractions of its own echo's height).
     """
 
     contrast_axial: float
@@ -228,6 +232,7 @@ class _Geometry:
     arms: bool
     clearance: float
     shadow: float
+    scale: float = 1.0
 
     @classmethod
     def fixed(cls, m: "TargetModel") -> "_Geometry":
@@ -258,7 +263,11 @@ class _Geometry:
                    normal=max(m.normal_offset_mm, reach_axial + pooled_voxel_mm),
                    fit_radius=max(_FIT_RADIUS_MIN_MM, reach_across),
                    max_extent=max(m.max_string_extent_mm, m.string_length_mm + 2.0 * reach_across + 2.0),
-                   arms=True, clearance=m.instrument_clearance_mm + wider, shadow=m.shadow_half_width_mm + wider)
+                   arms=True, clearance=m.instrument_clearance_mm + wider, shadow=m.shadow_half_width_mm + wider,
+                   # differences of grey levels are differences of dB in units of DR / 255: as fractions of
+                   # the echo's height they hold for any dynamic range, and for an X fainter than the
+                   # display's brightest echo
+                   scale=min(1.0, max(echo.height, 0.0) / 255.0))
 
 
 #: smallest reach (mm) of the crossing fit around each string: a sharp PSF's echo down to the background
@@ -492,18 +501,19 @@ class TargetTracker:
         s = np.arange(0.3 * L, 0.45 * L + 1e-9, 0.5)
         s = np.concatenate([-s, s])
         a_n = np.arange(-4.0, 4.0 + 1e-9, 0.1)
-        axial = 0.0
+        axial, height = 0.0, math.inf
         for d in (da, db):
             prof = sampler.sample_offsets(x[None] + s[:, None] * d[None], a_n[:, None] * n[None]).mean(axis=0)
             axial = max(axial, _half_width(prof, 0.1))
-        echo = StringEcho(across, axial)
+            height = min(height, float(prof.max() - prof.min()))
+        echo = StringEcho(across, axial, height)
         if echo.wide(self.model):
             # wider than a sharp PSF's: it must also be no wider than the volume's own PSF allows (tissue
             # whose echoes cross reads wide through a sharp PSF; a string's echo cannot)
             speckle = self._speckle_psf(sampler)
             if speckle is not None:
                 limit = _HW50_PER_SPECKLE_SIGMA * max(speckle.along(da), speckle.along(db))
-                echo = StringEcho(min(across, limit), axial)
+                echo = StringEcho(min(across, limit), axial, height)
         return echo
 
     def _speckle_psf(self, sampler):
@@ -656,9 +666,16 @@ class TargetTracker:
                                       ridge_offset_across_mm=self._coarse_across_mm(),
                                       center_mm=center, radius_mm=radius + 0.5 * m.string_length_mm)
         else:
-            cands = coarse_candidates(sampler, L, max_keep=m.detect_candidates, ridge_offset_mm=2.0,
-                                      ridge_offset_across_mm=self._coarse_across_mm())
+            cands = coarse_candidates(sampler, L, max_keep=m.detect_candidates * (3 if measured else 1),
+                                      ridge_offset_mm=2.0, ridge_offset_across_mm=self._coarse_across_mm())
         fixed = _Geometry.fixed(m)
+        if measured and exclude is not None and exclude.found:
+            # The instrument's echo (its shaft, markers and tip) spreads with the PSF into many candidates
+            # around it, which would crowd the strings out: those along or on it, as far as its own echo
+            # reaches, go first (they would be rejected as the instrument), and the strongest others are kept.
+            clear = dataclasses.replace(fixed, clearance=max(fixed.clearance, self._instrument_reach(sampler, exclude)))
+            cands = [c for c in cands if not self._on_instrument(c, exclude, clear)]
+        cands = cands[:m.detect_candidates]
         contrast: dict[int, float] = {}
         instrument: dict[int, bool] = {}
         geos: dict[int, _Geometry] = {}  # each candidate line's, from its own echo ("measured")
@@ -711,14 +728,14 @@ class TargetTracker:
                 echo, geo = None, fixed
                 a2, b2 = self._polish(sampler, a, b, exclude)
             pose = self._pair_pose(sampler, a2, b2, t_s, status, geo)
-            if pose is None or pose.score < m.min_contrast:
+            if pose is None or pose.score < m.min_contrast * geo.scale:
                 continue
             if center is not None and float(np.linalg.norm(pose.position_mm - center)) > radius:
                 continue
             if not (self._detectable(sampler, a2, exclude, geo) and self._detectable(sampler, b2, exclude, geo)):
                 continue
             x_score = self._x_score(sampler, pose, geo)
-            if x_score < m.min_x_score:
+            if x_score < m.min_x_score * geo.scale:
                 continue
             passed += 1
             if best is None or pose.score > best[0].score:
@@ -906,7 +923,7 @@ class TargetTracker:
         geo = self._geometry(sampler)
         # Translate the whole X on a lattice around the prediction: both strings move together.
         shift, score = self._lattice_search(sampler, predicted, a.direction, b.direction, geo=geo)
-        min_x, min_c = m.track_min_x_score, m.track_min_contrast
+        min_x, min_c = m.track_min_x_score * geo.scale, m.track_min_contrast * geo.scale
         if self._scores:  # the X scores about the same from one volume to the next: a collapse is a loss
             min_x = max(min_x, m.track_relative * float(np.median([x for x, _ in self._scores])))
             min_c = max(min_c, m.track_relative * float(np.median([c for _, c in self._scores])))

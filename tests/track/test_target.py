@@ -109,3 +109,73 @@ def test_no_target_in_an_empty_volume_and_bad_inputs():
         TargetModel(perpendicular_tol_deg=60.0)
     with pytest.raises(ValueError, match="segment_length_mm"):
         TargetModel(segment_length_mm=20.0, string_length_mm=14.0)
+
+
+def test_measured_calibration_is_the_fixed_geometry_on_a_sharp_psf():
+    """On echoguide's tank (strings ~2 mm wide at half height: within the fixed side lines) the default
+    measured calibration does exactly what calibration="thesis" does, and reports no wide echo."""
+    scene = ServoTankScene(bpm=60.0, seed=2)
+    itrack = InstrumentTracker(InstrumentModel.from_instrument(scene.instrument))
+    measured, thesis = TargetTracker(), TargetTracker(TargetModel(calibration="thesis"))
+    for frame in SimulatedSource(scene, n_frames=6):
+        exclude = itrack.update(frame.volume)
+        a, b = measured.update(frame.volume, exclude=exclude), thesis.update(frame.volume, exclude=exclude)
+        assert a.status == b.status
+        if a.found:
+            np.testing.assert_array_equal(a.position_mm, b.position_mm)
+    assert measured.string_echo is None
+    with pytest.raises(ValueError, match="calibration"):
+        TargetModel(calibration="adaptive")
+
+
+def _wide_x_volume(sigma_lateral_mm: float, seed: int = 0, dynamic_range_db: float = 50.0):
+    """A box volume (0.4 mm voxels) of an X imaged with a Gaussian PSF: not echoguide.sim.
+
+    Two perpendicular 14 mm strings of random-amplitude point scatterers (25 per mm, random phase: the
+    strings' echoes are speckled along their length) crossing at a known point, their plane tilted 12
+    degrees from the beam's normal; complex amplitudes convolved with a Gaussian IQ PSF (sigma
+    ``sigma_lateral_mm`` across the beam, 0.35 mm along it); the envelope log-compressed over
+    ``dynamic_range_db`` (0 dB at the brightest voxel) onto 8 bits, in water (-60 dB noise).
+    Returns (Volume, crossing (3,), (d1, d2)).
+    """
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    h = 0.4
+    shape = (100, 75, 100)  # z, y, x
+    origin = np.array([-20.0, -15.0, 25.0])
+    centre = np.array([1.3, -0.7, 45.0])
+    rot, tilt = math.radians(25.0), math.radians(12.0)
+    d1 = np.array([math.cos(rot), math.sin(rot), 0.0])
+    d2 = np.array([-math.sin(rot), math.cos(rot), 0.0])
+    d2 = math.cos(tilt) * d2 + math.sin(tilt) * np.cross(d1, d2)
+    field = np.zeros(shape, np.complex128)
+    for d in (d1, d2):
+        t = rng.uniform(-7.0, 7.0, 350)
+        pts = centre + t[:, None] * d
+        ijk = np.rint((pts - origin) / h).astype(int)
+        amp = rng.standard_normal(350) * np.exp(2j * np.pi * rng.uniform(size=350))
+        np.add.at(field, (ijk[:, 2], ijk[:, 1], ijk[:, 0]), amp)
+    sig = (0.35 / h, sigma_lateral_mm / h, sigma_lateral_mm / h)
+    env = np.abs(ndimage.gaussian_filter(field.real, sig) + 1j * ndimage.gaussian_filter(field.imag, sig))
+    env = env / env.max() + 1e-3 * rng.rayleigh(size=shape) * 10 ** (-60 / 20)
+    grey = np.clip(1.0 + 20 * np.log10(env / env.max()) / dynamic_range_db, 0, 1) * 255
+    affine = np.diag([h, h, h, 1.0])
+    affine[:3, 3] = origin
+    return Volume(np.rint(grey).astype(np.uint8), affine), centre, (d1, d2)
+
+
+@pytest.mark.parametrize("sigma_mm", [1.6, 2.2])
+def test_detects_an_x_blurred_by_a_wide_psf(sigma_mm):
+    """Strings whose echo is 4-6 mm wide at half height (the lateral PSF of an unfocused or low-frequency
+    matrix probe): the measured calibration finds the X within 0.5 mm and its strings within 6 degrees;
+    the fixed (thesis) geometry, whose side lines lie inside the strings' echo, finds nothing."""
+    vol, centre, dirs = _wide_x_volume(sigma_mm)
+    tracker = TargetTracker()
+    pose = tracker.detect(vol)
+    assert pose.found
+    assert np.linalg.norm(pose.position_mm - centre) < 0.5
+    for d in (pose.direction1, pose.direction2):
+        assert min(_line_angle_deg(d, t) for t in dirs) < 6.0
+    assert tracker.string_echo is not None and tracker.string_echo.wide(tracker.model)
+    assert not TargetTracker(TargetModel(calibration="thesis")).detect(vol).found

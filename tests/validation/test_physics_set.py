@@ -257,11 +257,94 @@ def test_tip_accuracy_with_markers(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18: the X is found in 0 of 5 volumes (its 14 mm strings blurred to ~22 mm)')
 def test_x_target(summary):
-    assert summary["target_detected_fraction"] >= 0.95
-    assert summary["target_rms_mm"] <= 0.5
+    """The issue's X figure through the public path (the instrument tracker's pose excluded): RMS of the
+    crossing over the X volumes where it is found <= 0.5 mm, no target on the 32 volumes without an X.
+    Measured when written: 4 of 5 found, RMS 0.33 mm, 0 false."""
+    assert summary["target_rms_mm"] is not None and summary["target_rms_mm"] <= 0.5
     assert summary["target_false_poses"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-18: 4 of 5 X volumes: on xtarget_A_0 the instrument "
+                   "tracker takes an X string for the shaft (a false instrument pose), and the target tracker "
+                   "excludes it; with the true instrument excluded all 5 are found (test_x_target_with_the_true_instrument)")
+def test_x_target_is_detected(summary):
+    assert summary["target_detected_fraction"] >= 0.95
+
+
+def _true_exclusion(lv):
+    """The labelled instrument as the pose the target tracker excludes (None without one)."""
+    from echoguide.track.instrument import InstrumentPose
+
+    lab = lv.instrument
+    return None if lab is None else InstrumentPose("tracking", 0.0, tip_mm=lab.tip_mm, direction=lab.direction)
+
+
+@pytest.fixture(scope="module")
+def x_with_true_instrument(volumes):
+    """(name, error mm or None) on every X volume and the names of the other volumes given a target, the
+    target tracker alone: default TargetTracker().detect(volume, exclude=<the labelled instrument>)."""
+    from echoguide.track import TargetTracker
+
+    errors, false = [], []
+    for lv in volumes:
+        pose = TargetTracker().detect(lv.volume, exclude=_true_exclusion(lv))
+        if lv.target is not None:
+            errors.append((lv.name, float(np.linalg.norm(pose.position_mm - lv.target.position_mm)) if pose.found
+                           else None))
+        elif pose.found:
+            false.append(lv.name)
+    return errors, false
+
+
+@pytest.mark.slow
+def test_x_target_with_the_true_instrument(x_with_true_instrument):
+    """The target tracker on its own (the labelled instrument excluded, as a correct instrument pose would
+    be): every X found, crossing RMS <= 0.5 mm and worst <= 1.0 mm, no target elsewhere. Measured when
+    written: all 5, RMS 0.37 mm, worst 0.49 mm (xtarget_A_0), none elsewhere."""
+    errors, false = x_with_true_instrument
+    assert all(e is not None for _, e in errors), errors
+    e = np.array([e for _, e in errors])
+    assert math.sqrt(float(np.mean(e ** 2))) <= 0.5, errors
+    assert e.max() <= 1.0, errors
+    assert false == []
+
+
+@pytest.mark.slow
+def test_the_thesis_calibration_stays_available_and_shows_the_difference(volumes, x_with_true_instrument):
+    """TargetModel(calibration="thesis"): the fixed side lines and ridge-centre fit, whatever the PSF. On
+    these volumes (strings blurred to 3-7 mm half widths) it finds no X; the default finds all."""
+    from echoguide.track import TargetModel, TargetTracker
+
+    thesis = [TargetTracker(TargetModel(calibration="thesis")).detect(lv.volume, exclude=_true_exclusion(lv)).found
+              for lv in volumes if lv.target is not None]
+    assert sum(thesis) < sum(e is not None for _, e in x_with_true_instrument[0])
+
+
+@pytest.mark.slow
+def test_x_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
+    """Each X volume in the six displays of :func:`_display_variants` (+-6 dB gain, a 20 % narrower / 25 %
+    wider range, 0.8 x / 1.3 x the voxel size): wherever found in both, within 0.3 mm of the original
+    display's crossing; lost in at most two variants per volume (measured when written: within 0.22 mm;
+    lost twice in all, both on xtarget_A_2_anchor, whose X lies 16 dB below the anchor driver's echo and
+    sinks to the display's floor at -6 dB gain and in the narrower range)."""
+    from echoguide.track import TargetTracker
+
+    worst, lost = [], collections.Counter()
+    for lv in volumes:
+        if lv.target is None:
+            continue
+        ref = TargetTracker().detect(lv.volume, exclude=_true_exclusion(lv))
+        assert ref.found, lv.name
+        for name, vol in _display_variants(lv).items():
+            pose = TargetTracker().detect(vol, exclude=_true_exclusion(lv))
+            if not pose.found:
+                lost[lv.name] += 1
+                continue
+            worst.append((float(np.linalg.norm(pose.position_mm - ref.position_mm)), lv.name, name))
+    assert max(worst)[0] <= 0.3, max(worst)
+    assert all(n <= 2 for n in lost.values()), lost
 
 
 @pytest.mark.slow

@@ -506,15 +506,19 @@ class TargetTracker:
             prof = sampler.sample_offsets(x[None] + s[:, None] * d[None], a_n[:, None] * n[None]).mean(axis=0)
             axial = max(axial, _half_width(prof, 0.1))
             height = min(height, float(prof.max() - prof.min()))
-        echo = StringEcho(across, axial, height)
-        if echo.wide(self.model):
-            # wider than a sharp PSF's: it must also be no wider than the volume's own PSF allows (tissue
-            # whose echoes cross reads wide through a sharp PSF; a string's echo cannot)
-            speckle = self._speckle_psf(sampler)
-            if speckle is not None:
-                limit = _HW50_PER_SPECKLE_SIGMA * max(speckle.along(da), speckle.along(db))
-                echo = StringEcho(min(across, limit), axial, height)
-        return echo
+        return self._psf_limited(sampler, StringEcho(across, axial, height), (da, db))
+
+    def _psf_limited(self, sampler, echo: StringEcho, across_dirs) -> StringEcho:
+        """``echo``, where it is wide, no wider across than the volume's own PSF allows: at most
+        ``_HW50_PER_SPECKLE_SIGMA`` speckle PSF sigmas along the widest of ``across_dirs`` (tissue whose
+        echoes cross, or lie beside a line, reads wide through a sharp PSF; a string's echo cannot)."""
+        if not echo.wide(self.model):
+            return echo
+        speckle = self._speckle_psf(sampler)
+        if speckle is None:
+            return echo
+        limit = _HW50_PER_SPECKLE_SIGMA * max(speckle.along(d) for d in across_dirs)
+        return StringEcho(min(echo.across_mm, limit), echo.axial_mm, echo.height)
 
     def _speckle_psf(self, sampler):
         """The PSF measured from the volume's speckle (:func:`~echoguide.track.psf.estimate_psf`; None
@@ -531,8 +535,9 @@ class TargetTracker:
         e1, e2 = perturbation_basis(line.direction)
         half = 0.4 * self.model.segment_length_mm
         s = np.arange(-half, half + 1e-9, 1.0)
-        return StringEcho(*self._echo_widths(sampler, line.center_mm[None] + s[:, None] * line.direction[None],
+        echo = StringEcho(*self._echo_widths(sampler, line.center_mm[None] + s[:, None] * line.direction[None],
                                              e2, e1))
+        return self._psf_limited(sampler, echo, (e2,))
 
     def _echo_widths(self, sampler, bases: np.ndarray, w: np.ndarray, n: np.ndarray) -> tuple[float, float]:
         """Half widths at half height (mm) of the mean echo profiles across (``w``) and along (``n``) a
@@ -641,7 +646,15 @@ class TargetTracker:
             reach = 0.5 * self.model.string_length_mm + geo.contrast_across + 2.0
             inside = inside | self._edge_within(inside, s, reach)
         run = _sk.string_extent if sampler.backend == "numba" else _string_extent_python
-        return run(ridge, inside, 0.5 * level, c0, int(round(2.0 / step)), step)
+        length = run(ridge, inside, 0.5 * level, c0, int(round(2.0 / step)), step)
+        if geo.arms and math.isfinite(length):
+            # A string crossed at its middle reaches about as far on both sides; a shaft crossed by a
+            # marker band, or by a string, runs on to one side (to its handle) and stops at its tip.
+            longer = max(_string_extent_python(ridge, inside, 0.5 * level, c0, int(round(2.0 / step)), step,
+                                               side=side) for side in (-1, 1))
+            if longer > reach:
+                return math.inf
+        return length
 
     @staticmethod
     def _edge_within(inside: np.ndarray, s: np.ndarray, reach: float) -> np.ndarray:
@@ -655,21 +668,45 @@ class TargetTracker:
         return out
 
     def _detect(self, sampler, t_s, exclude, status, center=None, radius=None) -> TargetPose:
+        """Detection: with the fixed geometry, then (``calibration="measured"``), where the strings'
+        echo is wide (:meth:`StringEcho.wide`: on the X found, or on a candidate line when none was),
+        again with the measured one; the wide pass's X replaces the fixed pass's (whose side lines
+        lay within the strings' echo), which is kept only when the wide pass finds none."""
+        m = self.model
+        found, wide_seen = self._detect_pass(sampler, t_s, exclude, status, center, radius, wide=False)
+        if m.calibration == "measured":
+            if found is not None:
+                wide_seen = self._measure_echo(sampler, *found[1]).wide(m)
+            if wide_seen:
+                found = self._detect_pass(sampler, t_s, exclude, status, center, radius, wide=True)[0] or found
+        if found is None:
+            return TargetPose("lost", float(t_s))
+        pose, (a, b), x_score, self._echo = found
+        self._lines = (a, b)
+        self._x_last = x_score
+        return pose
+
+    def _detect_pass(self, sampler, t_s, exclude, status, center, radius, *, wide: bool):
+        """One detection pass: ((pose, lines, X score, echo or None) or None, whether a candidate line
+        had a wide echo). ``wide=False``: the fixed geometry (the thesis' way, as tuned on a sharp PSF);
+        ``wide=True``: each candidate line also tested with the side lines of its own echo, the
+        instrument's candidates dropped as far as its echo reaches, and each pair levelled, turned,
+        fitted and tested with the measured geometry (:meth:`_wide_pair`)."""
         m = self.model
         L = m.segment_length_mm
         measured = m.calibration == "measured"
+        fixed = _Geometry.fixed(m)
         if center is not None:
             # pool only what the candidates, their partners and the refinement can reach
             reach = radius + 1.5 * m.string_length_mm + 6.0
             sampler.restrict_coarse(center - reach, center + reach)
-            cands = coarse_candidates(sampler, L, max_keep=m.detect_candidates, ridge_offset_mm=2.0,
-                                      ridge_offset_across_mm=self._coarse_across_mm(),
+            cands = coarse_candidates(sampler, L, max_keep=m.detect_candidates * (3 if wide else 1),
+                                      ridge_offset_mm=2.0, ridge_offset_across_mm=self._coarse_across_mm(),
                                       center_mm=center, radius_mm=radius + 0.5 * m.string_length_mm)
         else:
-            cands = coarse_candidates(sampler, L, max_keep=m.detect_candidates * (3 if measured else 1),
+            cands = coarse_candidates(sampler, L, max_keep=m.detect_candidates * (3 if wide else 1),
                                       ridge_offset_mm=2.0, ridge_offset_across_mm=self._coarse_across_mm())
-        fixed = _Geometry.fixed(m)
-        if measured and exclude is not None and exclude.found:
+        if wide and exclude is not None and exclude.found:
             # The instrument's echo (its shaft, markers and tip) spreads with the PSF into many candidates
             # around it, which would crowd the strings out: those along or on it, as far as its own echo
             # reaches, go first (they would be rejected as the instrument), and the strongest others are kept.
@@ -678,29 +715,35 @@ class TargetTracker:
         cands = cands[:m.detect_candidates]
         contrast: dict[int, float] = {}
         instrument: dict[int, bool] = {}
-        geos: dict[int, _Geometry] = {}  # each candidate line's, from its own echo ("measured")
+        geos: dict[int, _Geometry] = {}  # each candidate line's, from its own echo (wide pass)
 
         def is_instrument(line: Line) -> bool:  # checked once per line, and only when needed
             if id(line) not in instrument:
                 instrument[id(line)] = self._is_instrument(sampler, line, exclude, True, geos.get(id(line), fixed))
             return instrument[id(line)]
 
-        lines = []
+        lines, wide_seen = [], False
         for c in cands:
             r = refine_line(sampler, c, L, self._levels)
-            geos[id(r)] = self._geometry(sampler, self._line_echo(sampler, r)) if measured else fixed
-            contrast[id(r)] = self._contrast(sampler, r, geos[id(r)])
+            if measured and (wide or not wide_seen):
+                echo = self._line_echo(sampler, r)
+                wide_seen = wide_seen or echo.wide(m)
+            geos[id(r)] = self._geometry(sampler, echo) if wide else fixed
+            # a wide line is tested with its own side lines as well as with the fixed ones
+            contrast[id(r)] = max(self._contrast(sampler, r, fixed), self._contrast(sampler, r, geos[id(r)])
+                                  if geos[id(r)].arms else -math.inf)
             if contrast[id(r)] >= m.min_contrast:
                 lines.append(r)
         pairs = [(a, b) for a, b in itertools.combinations(lines, 2) if self._pair_geometry(a, b) is not None]
         for r in lines[:self._partner_lines]:  # one string among the candidates is enough: look for its partner
             if is_instrument(r):
                 continue
-            for p in self._partners(sampler, r, geos[id(r)]):
-                geos[id(p)] = geos[id(r)]
-                contrast[id(p)] = self._contrast(sampler, p, geos[id(p)])
-                if contrast[id(p)] >= m.min_contrast and self._pair_geometry(r, p) is not None:
-                    pairs.append((r, p))
+            for geo_r in ((fixed, geos[id(r)]) if geos[id(r)].arms else (fixed,)):
+                for p in self._partners(sampler, r, geo_r):
+                    geos[id(p)] = geo_r
+                    contrast[id(p)] = self._contrast(sampler, p, geo_r)
+                    if contrast[id(p)] >= m.min_contrast and self._pair_geometry(r, p) is not None:
+                        pairs.append((r, p))
         # Strongest pairs first (by the weaker string's contrast); polishing and checking a pair
         # is the expensive part, so stop after a few pairs have passed or many have been tried.
         pairs.sort(key=lambda ab: -min(contrast[id(ab[0])], contrast[id(ab[1])]))
@@ -711,53 +754,69 @@ class TargetTracker:
             if is_instrument(a) or is_instrument(b):
                 continue
             tried += 1
-            wide = measured and self._measure_echo(sampler, a, b).wide(m)
             if wide:
-                a2, b2 = self._centre_pair(sampler, a, b, self._unshadowed(exclude, geos.get(id(a), fixed)))
-                echo = self._measure_echo(sampler, a2, b2)
-                geo = self._geometry(sampler, echo)
-                for _ in range(2):  # fitted, then fitted again with the echo measured on the fitted strings
-                    a2, b2 = self._fit_pair(sampler, a2, b2, geo, exclude)
-                    echo = self._measure_echo(sampler, a2, b2)
-                    geo = self._geometry(sampler, echo)
-                if self._fit_excess_deg > m.perpendicular_tol_deg:
-                    continue
-                if not geo.arms:
-                    continue  # no longer wide once fitted: left to the fixed geometry's pairs
+                found = self._wide_pair(sampler, a, b, t_s, status, exclude, geos.get(id(a), fixed), center, radius)
             else:
-                echo, geo = None, fixed
-                a2, b2 = self._polish(sampler, a, b, exclude)
-            pose = self._pair_pose(sampler, a2, b2, t_s, status, geo)
-            if pose is None or pose.score < m.min_contrast * geo.scale:
-                continue
-            if center is not None and float(np.linalg.norm(pose.position_mm - center)) > radius:
-                continue
-            if not (self._detectable(sampler, a2, exclude, geo) and self._detectable(sampler, b2, exclude, geo)):
-                continue
-            x_score = self._x_score(sampler, pose, geo)
-            if x_score < m.min_x_score * geo.scale:
+                found = self._fixed_pair(sampler, a, b, t_s, status, exclude, center, radius)
+            if found is None:
                 continue
             passed += 1
-            if best is None or pose.score > best[0].score:
-                best = (pose, (a2, b2), x_score, echo)
-        if best is None:
-            return TargetPose("lost", float(t_s))
-        if best[3] is not None:  # a wide X: the two-line fit over the whole X is final
-            pose, (a, b), x_score, self._echo = best
-        else:
-            self._echo = None
-            # Polish the winning pair once more as tracking would (fine local search, crossing-centred refit).
-            a, b = (refine_line(sampler, x, L, self._track_levels) for x in best[1])
-            a, b = self._polish(sampler, a, b, exclude)
-            pose = self._pair_pose(sampler, a, b, t_s, status)
-            x_score = None if pose is None else self._x_score(sampler, pose)
-            if pose is None or pose.score < m.min_contrast or not (
-                    self._detectable(sampler, a, exclude) and self._detectable(sampler, b, exclude)) or \
-                    x_score < m.min_x_score:
-                pose, (a, b), x_score, _ = best
-        self._lines = (a, b)
-        self._x_last = x_score
-        return pose
+            if best is None or found[0].score > best[0].score:
+                best = found
+        if best is None or wide:
+            return best, wide_seen
+        # Polish the winning pair once more as tracking would (fine local search, crossing-centred refit).
+        a, b = (refine_line(sampler, x, L, self._track_levels) for x in best[1])
+        a, b = self._polish(sampler, a, b, exclude)
+        pose = self._pair_pose(sampler, a, b, t_s, status)
+        x_score = None if pose is None else self._x_score(sampler, pose)
+        if pose is None or pose.score < m.min_contrast or not (
+                self._detectable(sampler, a, exclude) and self._detectable(sampler, b, exclude)) or \
+                x_score < m.min_x_score:
+            return best, wide_seen
+        return (pose, (a, b), x_score, None), wide_seen
+
+    def _fixed_pair(self, sampler, a, b, t_s, status, exclude, center, radius):
+        """A detected pair polished and tested with the fixed geometry: (pose, lines, X score, None) or None."""
+        m = self.model
+        a2, b2 = self._polish(sampler, a, b, exclude)
+        pose = self._pair_pose(sampler, a2, b2, t_s, status)
+        if pose is None or pose.score < m.min_contrast:
+            return None
+        if center is not None and float(np.linalg.norm(pose.position_mm - center)) > radius:
+            return None
+        if not (self._detectable(sampler, a2, exclude) and self._detectable(sampler, b2, exclude)):
+            return None
+        x_score = self._x_score(sampler, pose)
+        if x_score < m.min_x_score:
+            return None
+        return pose, (a2, b2), x_score, None
+
+    def _wide_pair(self, sampler, a, b, t_s, status, exclude, geo_line, center, radius):
+        """A detected pair whose echo is wide: levelled and turned (:meth:`_centre_pair`), fitted twice
+        (:meth:`_fit_pair`, the second time with the echo measured on the fitted strings), then tested
+        with the measured geometry: (pose, lines, X score, echo) or None."""
+        m = self.model
+        a2, b2 = self._centre_pair(sampler, a, b, self._unshadowed(exclude, geo_line))
+        echo = self._measure_echo(sampler, a2, b2)
+        geo = self._geometry(sampler, echo)
+        for _ in range(2):
+            a2, b2 = self._fit_pair(sampler, a2, b2, geo, exclude)
+            echo = self._measure_echo(sampler, a2, b2)
+            geo = self._geometry(sampler, echo)
+        if self._fit_excess_deg > m.perpendicular_tol_deg or not geo.arms:
+            return None
+        pose = self._pair_pose(sampler, a2, b2, t_s, status, geo)
+        if pose is None or pose.score < m.min_contrast * geo.scale:
+            return None
+        if center is not None and float(np.linalg.norm(pose.position_mm - center)) > radius:
+            return None
+        if not (self._detectable(sampler, a2, exclude, geo) and self._detectable(sampler, b2, exclude, geo)):
+            return None
+        x_score = self._x_score(sampler, pose, geo)
+        if x_score < m.min_x_score * geo.scale:
+            return None
+        return pose, (a2, b2), x_score, echo
 
     def _x_score(self, sampler, pose: TargetPose, geo: _Geometry | None = None) -> float:
         """The tracking score (see :meth:`_lattice_search`) of the X at ``pose``, best within 1.5 mm.
@@ -1110,15 +1169,27 @@ class TargetTracker:
         t1, t2, _ = _closest_points(a.center_mm, a.direction, b.center_mm, b.direction)
         x = 0.5 * ((a.center_mm + t1 * a.direction) + (b.center_mm + t2 * b.direction))
         da = a.direction / _norm(a.direction)
-        n = _cross(da, b.direction)
+        psi = np.radians(np.arange(0.0, 90.0, step_deg))
+        score, rays = self._arms_over_bisectors(sampler, x, da, b.direction, psi, keep)
+        k = int(np.argmax(score))
+        d1, d2 = rays[k, 0], rays[k, 2]
+        if float(d1 @ da) < 0:
+            d1 = -d1
+        if float(d2 @ b.direction) < 0:
+            d2 = -d2
+        return Line(x, d1, a.value), Line(x, d2, b.value)
+
+    def _arms_over_bisectors(self, sampler, x, d1, d2, psi, keep=None):
+        """(turns,) weakest arm's mean minus brightest bisector's (grey levels) of the X at ``x`` spanned by
+        ``d1``, ``d2``, turned by each of ``psi`` (rad) about its normal; and the (turns, 8, 3) rays (arms
+        at 0, 90, 180, 270 degrees, bisectors between), see :meth:`_turn_in_plane`."""
+        n = _cross(d1, d2)
         n /= _norm(n)
-        e2 = _cross(n, da)
+        e2 = _cross(n, d1)
         half = 0.5 * self.model.string_length_mm
         r = np.arange(1.0, half - 0.5 + 1e-9, 0.5)
-        psi = np.radians(np.arange(0.0, 90.0, step_deg))
-        # 8 rays per turn: 4 arms (0, 90, 180, 270 degrees) and 4 bisectors (45, ...)
         ang = psi[:, None] + np.radians(np.arange(0.0, 360.0, 45.0))[None]  # (turns, 8)
-        rays = np.cos(ang)[..., None] * da + np.sin(ang)[..., None] * e2  # (turns, 8, 3)
+        rays = np.cos(ang)[..., None] * d1 + np.sin(ang)[..., None] * e2  # (turns, 8, 3)
         u = np.arange(-1.0, 1.0 + 1e-9, 0.25)
         offs = (rays[:, :, None, :] * r[None, None, :, None]).reshape(-1, 3)
         vals = sampler.sample_offsets(x[None] + u[:, None] * n[None], offs).max(axis=0)
@@ -1127,14 +1198,7 @@ class TargetTracker:
         else:
             ok = keep(x[None] + offs).reshape(len(psi), 8, len(r))
             means = (np.where(ok, vals.reshape(ok.shape), 0.0).sum(axis=2) / np.maximum(ok.sum(axis=2), 1))
-        score = means[:, 0::2].min(axis=1) - means[:, 1::2].max(axis=1)
-        k = int(np.argmax(score))
-        d1, d2 = rays[k, 0], rays[k, 2]
-        if float(d1 @ da) < 0:
-            d1 = -d1
-        if float(d2 @ b.direction) < 0:
-            d2 = -d2
-        return Line(x, d1, a.value), Line(x, d2, b.value)
+        return means[:, 0::2].min(axis=1) - means[:, 1::2].max(axis=1), rays
 
     def _fit_pair(self, sampler, a: Line, b: Line, geo: _Geometry, exclude: InstrumentPose | None = None,
                   passes: int = 2) -> tuple[Line, Line]:
@@ -1144,7 +1208,7 @@ class TargetTracker:
         return a, b
 
     def _fit_pair_once(self, sampler, a: Line, b: Line, geo: _Geometry, exclude: InstrumentPose | None = None,
-                       iterations: int = 8) -> tuple[Line, Line]:
+                       iterations: int = 6) -> tuple[Line, Line]:
         """Both strings refitted together: weighted total-least-squares lines through the X's whole echo.
 
         The X's neighbourhood is sampled once, in the frame of the pair (a, b): on a grid of the X's
@@ -1174,7 +1238,7 @@ class TargetTracker:
         n = _cross(da, b.direction)
         n /= _norm(n)
         e2 = _cross(n, da)
-        h = min(0.5, 0.2 * R)
+        h = max(0.1 * R, min(0.5, 0.2 * R))  # a tenth of the echo's reach (0.5 mm for a sharp PSF's)
         g = np.arange(-(half_len + R), half_len + R + 1e-9, h)
         uu, vv = np.meshgrid(g, g, indexing="ij")
         plus = (np.abs(uu) <= R) | (np.abs(vv) <= R)
@@ -1299,7 +1363,7 @@ def _half_width(profile: np.ndarray, step_mm: float) -> float:
     return 0.5 * (x1 - x0) * step_mm
 
 
-def _string_extent_python(ridge, inside, thr: float, c0: int, edge: int, step_mm: float) -> float:
+def _string_extent_python(ridge, inside, thr: float, c0: int, edge: int, step_mm: float, side: int = 0) -> float:
     """Length (mm) of the ridge through sample ``c0`` of a line, inf if it runs to the field's edge
     (reference for ``_sk.string_extent``; see :meth:`TargetTracker._extent_mm`).
 
@@ -1311,10 +1375,12 @@ def _string_extent_python(ridge, inside, thr: float, c0: int, edge: int, step_mm
         Samples inside the field.
     edge : int
         A ridge ending within this many samples of the field's boundary runs to it.
+    side : {0, -1, 1}
+        0: both sides of ``c0`` (the kernel's); -1 / 1: the length on that side only.
     """
     n = len(ridge)
     length = 0.0
-    for sign in (-1, 1):
+    for sign in ((-1, 1) if side == 0 else (side,)):
         i, dark, last = c0, 0, c0
         while 0 <= i < n and inside[i]:
             if ridge[i] >= thr:

@@ -165,11 +165,13 @@ def _wide_x_volume(sigma_lateral_mm: float, seed: int = 0, dynamic_range_db: flo
     return Volume(np.rint(grey).astype(np.uint8), affine), centre, (d1, d2)
 
 
-@pytest.mark.parametrize("sigma_mm", [1.6, 2.2])
-def test_detects_an_x_blurred_by_a_wide_psf(sigma_mm):
-    """Strings whose echo is 4-6 mm wide at half height (the lateral PSF of an unfocused or low-frequency
-    matrix probe): the measured calibration finds the X within 0.5 mm and its strings within 6 degrees;
-    the fixed (thesis) geometry, whose side lines lie inside the strings' echo, finds nothing."""
+@pytest.mark.parametrize("sigma_mm, thesis_finds", [(1.6, True), (2.2, False)])
+def test_detects_an_x_blurred_by_a_wide_psf(sigma_mm, thesis_finds):
+    """Strings whose echo is 4-5 mm wide at half height (the lateral PSF of an unfocused or low-frequency
+    matrix probe): the measured calibration finds the X within 0.5 mm and its strings within 6 degrees,
+    through its wide geometry. The fixed (thesis) geometry, whose side lines lie inside the strings'
+    echo, still finds this Gaussian-PSF X at sigma 1.6 mm (measured when written: 0.05 mm; 2.2 and 4.7
+    mm off on other seeds at 1.6 and 1.9 mm) and nothing at 2.2 mm."""
     vol, centre, dirs = _wide_x_volume(sigma_mm)
     tracker = TargetTracker()
     pose = tracker.detect(vol)
@@ -178,4 +180,23 @@ def test_detects_an_x_blurred_by_a_wide_psf(sigma_mm):
     for d in (pose.direction1, pose.direction2):
         assert min(_line_angle_deg(d, t) for t in dirs) < 6.0
     assert tracker.string_echo is not None and tracker.string_echo.wide(tracker.model)
-    assert not TargetTracker(TargetModel(calibration="thesis")).detect(vol).found
+    assert TargetTracker(TargetModel(calibration="thesis")).detect(vol).found == thesis_finds
+
+
+def test_tracks_a_wide_x_and_takes_a_given_echo_width():
+    """The wide X moving 0.4 mm per volume along x: tracked (not re-detected) in every volume within 0.5 mm;
+    a user's ``string_echo_mm`` replaces the measured widths; bad ones are refused."""
+    from scipy import ndimage
+
+    vol, centre, _ = _wide_x_volume(2.2)
+    tracker = TargetTracker()
+    for k in range(6):
+        moved = ndimage.shift(vol.voxels.astype(np.float32), (0.0, 0.0, k * 0.4 / 0.4), order=1)
+        frame = Volume(np.rint(moved).astype(np.uint8), vol.us_from_ijk, timestamp_s=k / 25.0)
+        pose = tracker.update(frame)
+        assert pose.status == "tracking", k
+        assert np.linalg.norm(pose.position_mm - (centre + [0.4 * k, 0.0, 0.0])) < 0.5, k
+    given = TargetTracker(TargetModel(string_echo_mm=(5.0, 1.0)))
+    assert given.detect(vol).found and given.string_echo.across_mm == 5.0
+    with pytest.raises(ValueError, match="string_echo_mm"):
+        TargetModel(string_echo_mm=(5.0,))

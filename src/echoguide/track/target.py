@@ -26,6 +26,22 @@ fiducial does not pull it away. Then it refines each string locally. The
 pair must still pass the tests, with thresholds that also follow the X's
 own recent scores, else the volume is reported lost and the tracker
 searches again around the last pose, then re-detects.
+
+The side lines, windows and grey-level thresholds above are those of a
+sharp PSF: a string's echo about 2 mm wide at half height. A thin string
+is a line scatterer, so its echo is the imaging system's PSF cross-section,
+log-compressed: an unfocused or low-frequency matrix probe images it 6-14
+mm wide, and then the fixed side lines lie inside the strings' own echo.
+With ``TargetModel(calibration="measured")`` (the default) detection runs
+as above and, where the strings' echo measured on the X (:class:`StringEcho`,
+limited by the PSF measured from the volume's speckle where there is some)
+reaches past the X score's fixed in-plane side lines, runs again with every
+PSF-dependent distance taken from that echo: the blurred X is levelled into
+the plane of its echo, turned in it to where its four arms stand out of the
+bisectors, and located by a perpendicular two-line fit over its whole echo
+(:meth:`TargetTracker._fit_pair`); tracking then fits the moved X the same
+way. Where the echo is sharp both calibrations give the same poses.
+``calibration="thesis"`` keeps the fixed geometry whatever the PSF.
 """
 
 from __future__ import annotations
@@ -114,15 +130,20 @@ class TargetModel:
     min_string_extent_mm : a detected string's ridge (see ``max_string_extent_mm``) must be at
         least this long (mm); tracking does not ask for it.
     calibration : {"measured", "thesis"}
-        ``"measured"`` (default): the strings' echo widths are measured on each candidate
+        ``"measured"`` (default): the strings' echo widths are measured on the X
         (:class:`StringEcho`: a string is a line scatterer, so its echo *is* the imaging
-        system's PSF cross-section, log-compressed) and set every distance that depends on the
-        PSF: the side lines of the ridge tests and of the X score, the windows of the crossing
-        fit and the longest echo a string may have; never less than the fixed values above
-        (those of a sharp PSF). The crossing is located by a two-line fit over the whole X
-        (:meth:`TargetTracker._fit_pair`). ``"thesis"``: the fixed values above and per-slice
-        ridge centres, whatever the imaging system (the tracker as it was tuned on a sharp PSF),
-        kept so that the difference can be shown.
+        system's PSF cross-section, log-compressed); where the echo reaches past the X score's
+        fixed in-plane side lines (:meth:`StringEcho.wide`), every distance that depends on the
+        PSF follows it (the side lines of the ridge tests and of the X score, the instrument's
+        clearance, the windows of the crossing fit, the longest echo a string may have; never
+        less than the fixed values above, those of a sharp PSF), the grey-level thresholds are
+        taken as fractions of the strings' echo height, and the crossing is located by a
+        two-line fit over the whole X (:meth:`TargetTracker._fit_pair`). Where it does not, the
+        fixed values above, with the same poses as ``"thesis"``: the fixed values and per-slice
+        ridge centres whatever the imaging system (the tracker as tuned on a sharp PSF), kept
+        so that the difference can be shown.
+    string_echo_mm : (across, axial) half widths at half height (mm) of a string's echo, for a
+        user who knows the scanner: used instead of the measured ones (``"measured"`` only).
     """
 
     string_length_mm: float = 14.0
@@ -153,10 +174,16 @@ class TargetModel:
     contrast_offset_mm: float = 2.0
     contrast_offset_across_mm: float = 3.0
     calibration: str = "measured"
+    string_echo_mm: tuple | None = None
 
     def __post_init__(self) -> None:
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {self.calibration!r}")
+        if self.string_echo_mm is not None:
+            echo = tuple(float(v) for v in self.string_echo_mm)
+            if len(echo) != 2 or not all(math.isfinite(v) and v > 0 for v in echo):
+                raise ValueError(f"string_echo_mm must be (across, axial) half widths in mm, got {self.string_echo_mm!r}")
+            object.__setattr__(self, "string_echo_mm", echo)
         for name in ("string_length_mm", "segment_length_mm", "max_gap_mm", "search_radius_mm", "search_step_mm",
                      "side_offset_mm", "normal_offset_mm", "partner_step_deg", "roi_radius_mm", "max_reacquire_mm",
                      "contrast_offset_mm", "contrast_offset_across_mm"):
@@ -511,7 +538,10 @@ class TargetTracker:
     def _psf_limited(self, sampler, echo: StringEcho, across_dirs) -> StringEcho:
         """``echo``, where it is wide, no wider across than the volume's own PSF allows: at most
         ``_HW50_PER_SPECKLE_SIGMA`` speckle PSF sigmas along the widest of ``across_dirs`` (tissue whose
-        echoes cross, or lie beside a line, reads wide through a sharp PSF; a string's echo cannot)."""
+        echoes cross, or lie beside a line, reads wide through a sharp PSF; a string's echo cannot).
+        The model's ``string_echo_mm``, where given, replaces the widths."""
+        if self.model.string_echo_mm is not None:
+            return StringEcho(*self.model.string_echo_mm, echo.height)
         if not echo.wide(self.model):
             return echo
         speckle = self._speckle_psf(sampler)
@@ -668,17 +698,17 @@ class TargetTracker:
         return out
 
     def _detect(self, sampler, t_s, exclude, status, center=None, radius=None) -> TargetPose:
-        """Detection: with the fixed geometry, then (``calibration="measured"``), where the strings'
-        echo is wide (:meth:`StringEcho.wide`: on the X found, or on a candidate line when none was),
-        again with the measured one; the wide pass's X replaces the fixed pass's (whose side lines
-        lay within the strings' echo), which is kept only when the wide pass finds none."""
+        """Detection: with the fixed geometry, then (``calibration="measured"``), where the echo is
+        wide (:meth:`StringEcho.wide`: of the X found, or, when none was, of a candidate line), again
+        with the measured one, whose result stands: where the strings image wider than the fixed
+        side lines allow, the fixed tests cannot tell an X (their side lines lie within its echo)."""
         m = self.model
         found, wide_seen = self._detect_pass(sampler, t_s, exclude, status, center, radius, wide=False)
         if m.calibration == "measured":
-            if found is not None:
+            if found is not None:  # its own echo says whether the fixed tests could tell it
                 wide_seen = self._measure_echo(sampler, *found[1]).wide(m)
             if wide_seen:
-                found = self._detect_pass(sampler, t_s, exclude, status, center, radius, wide=True)[0] or found
+                found = self._detect_pass(sampler, t_s, exclude, status, center, radius, wide=True)[0]
         if found is None:
             return TargetPose("lost", float(t_s))
         pose, (a, b), x_score, self._echo = found

@@ -182,7 +182,8 @@ class TargetModel:
         if self.string_echo_mm is not None:
             echo = tuple(float(v) for v in self.string_echo_mm)
             if len(echo) != 2 or not all(math.isfinite(v) and v > 0 for v in echo):
-                raise ValueError(f"string_echo_mm must be (across, axial) half widths in mm, got {self.string_echo_mm!r}")
+                raise ValueError("string_echo_mm must be (across, axial) half widths in mm, "
+                                 f"got {self.string_echo_mm!r}")
             object.__setattr__(self, "string_echo_mm", echo)
         for name in ("string_length_mm", "segment_length_mm", "max_gap_mm", "search_radius_mm", "search_step_mm",
                      "side_offset_mm", "normal_offset_mm", "partner_step_deg", "roi_radius_mm", "max_reacquire_mm",
@@ -286,7 +287,8 @@ class _Geometry:
         wider = across - m.contrast_offset_across_mm  # how much further the echo reaches than a sharp PSF's
         return cls(contrast_axial=max(m.contrast_offset_mm, reach_axial),
                    contrast_across=across,
-                   side=min(max(m.side_offset_mm, echo.across_mm), max(m.side_offset_mm, 0.5 * m.string_length_mm - 1.0)),
+                   side=min(max(m.side_offset_mm, echo.across_mm),
+                            max(m.side_offset_mm, 0.5 * m.string_length_mm - 1.0)),
                    normal=max(m.normal_offset_mm, reach_axial + pooled_voxel_mm),
                    fit_radius=max(_FIT_RADIUS_MIN_MM, reach_across),
                    max_extent=max(m.max_string_extent_mm, m.string_length_mm + 2.0 * reach_across + 2.0),
@@ -641,7 +643,9 @@ class TargetTracker:
         fixed geometry, ``contrast_offset_across_mm`` (+ 0.5 mm) across. With a measured geometry
         only the samples along the beam: across a string, in the X's plane, lies the other string,
         whose echo is as wide as the lateral beam (a ridge that runs on in the plane is a surface,
-        and reads long: shaft-like).
+        and reads long: shaft-like); a field edge within half a string length plus the echo's
+        reach (+ 2 mm) of the centre then ends the ridge (a wide string's echo may be cut by it),
+        and a ridge whose longer side reaches further than that is shaft-like (inf).
         """
         geo = self._geometry(sampler) if geo is None else geo
         step = 0.5

@@ -243,7 +243,7 @@ def test_no_pose_on_volumes_without_an_instrument(results):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-18: angle RMS 3.42 deg, max 7.18 deg, centreline offset max 2.65 mm (speckle of the coating and the diverging wave's curved PSF at 4-5 mm lateral resolution)")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-18 (third session): angle RMS 3.90 deg, max 9.46 deg (pyr_rod_B_phi40), centreline offset max 2.86 mm, over the 20 volumes found (was 3.78 / 9.46 / 2.86 over 18 at the session's start: the anchors now found add theirs; their raised, brighter markers tilt the fit toward the probe at the tip end); speckle of the coating and the diverging wave's curved PSF at 4-5 mm lateral resolution")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0

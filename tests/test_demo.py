@@ -194,10 +194,12 @@ class _SlowLoop(_StubLoop):
     """A servo loop at 6 volumes/s instead of 25, with its robot's watchdog tripping once after 4 s."""
 
     def __init__(self, clock):
-        from echoguide.pipeline import PipelineTiming
+        from types import SimpleNamespace
 
         super().__init__()
-        self.clock, self.t0, self.timing = clock, clock.t, PipelineTiming()
+        # what the health check reads from a RealtimeServo: its source's nominal rate and its control rate
+        self.clock, self.t0 = clock, clock.t
+        self.source, self.control_hz = SimpleNamespace(rate_hz=25.0), 1000.0
 
     def metrics(self, settle_s=0.0):
         t = self.clock.t - self.t0
@@ -262,3 +264,38 @@ def test_demo_json_keeps_stdout_for_the_json_and_shows_the_live_lines_on_stderr(
     assert main(["demo", "--headless", "--duration", "1", "--json", "--quiet"]) == 0
     out, err = capsys.readouterr()
     assert json.loads(out)["frames"] > 0 and not [ln for ln in err.splitlines() if ln.startswith("t ")]
+
+
+def test_the_health_check_reads_the_servo_loops_own_rates():
+    """The monitor takes the volume source's nominal rate and the control rate from a real RealtimeServo (a
+    stub loop alone cannot show that the demo's loop exposes them: after the runtime package moved the loop,
+    the check once found neither and never flagged a run)."""
+    import numpy as np
+
+    import echoguide.demo as demo
+    from echoguide.devices import PortKinematics
+    from echoguide.robot.servo import UltrasoundServo
+    from echoguide.runtime.servo_loop import RealtimeServo
+
+    from echoguide.devices import Robot, RobotState, VolumeSource
+
+    class Source(VolumeSource):
+        rate_hz = 17.0
+
+        def __iter__(self):
+            return iter(())
+
+    class Arm(Robot):
+        kinematics = PortKinematics(np.array([0.0, 0.0, -150.0]), 150.0)
+
+        def read(self):
+            return RobotState(0.0, np.zeros(3), np.zeros(3))
+
+        def command_force(self, force_N):
+            pass
+
+    loop = RealtimeServo(Source(), Arm(), None, servo=UltrasoundServo(Arm.kinematics), instrument_tracker=None,
+                         target_tracker=None, control_hz=800.0, parallel_trackers=False)
+    monitor = demo._health_monitor(loop, tracking=False)
+    assert monitor.rate_hz == 17.0 and monitor.control_hz == 800.0
+

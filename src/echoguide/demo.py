@@ -409,9 +409,10 @@ def _health_monitor(loop, *, tracking: bool, limits=None):
     control rate for the servo; for an outside sender, the rate its volumes arrive at (no control loop)."""
     from echoguide.health import HealthLimits, HealthMonitor
 
-    timing = None if tracking else getattr(loop, "timing", None)
-    return HealthMonitor(rate_hz=None if timing is None else timing.rate_hz,
-                         control_hz=None if timing is None else timing.control_hz,
+    # the servo's volume source states its nominal rate (VolumeSource.rate_hz) and the loop its control rate
+    rate_hz = None if tracking else getattr(getattr(loop, "source", None), "rate_hz", None)
+    control_hz = None if tracking else getattr(loop, "control_hz", None)
+    return HealthMonitor(rate_hz=rate_hz, control_hz=control_hz,
                          limits=limits if limits is not None else HealthLimits())
 
 

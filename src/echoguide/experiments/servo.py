@@ -134,6 +134,32 @@ def make_registration(name: str, *, drifting: bool = False):
     raise ValueError(f"unknown registration {name!r}; choose from {REGISTRATIONS}")
 
 
+SCENES = ("tank", "heart")
+"""Scenes of the experiment: the thesis' cam-driven tank, or the simulated beating heart."""
+
+CONTROLLERS = ("pd", "feedforward")
+"""Controllers: "pd" the thesis' PD with velocity feed-forward; "feedforward" adds the identified
+model's inverse dynamics on the predicted trajectory (:mod:`echoguide.robot.feedforward`)."""
+
+
+def make_servo(kinematics, tip_offset_us_mm, *, predictor: str = "none", controller: str = "pd",
+               lead_s: float | None = None, registration=None):
+    """The :class:`~echoguide.robot.servo.UltrasoundServo` of the experiment for a predictor and controller name."""
+    from echoguide.robot.servo import UltrasoundServo
+
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
+    ctl = None
+    default_lead = PREDICTOR_LEAD_S
+    if controller == "feedforward":
+        from echoguide.robot.feedforward import FEEDFORWARD_LEAD_S, FeedForwardController
+
+        ctl, default_lead = FeedForwardController(), FEEDFORWARD_LEAD_S
+    return UltrasoundServo(kinematics, tip_offset_us_mm=tip_offset_us_mm, predictor=_predictor(predictor),
+                           lead_s=default_lead if lead_s is None else lead_s, registration=registration,
+                           controller=ctl)
+
+
 def _predictor(name: str):
     if name == "none":
         return None
@@ -145,30 +171,46 @@ def _predictor(name: str):
 def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, duration_s: float = 15.0,
                    stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
                    premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0, lead_s: float | None = None,
-                   registration: str = "trajectory", progress: bool = False) -> tuple[ServoCase, object]:
+                   registration: str = "trajectory", scene: str = "tank", controller: str = "pd",
+                   robot=None, progress: bool = False) -> tuple[ServoCase, object]:
     """Run one closed-loop case; returns the case and the full :class:`~echoguide.pipeline.ServoRun`.
 
     ``lead_s``: how far past "now" a predictor is asked; default :data:`PREDICTOR_LEAD_S`.
     ``registration``: one of :data:`REGISTRATIONS` (see the module docstring).
+    ``scene``: one of :data:`SCENES` ("tank": the thesis' cam; "heart": the simulated beating heart,
+    :func:`echoguide.sim.rigs.servo_heart_rig`, whose annulus moves the full human PC1; ``stroke_mm``
+    and ``probe_drift_mm_s`` apply to the tank only).
+    ``controller``: one of :data:`CONTROLLERS` (see :func:`make_servo`).
+    ``robot``: the simulated plant (default the Phantom-like :class:`~echoguide.sim.robot.SimulatedPhantom`
+    at the rig's resting wrist); a callable ``wrist0_mm -> plant`` builds it for the rig.
     """
-    from echoguide.pipeline import servo_metrics, servo_tank_rig, simulate_servo
-    from echoguide.robot.servo import UltrasoundServo
+    from echoguide.pipeline import servo_heart_rig, servo_metrics, servo_tank_rig, simulate_servo
     from echoguide.sim.cardiac import CardiacRhythm
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
 
     if not (math.isfinite(duration_s) and duration_s > SETTLE_S + 1.0):
         raise ValueError(f"duration_s must exceed {SETTLE_S + 1.0} s, got {duration_s}")
-    rhythm = None
-    if variability > 0 or premature_beat_rate > 0:
-        rhythm = CardiacRhythm.generate(duration_s + 2.0, bpm=bpm, variability=variability,
-                                        premature_beat_rate=premature_beat_rate, seed=seed)
-    rig = servo_tank_rig(bpm=bpm, rhythm=rhythm, seed=seed, cam_stroke_mm=stroke_mm,
-                         tip_offset_us_mm=TIP_OFFSET_US_MM, probe_drift_mm_s=probe_drift_mm_s)
-    servo = UltrasoundServo(rig.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=_predictor(predictor),
-                            lead_s=PREDICTOR_LEAD_S if lead_s is None else lead_s,
-                            registration=make_registration(registration, drifting=bool(probe_drift_mm_s)))
-    run = simulate_servo(rig, duration_s, servo=servo,
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
+    irregular = variability > 0 or premature_beat_rate > 0
+    if scene == "heart":
+        if probe_drift_mm_s:
+            raise ValueError("probe_drift_mm_s applies to the tank scene only")
+        rig = servo_heart_rig(bpm=bpm, variability=variability, premature_beat_rate=premature_beat_rate,
+                              seed=seed, duration_s=duration_s + 2.0)
+        rhythm = rig.scene.rhythm if irregular else None
+    else:
+        rhythm = None
+        if irregular:
+            rhythm = CardiacRhythm.generate(duration_s + 2.0, bpm=bpm, variability=variability,
+                                            premature_beat_rate=premature_beat_rate, seed=seed)
+        rig = servo_tank_rig(bpm=bpm, rhythm=rhythm, seed=seed, cam_stroke_mm=stroke_mm,
+                             tip_offset_us_mm=TIP_OFFSET_US_MM, probe_drift_mm_s=probe_drift_mm_s)
+    servo = make_servo(rig.kinematics, rig.tip_offset_us_mm, predictor=predictor, controller=controller,
+                       lead_s=lead_s, registration=make_registration(registration, drifting=bool(probe_drift_mm_s)))
+    plant = robot(rig.wrist0_mm) if callable(robot) else robot
+    run = simulate_servo(rig, duration_s, servo=servo, robot=plant,
                          instrument_tracker=InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)),
                          target_tracker=TargetTracker(), progress=progress)
     metrics = servo_metrics(run, start_s=SETTLE_S, max_lag_s=min(0.5, 0.45 * 60.0 / bpm)).as_dict()

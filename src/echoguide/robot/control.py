@@ -32,13 +32,16 @@ class TargetCommand:
 
     ``velocity_mm_s`` is an optional desired wrist velocity (robot frame, mm/s)
     for feed-forward: with it the damping term becomes ``kd (v_target - v)``;
-    without it (the thesis' Eq. 4.16) ``kd (0 - v)``.
+    without it (the thesis' Eq. 4.16) ``kd (0 - v)``. ``acceleration_mm_s2``: the desired wrist
+    acceleration (robot frame, mm/s^2), for a model-based feed-forward
+    (:class:`echoguide.robot.feedforward.FeedForwardController`); the PD controller ignores it.
     """
 
     wrist_mm: np.ndarray
     timestamp_s: float
     valid: bool = True
     velocity_mm_s: np.ndarray | None = None
+    acceleration_mm_s2: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -123,8 +126,15 @@ class PDController:
             f = self.kp * (goal - x) - self.hold_kd * v  # brake onto the held point without ringing
         else:
             f = self.kp * (goal - x) + self.kd * (v_goal - v)  # Eq. 4.16 (v_goal = 0 without feed-forward)
+            ff = self._feedforward_N(target)
+            if ff is not None:
+                f = f + ff
         n = float(np.linalg.norm(f))
         if n > self.max_force_N:
             f = f * (self.max_force_N / n)
         v_out = np.zeros(3) if np.isscalar(v_goal) else np.asarray(v_goal, dtype=float)
         return ControlOutput(f, mode, reason, np.asarray(goal, dtype=float).copy(), v_out)
+
+    def _feedforward_N(self, target: TargetCommand) -> np.ndarray | None:
+        """A model-based force added in tracking mode (before the force limit); None here (the thesis' PD)."""
+        return None

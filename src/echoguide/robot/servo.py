@@ -162,23 +162,30 @@ class UltrasoundServo:
 
     def desired_tip(self, t_s: float) -> tuple[np.ndarray, np.ndarray | None] | None:
         """Desired tip position and velocity (robot frame) at control time ``t_s``; None without a target."""
+        d = self._desired_tip_state(t_s)
+        return None if d is None else d[:2]
+
+    def _desired_tip_state(self, t_s: float):
+        """(position, velocity or None, acceleration or None) of the tip (robot frame), or None."""
         tgt = self._target
         if tgt is None or not tgt.valid:
             return None
         if self.predictor is not None:
             pred = self.predictor.predict(t_s + self.lead_s, now_s=t_s)
             if pred.valid:
-                return np.asarray(pred.position_mm, dtype=float), np.asarray(pred.velocity_mm_s, dtype=float)
-        return tgt.tip_mm, None
+                acc = getattr(pred, "acceleration_mm_s2", None)
+                return (np.asarray(pred.position_mm, dtype=float), np.asarray(pred.velocity_mm_s, dtype=float),
+                        None if acc is None else np.asarray(acc, dtype=float))
+        return tgt.tip_mm, None, None
 
     def command(self, t_s: float, state: RobotState) -> ControlOutput:
         """Wrist force for the encoder ``state`` at time ``t_s`` (Eq. 4.17 with the safety limits)."""
         tgt = self._target
-        desired = self.desired_tip(t_s)
+        desired = self._desired_tip_state(t_s)
         if desired is None:
             cmd = None if tgt is None else TargetCommand(tgt.tip_mm, tgt.acquired_s, valid=False)
             return self.controller.force(t_s, state.wrist_mm, state.velocity_mm_s, cmd)
-        tip, tip_velocity = desired
+        tip, tip_velocity, tip_acceleration = desired
         try:
             wrist = self.kinematics.wrist_for_tip(tip)
         except ValueError:  # a target on the port itself: hold
@@ -195,5 +202,18 @@ class UltrasoundServo:
                                       - self.kinematics.wrist_for_tip(tip - h * u)) / (2 * h)
             else:
                 wrist_velocity = np.zeros(3)
+        wrist_acceleration = None
+        if tip_velocity is not None and tip_acceleration is not None:
+            # wrist acceleration through the port: second difference of Eq. 4.14 along the tip's local
+            # trajectory p + v s + a s^2 / 2 (s = +-1 ms); it holds the port's curvature term (dJ/dt) v
+            h = 1e-3
+            dp = h * tip_velocity + 0.5 * h * h * tip_acceleration
+            dm = -h * tip_velocity + 0.5 * h * h * tip_acceleration
+            try:
+                wrist_acceleration = (self.kinematics.wrist_for_tip(tip + dp) - 2.0 * wrist
+                                      + self.kinematics.wrist_for_tip(tip + dm)) / (h * h)
+            except ValueError:
+                wrist_acceleration = None
         return self.controller.force(t_s, state.wrist_mm, state.velocity_mm_s,
-                                     TargetCommand(wrist, tgt.acquired_s, velocity_mm_s=wrist_velocity))
+                                     TargetCommand(wrist, tgt.acquired_s, velocity_mm_s=wrist_velocity,
+                                                   acceleration_mm_s2=wrist_acceleration))

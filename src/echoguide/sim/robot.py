@@ -42,11 +42,16 @@ class SimulatedPhantom(Robot):
         measured once on the demo's 2-core VM) otherwise leaves the last
         force on the arm: a 28.7 mm tip excursion in that case. Default None:
         no watchdog (offline simulations step in exact periods).
+    coulomb_N : dry friction per axis (N), opposing the motion; at rest it holds
+        forces up to it (default 0: none). For robustness studies.
+    command_delay_s : transport delay of a commanded force before it acts
+        (s, plant time; default 0). For robustness studies.
     """
 
     def __init__(self, *, mass_kg: float = 0.228, damping_N_s_per_m: float = 0.0, max_force_N: float = 8.5,
                  encoder_mm: float = 0.02, wrist_mm=(0.0, 0.0, 0.0), substeps: int = 10,
-                 command_timeout_s: float | None = None) -> None:
+                 command_timeout_s: float | None = None, coulomb_N: float = 0.0,
+                 command_delay_s: float = 0.0) -> None:
         for name, v in (("mass_kg", mass_kg), ("max_force_N", max_force_N)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
@@ -55,6 +60,12 @@ class SimulatedPhantom(Robot):
         if command_timeout_s is not None and not (math.isfinite(command_timeout_s) and command_timeout_s > 0):
             raise ValueError(f"command_timeout_s must be positive or None, got {command_timeout_s}")
         self.command_timeout_s = None if command_timeout_s is None else float(command_timeout_s)
+        if not (math.isfinite(coulomb_N) and coulomb_N >= 0 and math.isfinite(command_delay_s)
+                and command_delay_s >= 0):
+            raise ValueError("coulomb_N and command_delay_s must be >= 0")
+        self.coulomb_N = float(coulomb_N)
+        self.command_delay_s = float(command_delay_s)
+        self._queued: list = []  # (time it acts, force) with a command delay
         self.watchdog_trips = 0
         """How many times the command watchdog took over (counted once per silent interval)."""
         self._t_command_s = 0.0
@@ -92,7 +103,11 @@ class SimulatedPhantom(Robot):
         f = np.asarray(force_N, dtype=float).reshape(3)
         if not np.all(np.isfinite(f)):
             raise ValueError("force_N must be finite")
-        self._force = np.clip(f, -self.max_force_N, self.max_force_N)
+        f = np.clip(f, -self.max_force_N, self.max_force_N)
+        if self.command_delay_s > 0:
+            self._queued.append((self._t_s + self.command_delay_s - 1e-12, f))
+        else:
+            self._force = f
         self._t_command_s = self._t_s
         self._tripped = False
         self._braking = False
@@ -115,6 +130,8 @@ class SimulatedPhantom(Robot):
         """
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be positive, got {dt_s}")
+        while self._queued and self._queued[0][0] <= self._t_s:
+            self._force = self._queued.pop(0)[1]
         h = dt_s / self.substeps
         n_commanded = 0 if self._braking else self.substeps
         if self.command_timeout_s is not None and not self._braking:
@@ -130,11 +147,19 @@ class SimulatedPhantom(Robot):
         # 3-vectors (10 substeps) took 36 us of the 55 us tick, and held the GIL against the trackers.
         g, k = 1000.0 / self.mass_kg, self.damping / self.mass_kg
         f_max = self.max_force_N
+        fc = self.coulomb_N
         x, v = self._x_mm.tolist(), self._v_mm_s.tolist()
         for axis, f in enumerate(self._force.tolist()):
             xa, va = x[axis], v[axis]
             for _ in range(n_commanded):
-                va += h * (g * f - k * va)
+                if fc > 0:
+                    if va == 0.0 and abs(f) <= fc:
+                        continue  # stuck
+                    fric = -fc * math.copysign(1.0, va if va != 0.0 else f)
+                    vn = va + h * (g * (f + fric) - k * va)
+                    va = 0.0 if (va != 0.0 and vn * va < 0 and abs(f) <= fc) else vn
+                else:
+                    va += h * (g * f - k * va)
                 xa += h * va
             for _ in range(self.substeps - n_commanded):  # watchdog: brake, without reversing
                 brake = -min(f_max, abs(va) / (h * g)) * math.copysign(1.0, va)

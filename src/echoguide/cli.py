@@ -428,11 +428,16 @@ def _cmd_experiment(args) -> int:
         from echoguide.experiments.servo import THESIS_CAM_STROKE_MM, run_servo_experiment
 
         predictors = _predictor_names(args.predictor)  # names checked by argparse
-        result = run_servo_experiment(out, bpms=args.bpm or (20.0, 40.0, 60.0), predictors=predictors, seed=args.seed,
+        if args.scene == "heart" and (args.probe_drift or args.stroke_mm):
+            raise UsageError("--probe-drift and --stroke-mm apply to --scene tank only")
+        default_bpms = (60.0, 90.0, 120.0) if args.scene == "heart" else (20.0, 40.0, 60.0)
+        result = run_servo_experiment(out, bpms=args.bpm or default_bpms, predictors=predictors, seed=args.seed,
                                       quick=args.quick, stroke_mm=args.stroke_mm or THESIS_CAM_STROKE_MM,
                                       variability=args.variability, premature_beat_rate=args.premature,
                                       probe_drift_mm_s=args.probe_drift, duration_s=args.duration,
-                                      registration=args.registration, progress=not (args.quiet or args.json))
+                                      registration=args.registration, scene=args.scene,
+                                      controller=args.controller, plant=_servo_plant(args),
+                                      progress=not (args.quiet or args.json))
         payload = {"experiment": "servo", "predictors": result.figures,
                    "by_bpm": result.figures[predictors[0]], "settings": result.settings, "paths": result.paths}
     elif args.name == "bode":
@@ -460,6 +465,18 @@ def _cmd_experiment(args) -> int:
         for name, path in result.paths.items():
             print(f"  {name}: {path}")
     return 0
+
+
+def _servo_plant(args) -> dict:
+    """The simulated robot's deviation from the nominal plant (experiment servo --plant-*)."""
+    plant = {}
+    if args.plant_mass_scale is not None:
+        plant["mass_scale"] = args.plant_mass_scale
+    if args.plant_coulomb:
+        plant["coulomb_N"] = args.plant_coulomb
+    if args.plant_delay_ms:
+        plant["command_delay_s"] = args.plant_delay_ms / 1e3
+    return plant
 
 
 def _predictor_names(names) -> list[str]:
@@ -625,7 +642,8 @@ def build_parser() -> cli_args.ArgumentParser:
                        "anchor driver")
     g = experiment("servo", "thesis Figs. 4.6-4.7: the robot keeps the tip at an offset from the cam-driven X "
                             "target; tip error RMS/max and lag per cam rate and predictor")
-    g.add_argument("--bpm", type=bpm, nargs="+", help="cam rates per minute, each 20-200 (default 20 40 60)")
+    g.add_argument("--bpm", type=bpm, nargs="+", help="cam or heart rates per minute, each 20-200 (default 20 40 60; "
+                                                      "--scene heart: 60 90 120)")
     g.add_argument("--predictor", nargs="+", choices=(*PREDICTORS, "all"), metavar="PREDICTOR",
                    help=f"{', '.join(PREDICTORS)} or all (default none: the thesis)")
     g.add_argument("--stroke-mm", type=A.positive_float("mm"),
@@ -639,6 +657,19 @@ def build_parser() -> cli_args.ArgumentParser:
     g.add_argument("--duration", type=A.number("s", gt=SERVO_SETTLE_S + 1.0), metavar="S",
                    help=f"seconds per run, over {SERVO_SETTLE_S + 1.0:g} (default {SERVO_SETTLE_S:g} s settling "
                         "+ max(10 s, 4 cycles); --quick: + 4 s)")
+    g.add_argument("--scene", choices=("tank", "heart"), default="tank",
+                   help="tank: the thesis' cam-driven X target (default); heart: the X fiducial on the simulated "
+                        "beating heart's mitral annulus (the human motion, 14.4 mm peak to peak)")
+    g.add_argument("--controller", choices=("pd", "feedforward"),
+                   help="pd: the thesis' PD with velocity feed-forward; feedforward: plus the predicted trajectory "
+                        "through the robot's online-identified dynamics (default: pd on the tank, feedforward on "
+                        "the heart; the 'none' predictor is the thesis' PD either way)")
+    g.add_argument("--plant-mass-scale", type=A.number("factor", gt=0, le=10), metavar="X",
+                   help="robustness: the simulated robot's mass times X (the controller is not told)")
+    g.add_argument("--plant-coulomb", type=A.number("N", ge=0, le=2), default=0.0, metavar="N",
+                   help="robustness: dry friction on the simulated robot's axes (N)")
+    g.add_argument("--plant-delay-ms", type=A.number("ms", ge=0, le=20), default=0.0, metavar="MS",
+                   help="robustness: extra delay before a commanded force acts (ms)")
     g.add_argument("--registration", choices=("trajectory", "thesis"), default="trajectory",
                    help="robot-to-ultrasound registration: rotation from the tip's motion and the shaft axis, "
                         "drift-aware (default), or the thesis' clustering of full poses (Eqs. 4.8-4.12)")

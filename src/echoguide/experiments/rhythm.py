@@ -29,7 +29,8 @@ Recovery, precisely:
   premature beat (with its compensatory pause) was outside it, 2 that the
   beat after it was outside too, and so on. It is None when the window ends
   before such a beat (not observed to recover). "Recovers within two beats"
-  is ``recovery_beats <= 2``.
+  is ``recovery_beats <= 2``. ``recovery_s`` is the same in time: from the
+  premature R-peak to the start of that beat (0 when ``recovery_beats`` is 0).
 
 The rule is relative to the run's own regular beats: a predictor whose
 regular beats are good is held to that (a 0.3 mm excess after a premature
@@ -146,16 +147,21 @@ def premature_recovery(beats: BeatErrors, premature, *, exclude_after: int = 2, 
                     rec = j
                     break
                 j += 1
+        rec_s = None
+        if rec is not None and int(k) + rec < beats.r_peaks_s.size:
+            rec_s = round(float(beats.r_peaks_s[int(k) + rec] - beats.r_peaks_s[k]), 4)
         events.append({"r_peak_s": round(float(beats.r_peaks_s[k]), 4), "r_peak_index": int(k),
                        "coupling_max_mm": mx(int(k) - 1),
                        "beat_max_mm": [mx(int(k) + j) for j in range(4)],
-                       "recovery_beats": rec})
+                       "recovery_beats": rec, "recovery_s": rec_s})
     recs = [e["recovery_beats"] for e in events]
+    rec_s = [e["recovery_s"] for e in events]
     return {"envelope_mm": None if not math.isfinite(envelope) else round(envelope, 4),
             "envelope_rule": f"P{percentile:g} of regular beats' max + {slack_mm:g} mm",
             "regular_beats": int(regular.size), "beats": int(beats.index.size),
             "premature_beats": len(events),
             "recovery_beats_max": (max(recs) if recs and all(r is not None for r in recs) else None),
+            "recovery_s_max": (max(rec_s) if rec_s and all(r is not None for r in rec_s) else None),
             "events": events}
 
 

@@ -98,6 +98,7 @@ class ServoCase:
     volume_t_s: np.ndarray = field(repr=False)
     tracked_mm: np.ndarray = field(repr=False)  # tracked target along the cam axis (us frame), NaN if lost
     true_mm: np.ndarray = field(repr=False)
+    error_mm: np.ndarray | None = field(repr=False, default=None)  # 3-D tip error, same samples as t_s
 
 
 @dataclass(frozen=True)
@@ -219,13 +220,20 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
         from echoguide.experiments.rhythm import recovery_summary
 
         metrics["rhythm"] = recovery_summary(run, rhythm.r_peaks_s, rhythm.premature, start_s=SETTLE_S)
+    ctl = servo.controller
+    if getattr(ctl, "model", None) is not None:
+        m = ctl.model
+        metrics["identified_model"] = {"mass_kg": [round(float(x), 4) for x in m.mass_kg],
+                                       "damping_N_per_mm_s": [round(float(x), 6) for x in m.damping_N_per_mm_s],
+                                       "valid": [bool(x) for x in m.valid]}
     axis_r = run.motion_axis_robot
     axis_us = rig.motion_axis_us
     sl = slice(None, None, 5)
     tgt = run.desired_tip_mm @ axis_r
     mean = float(np.mean(tgt[run.t_s >= SETTLE_S]))
+    err = np.linalg.norm(run.tip_mm - run.desired_tip_mm, axis=1)
     case = ServoCase(predictor, float(bpm), metrics, run.t_s[sl], tgt[sl] - mean, (run.tip_mm @ axis_r)[sl] - mean,
-                     run.volume_t_s, run.target_us_mm @ axis_us, run.target_true_us_mm @ axis_us)
+                     run.volume_t_s, run.target_us_mm @ axis_us, run.target_true_us_mm @ axis_us, err[sl])
     return case, run
 
 
@@ -234,6 +242,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
                          stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
                          premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0,
                          duration_s: float | None = None, registration: str = "trajectory",
+                         scene: str = "tank", controller: str | None = None, plant: dict | None = None,
                          progress: bool = True) -> ServoExperimentResult:
     """Run every predictor at every rate (same seed, same scene), write JSON, plots and a table.
 
@@ -250,7 +259,32 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
     probe_drift_mm_s : speed of a probe drifting relative to the robot (0: clamped, as in the thesis).
     duration_s : run length; default settling plus max(10 s, 4 cycles).
     registration : one of :data:`REGISTRATIONS` (see the module docstring).
+    scene : one of :data:`SCENES`; "heart" writes ``heart_servo.png`` (tip against target and the
+        error over time, one panel per rate).
+    controller : one of :data:`CONTROLLERS`; default "pd" on the tank (the thesis), "feedforward"
+        on the heart. The "none" predictor has no trajectory to feed forward: it is the thesis' PD
+        on the newest target either way (the baseline).
+    plant : the simulated robot's deviation from the nominal Phantom-like plant, for robustness:
+        ``mass_scale`` (x 0.228 kg), ``coulomb_N``, ``command_delay_s``; the controller is not told.
     """
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
+    if scene == "heart" and probe_drift_mm_s:
+        raise ValueError("probe_drift_mm_s applies to the tank scene only")
+    controller = controller or ("feedforward" if scene == "heart" else "pd")
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
+    plant = dict(plant or {})
+    unknown = set(plant) - {"mass_scale", "coulomb_N", "command_delay_s"}
+    if unknown:
+        raise ValueError(f"unknown plant options {sorted(unknown)}")
+    robot = None
+    if plant:
+        from echoguide.sim.robot import SimulatedPhantom
+
+        kw = {"mass_kg": 0.228 * float(plant.get("mass_scale", 1.0)), "coulomb_N": float(plant.get("coulomb_N", 0.0)),
+              "command_delay_s": float(plant.get("command_delay_s", 0.0))}
+        robot = lambda wrist0_mm: SimulatedPhantom(wrist_mm=wrist0_mm, **kw)  # noqa: E731
     out = prepare_out_dir(out_dir)
     bpms = [float(b) for b in bpms]
     if not bpms or any(not (20.0 <= b <= 200.0) for b in bpms):
@@ -265,7 +299,10 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
     settings = {"seed": int(seed), "quick": bool(quick), "stroke_mm": float(stroke_mm), "bpms": bpms,
                 "predictors": list(predictors), "variability": float(variability),
                 "premature_beat_rate": float(premature_beat_rate), "probe_drift_mm_s": float(probe_drift_mm_s),
-                "registration": registration, "tip_offset_us_mm": list(TIP_OFFSET_US_MM), "settle_s": SETTLE_S,
+                "registration": registration, "scene": scene, "controller": controller, "plant": plant,
+                "duration_s": (float(duration_s) if duration_s is not None else
+                               f"{SETTLE_S:g} + {'4' if quick else 'max(10, 4 cycles)'}"),
+                "tip_offset_us_mm": list(TIP_OFFSET_US_MM) if scene == "tank" else None, "settle_s": SETTLE_S,
                 "timing": {"rate_hz": 25.0, "imaging_delay_s": 0.03, "tracking_s": 0.03, "control_hz": 1000.0},
                 "gains": {"kp_N_per_mm": 0.22, "kd_N_per_mm_s": 0.005}}
     bar = None
@@ -278,8 +315,9 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
             dur = duration_s if duration_s is not None else SETTLE_S + (4.0 if quick else max(10.0, 4 * 60.0 / bpm))
             case, _ = run_servo_case(bpm, predictor=pred, seed=seed, duration_s=dur, stroke_mm=stroke_mm,
                                      variability=variability, premature_beat_rate=premature_beat_rate,
-                                     probe_drift_mm_s=probe_drift_mm_s,
-                                     registration=registration)
+                                     probe_drift_mm_s=probe_drift_mm_s, registration=registration,
+                                     scene=scene, controller=controller, robot=robot)
+            case.metrics["duration_s"] = float(dur)
             figures[pred][_bpm_key(bpm)] = case.metrics
             cases.append(case)
             if bar is not None:
@@ -292,6 +330,9 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
              "fig4_7": out / "fig4_7_servo.png"}
     if len(predictors) > 1:
         paths["prediction"] = out / "prediction.png"
+    if scene == "heart":
+        paths["heart"] = out / "heart_servo.png"
+        write_bytes_atomic(paths["heart"], _plot_tracking(cases, predictors))
     if any("rhythm" in c.metrics for c in cases):
         paths["beats"] = out / "beats.png"
         write_bytes_atomic(paths["beats"], _plot_beats(cases, predictors))
@@ -314,10 +355,21 @@ def _fmt(v, nd=2):
 
 
 def _markdown(figures: dict, settings: dict, thesis: dict, thesis_target: dict) -> str:
+    if settings.get("scene") == "heart":
+        where = (f"Simulated beating heart (X fiducial on the mitral annulus, the human PC1, 14.4 mm peak to peak), "
+                 f"seed {settings['seed']}")
+    else:
+        where = f"Simulated tank, cam stroke {settings['stroke_mm']:g} mm peak to peak, seed {settings['seed']}"
+    ctl = settings.get("controller", "pd")
+    ctl_text = ("PD with velocity feed-forward" if ctl == "pd" else
+                "PD plus inverse-dynamics feed-forward of the predicted trajectory through the online-identified "
+                "model (echoguide.robot.feedforward); 'none' is the thesis' PD")
     lines = ["# Servo experiment (thesis section 4.2, Figs. 4.6-4.7)", "",
-             f"Simulated tank, cam stroke {settings['stroke_mm']:g} mm peak to peak, seed {settings['seed']}; "
-             "25 volumes/s, 30 ms imaging + 30 ms tracking, 1 kHz PD (kp 0.22 N/mm, kd 0.005 N/(mm/s)). "
-             f"Figures over the steady state after {settings['settle_s']:g} s.", ""]
+             f"{where}; 25 volumes/s, 30 ms imaging + 30 ms tracking, 1 kHz PD (kp 0.22 N/mm, kd 0.005 N/(mm/s)); "
+             f"controller: {ctl_text}. Runs of {settings.get('duration_s', '—')} s; figures over the steady state "
+             f"after {settings['settle_s']:g} s.", ""]
+    if settings.get("plant"):
+        lines.append(f"Plant deviating from the nominal: {settings['plant']} (the controller is not told).")
     if settings["variability"] or settings["premature_beat_rate"]:
         lines.append(f"Rhythm: RR variability {settings['variability']:g}, premature beats "
                      f"{settings['premature_beat_rate']:g} of beats.")
@@ -340,16 +392,18 @@ def _markdown(figures: dict, settings: dict, thesis: dict, thesis_target: dict) 
         lines += ["", "Per beat (R-peak to R-peak) and after premature beats: recovery = beats from the premature "
                   "contraction until the per-beat max error is back within the envelope (P95 of the regular "
                   "beats' max; see echoguide.experiments.rhythm).", "",
-                  "| predictor | bpm | beats | premature beats | envelope (mm) | recovery (beats) "
-                  "| per premature beat: t (s), coupling / premature / next beats' max (mm) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| predictor | bpm | beats | premature beats | worst beat max (mm) | envelope (mm) | recovery (beats) "
+                  "| recovery (s) | per premature beat: t (s), coupling / premature / next beats' max (mm) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for pred, bpm, r in rows:
             ev = "; ".join(f"{e['r_peak_s']:.2f} s: {_fmt(e['coupling_max_mm'])} / "
                            + " / ".join(_fmt(x) for x in e["beat_max_mm"]) + f" -> {e['recovery_beats']}"
                            for e in r["events"]) or "—"
             rec = r["recovery_beats_max"]
-            lines.append(f"| {pred} | {bpm} | {r['beats']} | {r['premature_beats']} | {_fmt(r['envelope_mm'])} | "
-                         f"{'—' if rec is None else rec} | {ev} |")
+            worst = max(r["per_beat"]["max_mm"]) if r["per_beat"]["max_mm"] else None
+            rec_s = r.get("recovery_s_max")
+            lines.append(f"| {pred} | {bpm} | {r['beats']} | {r['premature_beats']} | {_fmt(worst)} | "
+                         f"{_fmt(r['envelope_mm'])} | {'—' if rec is None else rec} | {_fmt(rec_s)} | {ev} |")
     lines += ["", f"Thesis target tracking (Fig. 4.6, 60 bpm): RMS {thesis_target['rms_mm']} mm, max "
               f"{thesis_target['max_mm']} mm, {thesis_target['imaging_transfer_ms']} + "
               f"{thesis_target['compute_ms']} ms delay.", ""]
@@ -390,6 +444,36 @@ def _plot_servo(cases, predictor: str) -> bytes:
         if i == 0:
             ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("time (s)")
+    return png_bytes(fig)
+
+
+def _plot_tracking(cases, predictors) -> bytes:
+    """Per rate: target and tip along the motion axis (every predictor), and the 3-D tip error over time."""
+    bpms = sorted({c.bpm for c in cases})
+    fig = new_figure(8.0, 3.6 * len(bpms))
+    for i, bpm in enumerate(bpms):
+        ax = fig.add_subplot(2 * len(bpms), 1, 2 * i + 1)
+        ax2 = fig.add_subplot(2 * len(bpms), 1, 2 * i + 2, sharex=ax)
+        first = True
+        for j, pred in enumerate(predictors):
+            c = next((c for c in cases if c.predictor == pred and c.bpm == bpm), None)
+            if c is None:
+                continue
+            span = (c.t_s >= SETTLE_S) & (c.t_s <= SETTLE_S + min(4 * 60.0 / c.bpm, c.t_s[-1] - SETTLE_S))
+            if first:
+                ax.plot(c.t_s[span], c.target_mm[span], "--", color="0.2", lw=1.5, label="target (+ offset)")
+                first = False
+            m = c.metrics
+            ax.plot(c.t_s[span], c.tip_mm[span], "-", color=f"C{j}", lw=1.0, label=f"tip, {pred}")
+            if c.error_mm is not None:
+                ax2.plot(c.t_s[span], c.error_mm[span], "-", color=f"C{j}", lw=1.0,
+                         label=f"{pred}: RMS {m['rms_mm']:.2f}, max {m['max_mm']:.2f} mm")
+        ax.set_title(f"{bpm:g} bpm: tip against target along the motion axis", fontsize=9)
+        ax.set_ylabel("mm")
+        ax.legend(loc="upper right", fontsize=7)
+        ax2.set_ylabel("tip error (mm)")
+        ax2.legend(loc="upper right", fontsize=7)
+    ax2.set_xlabel("time (s)")
     return png_bytes(fig)
 
 

@@ -42,3 +42,25 @@ def test_servo_cli_rejects_unknown_predictors(tmp_path, capsys):
     assert exc.value.code == 2
     assert "--predictor must be one of none, fourier-ekf, ekg-fourier, all, got crystal-ball" in \
         capsys.readouterr().err
+
+
+def test_servo_cli_heart_refuses_tank_only_options(tmp_path, capsys):
+    rc = main(["experiment", "servo", "--scene", "heart", "--probe-drift", "1", "--out", str(tmp_path / "x")])
+    assert rc == 2
+    assert "--scene tank only" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_heart_servo_feedforward_follows_the_annulus_far_better_than_the_thesis_pd(tmp_path):
+    # the beating heart at 60 bpm, short run (settling 3 s + 5 s): the EKG-aided predictor's trajectory
+    # through the identified model against the thesis' PD on the newest target (the 14.4 mm human motion)
+    res = run_servo_experiment(tmp_path / "heart", scene="heart", bpms=(60.0,), predictors=("none", "ekg-fourier"),
+                               duration_s=8.0, progress=False)
+    base, ff = res.figures["none"]["60"], res.figures["ekg-fourier"]["60"]
+    assert res.settings["controller"] == "feedforward"
+    assert base["rms_mm"] > 3.0 and base["lag_ms"] > 60.0  # no prediction: behind the 60 ms latency
+    assert ff["rms_mm"] < 0.5 and ff["max_mm"] < 1.2 and abs(ff["lag_ms"]) < 10.0
+    # identified from the robot's own response, not read from the plant: the nominal 0.228 kg within 10 %
+    assert all(ff["identified_model"]["valid"])
+    assert ff["identified_model"]["mass_kg"] == pytest.approx([0.228] * 3, rel=0.10)
+    assert (tmp_path / "heart" / "heart_servo.png").stat().st_size > 1000

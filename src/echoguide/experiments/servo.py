@@ -44,10 +44,24 @@ linear drift, so neither the markers' roll bias nor a drifting probe biases
 it) or ``"thesis"`` (:class:`~echoguide.robot.RegistrationFilter`, Eqs.
 4.8-4.12; with a drifting probe it keeps each cluster's newest 25 samples).
 
+The beating heart (``scene="heart"``, issue 18): the same loop on the
+simulated heart of the demo (:func:`echoguide.sim.rigs.servo_heart_rig`): the
+X fiducial on the mitral annulus moves the full human PC1 (14.4 mm peak to
+peak, sharp systolic corners), the anchor driver enters through the atrial
+wall, the tip is held 5 mm from the fiducial. The default controller there is
+``"feedforward"`` (:mod:`echoguide.robot.feedforward`: the predictor's
+trajectory through the robot's online-identified dynamics, the PD correcting
+the residual); the ``"none"`` predictor has no trajectory to feed forward and
+is the thesis' PD on the newest target, the baseline measured in the same
+run. Per run the identified model is reported (``identified_model``).
+``plant`` runs a robot that is not the nominal one (mass scale, Coulomb
+friction, extra command delay), the controller not told.
+
 Outputs (``out_dir``, each written atomically): ``servo.json``,
 ``servo.md`` (side-by-side with the thesis), ``fig4_6_target.png``,
 ``fig4_7_servo.png``, with several predictors ``prediction.png`` and, with an
-irregular rhythm, ``beats.png`` (per-beat maximum error, premature beats marked).
+irregular rhythm, ``beats.png`` (per-beat maximum error, premature beats marked); on the heart
+``heart_servo.png`` (per rate: tip against target and the error over time, every predictor).
 """
 
 from __future__ import annotations

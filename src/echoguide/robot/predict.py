@@ -740,6 +740,14 @@ def _hermite(x, h, y0, y1, d0, d1):
     return v, dv
 
 
+def _largest_phase_gap(w):
+    """The widest gap (cycles) between the sample phases ``w`` (cycles, any range) around the unit circle."""
+    u = np.unique(np.mod(np.asarray(w, dtype=float), 1.0))
+    if u.size == 0:
+        return 1.0
+    return float(max(np.max(np.diff(u)) if u.size > 1 else 0.0, 1.0 - u[-1] + u[0]))
+
+
 def _warp_phase(tau, rr, sigma, ts, prev_diastole_s):
     """Phase and d phase / d tau of the C1 warp of :func:`_warp` at ``0 <= tau < rr`` (scalars)."""
     td = rr - ts
@@ -924,8 +932,11 @@ class EKGAidedFourier(_FourierBase):
 
     Notes
     -----
-    Start-up: after two R-peaks and measurements covering every sixteenth of
-    the cycle (and at least 1.5 samples per coefficient), a Bayesian
+    Start-up: after two R-peaks and measurements covering the cycle with no
+    gap wider than an eighth (a fixed grid of sixteenths left a regular rhythm
+    commensurate with the volume rate, 120 bpm at 25 volumes/s, samples on
+    25 fixed phases 0.05 apart in diastole, with one sixteenth empty for ever;
+    and at least 1.5 samples per coefficient), a Bayesian
     least-squares fit at the R-peak phases starts the EKF. It uses the
     samples of completed beats (at their actual RR) and the current beat's
     systole, not its diastole (its length is only a prior). The first
@@ -1157,7 +1168,7 @@ class EKGAidedFourier(_FourierBase):
             return None
         w = np.array([_warp(ti - peaks[ji], rr[ji], sys60, *shapes[ji], with_rr=False)[0]
                       for ti, ji in zip(t, j)])
-        if len(np.unique(np.floor(w * 16).astype(int))) < 16:
+        if _largest_phase_gap(w) > 1.0 / 8.0:
             return None
         first = self._n_peaks - len(self._peaks)
         sig = self.measurement_noise_mm

@@ -87,8 +87,13 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
     devices = simulated_devices(rig, imaging_delay_s=imaging_delay_s,
                                 rig_factory=rig_factory if simulator_process else None)
     pred = None if predictor == "none" else make_predictor(predictor)
+    ctl, lead = None, PREDICTOR_LEAD_S
+    if pred is not None:  # the predicted trajectory through the robot's identified dynamics (issue 18)
+        from echoguide.robot.feedforward import FEEDFORWARD_LEAD_S, FeedForwardController
+
+        ctl, lead = FeedForwardController(), FEEDFORWARD_LEAD_S
     servo = UltrasoundServo(devices.robot.kinematics, tip_offset_us_mm=rig.tip_offset_us_mm, predictor=pred,
-                            lead_s=PREDICTOR_LEAD_S if pred is not None else 0.0)
+                            lead_s=lead if pred is not None else 0.0, controller=ctl)
     itrack = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument))
     ttrack = TargetTracker()
     try:

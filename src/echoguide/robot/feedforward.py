@@ -117,12 +117,12 @@ class PlantIdentifier:
 
     def reset(self) -> None:
         self._t = None
-        self._x = None
-        self._zx = None  # (3, 2): the two first-order stages on x
-        self._zf = None  # (3, 2): the same on F
+        self._x = None  # previous reading, per axis (Python floats: this runs in the 1 kHz control step)
+        self._zx = None  # per axis [z1, z2]: the two first-order stages on x
+        self._zf = None  # the same on F
         self._forces: list = []
-        self._A = np.zeros((3, 2, 2))
-        self._B = np.zeros((3, 2))
+        self._A = [[0.0, 0.0, 0.0] for _ in range(3)]  # per axis: phi_a^2, phi_a phi_v, phi_v^2
+        self._B = [[0.0, 0.0] for _ in range(3)]
         self._time_s = 0.0
 
     def update(self, t_s: float, wrist_mm, force_N) -> None:
@@ -133,39 +133,45 @@ class PlantIdentifier:
         first-order stages ``w / (s + w)`` (exact discretisation), whose states give
         ``s L x = w (z1 - z2)`` and ``s^2 L x = w^2 (x - 2 z1 + z2)`` (``x`` the newest reading).
         """
-        x = np.asarray(wrist_mm, dtype=float).reshape(3)
-        f_now = np.asarray(force_N, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(f_now)) and math.isfinite(t_s)):
+        x = [float(v) for v in np.asarray(wrist_mm, dtype=float).reshape(3)]
+        f_now = [float(v) for v in np.asarray(force_N, dtype=float).reshape(3)]
+        if not (all(map(math.isfinite, x)) and all(map(math.isfinite, f_now)) and math.isfinite(t_s)):
             return
         self._forces.append(f_now)
         if self._t is None:
             self._t, self._x = float(t_s), x
-            self._zx = np.stack([x, x], axis=1)
-            self._zf = np.zeros((3, 2))
+            self._zx = [[xi, xi] for xi in x]
+            self._zf = [[0.0, 0.0] for _ in range(3)]
             return
-        f = self._forces.pop(0) if len(self._forces) > self.force_delay_steps else np.zeros(3)
+        f = self._forces.pop(0) if len(self._forces) > self.force_delay_steps else [0.0, 0.0, 0.0]
         dt = float(t_s) - self._t
         if not (dt > 0):
             self._forces.pop()
             return
-        u = 0.5 * (self._x + x)
+        x_prev = self._x
         self._t, self._x = float(t_s), x
         w = self.w
         g = 1.0 - math.exp(-w * dt)
-        zx, zf = self._zx, self._zf
-        zx[:, 0] += g * (u - zx[:, 0])
-        zx[:, 1] += g * (zx[:, 0] - zx[:, 1])
-        zf[:, 0] += g * (f - zf[:, 0])
-        zf[:, 1] += g * (zf[:, 0] - zf[:, 1])
         self._time_s += dt
-        if self._time_s < 10.0 / w:  # the filters' start-up transient (initial conditions) is not data
-            return
-        vel = w * (zx[:, 0] - zx[:, 1])  # s L x, mm/s
-        acc = w * w * (x - 2.0 * zx[:, 0] + zx[:, 1])  # s^2 L x, mm/s^2
+        learn = self._time_s >= 10.0 / w  # the filters' start-up transient (initial conditions) is not data
         decay = 1.0 if self.forgetting_s is None else math.exp(-dt / self.forgetting_s)
-        phi = np.stack([acc / 1000.0, vel], axis=1)  # (3, 2): [m/s^2 (x kg -> N), mm/s (x N/(mm/s))]
-        self._A = decay * self._A + dt * phi[:, :, None] * phi[:, None, :]
-        self._B = decay * self._B + dt * phi * zf[:, 1:2]
+        for i in range(3):
+            zx, zf = self._zx[i], self._zf[i]
+            u = 0.5 * (x_prev[i] + x[i])
+            zx[0] += g * (u - zx[0])
+            zx[1] += g * (zx[0] - zx[1])
+            zf[0] += g * (f[i] - zf[0])
+            zf[1] += g * (zf[0] - zf[1])
+            if not learn:
+                continue
+            pa = w * w * (x[i] - 2.0 * zx[0] + zx[1]) / 1000.0  # s^2 L x in m/s^2 (x kg -> N)
+            pv = w * (zx[0] - zx[1])  # s L x in mm/s (x N/(mm/s) -> N)
+            A, B = self._A[i], self._B[i]
+            A[0] = decay * A[0] + dt * pa * pa
+            A[1] = decay * A[1] + dt * pa * pv
+            A[2] = decay * A[2] + dt * pv * pv
+            B[0] = decay * B[0] + dt * pa * zf[1]
+            B[1] = decay * B[1] + dt * pv * zf[1]
 
     def model(self) -> PlantModel:
         """The current estimate. An axis is valid when its information is enough and its mass plausible.
@@ -179,7 +185,8 @@ class PlantIdentifier:
         info = np.zeros(3)
         ok = np.zeros(3, dtype=bool)
         for i in range(3):
-            A, B = self._A[i], self._B[i]
+            a = self._A[i]
+            A, B = np.array([[a[0], a[1]], [a[1], a[2]]]), np.array(self._B[i])
             d = np.sqrt(np.diag(A))
             if not np.all(d > 0):
                 continue

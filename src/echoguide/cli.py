@@ -431,12 +431,23 @@ def _cmd_experiment(args) -> int:
         if args.scene == "heart" and (args.probe_drift or args.stroke_mm):
             raise UsageError("--probe-drift and --stroke-mm apply to --scene tank only")
         default_bpms = (60.0, 90.0, 120.0) if args.scene == "heart" else (20.0, 40.0, 60.0)
+        rr_ms = None
+        if args.rr_file is not None:
+            from echoguide.experiments.rr_series import load_rr_ms
+
+            if args.scene != "heart" or args.bpm or args.variability or args.premature:
+                raise UsageError("--rr-file needs --scene heart, and no --bpm, --variability or --premature "
+                                 "(the series is the rhythm)")
+            try:
+                rr_ms = load_rr_ms(args.rr_file)
+            except ValueError as exc:
+                raise UsageError(f"--rr-file: {exc}") from None
         result = run_servo_experiment(out, bpms=args.bpm or default_bpms, predictors=predictors, seed=args.seed,
                                       quick=args.quick, stroke_mm=args.stroke_mm or THESIS_CAM_STROKE_MM,
                                       variability=args.variability, premature_beat_rate=args.premature,
                                       probe_drift_mm_s=args.probe_drift, duration_s=args.duration,
                                       registration=args.registration, scene=args.scene,
-                                      controller=args.controller, plant=_servo_plant(args),
+                                      controller=args.controller, plant=_servo_plant(args), rr_ms=rr_ms,
                                       progress=not (args.quiet or args.json))
         payload = {"experiment": "servo", "predictors": result.figures,
                    "by_bpm": result.figures[predictors[0]], "settings": result.settings, "paths": result.paths}
@@ -664,6 +675,9 @@ def build_parser() -> cli_args.ArgumentParser:
                    help="pd: the thesis' PD with velocity feed-forward; feedforward: plus the predicted trajectory "
                         "through the robot's online-identified dynamics (default: pd on the tank, feedforward on "
                         "the heart; the 'none' predictor is the thesis' PD either way)")
+    g.add_argument("--rr-file", type=A.existing_file, metavar="FILE",
+                   help="--scene heart: replay a recorded RR-interval series (ms, one per line, or .npy) as the "
+                        "heart's rhythm, at its own rate (default duration: settling + 60 s)")
     g.add_argument("--plant-mass-scale", type=A.number("factor", gt=0, le=10), metavar="X",
                    help="robustness: the simulated robot's mass times X (the controller is not told)")
     g.add_argument("--plant-coulomb", type=A.number("N", ge=0, le=2), default=0.0, metavar="N",

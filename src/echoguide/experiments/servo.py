@@ -187,7 +187,7 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
                    stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
                    premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0, lead_s: float | None = None,
                    registration: str = "trajectory", scene: str = "tank", controller: str = "pd",
-                   robot=None, progress: bool = False) -> tuple[ServoCase, object]:
+                   robot=None, rr_ms=None, progress: bool = False) -> tuple[ServoCase, object]:
     """Run one closed-loop case; returns the case and the full :class:`~echoguide.pipeline.ServoRun`.
 
     ``lead_s``: how far past "now" a predictor is asked; default :data:`PREDICTOR_LEAD_S`.
@@ -198,6 +198,8 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
     ``controller``: one of :data:`CONTROLLERS` (see :func:`make_servo`).
     ``robot``: the simulated plant (default the Phantom-like :class:`~echoguide.sim.robot.SimulatedPhantom`
     at the rig's resting wrist); a callable ``wrist0_mm -> plant`` builds it for the rig.
+    ``rr_ms``: the heart's rhythm from a recorded RR series (ms; :mod:`echoguide.experiments.rr_series`)
+    instead of the simulator's; ``bpm`` should be its mean rate over the run.
     """
     from echoguide.pipeline import servo_heart_rig, servo_metrics, servo_tank_rig, simulate_servo
     from echoguide.sim.cardiac import CardiacRhythm
@@ -208,12 +210,19 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
         raise ValueError(f"duration_s must exceed {SETTLE_S + 1.0} s, got {duration_s}")
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
-    irregular = variability > 0 or premature_beat_rate > 0
+    irregular = variability > 0 or premature_beat_rate > 0 or rr_ms is not None
+    if rr_ms is not None and scene != "heart":
+        raise ValueError("rr_ms applies to the heart scene only")
     if scene == "heart":
         if probe_drift_mm_s:
             raise ValueError("probe_drift_mm_s applies to the tank scene only")
+        given = None
+        if rr_ms is not None:
+            from echoguide.experiments.rr_series import rhythm_from_rr
+
+            given = rhythm_from_rr(rr_ms, duration_s + 2.0)
         rig = servo_heart_rig(bpm=bpm, variability=variability, premature_beat_rate=premature_beat_rate,
-                              seed=seed, duration_s=duration_s + 2.0)
+                              seed=seed, duration_s=duration_s + 2.0, rhythm=given)
         rhythm = rig.scene.rhythm if irregular else None
     else:
         rhythm = None
@@ -257,7 +266,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
                          premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0,
                          duration_s: float | None = None, registration: str = "trajectory",
                          scene: str = "tank", controller: str | None = None, plant: dict | None = None,
-                         progress: bool = True) -> ServoExperimentResult:
+                         rr_ms=None, progress: bool = True) -> ServoExperimentResult:
     """Run every predictor at every rate (same seed, same scene), write JSON, plots and a table.
 
     Parameters
@@ -280,6 +289,8 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
         on the newest target either way (the baseline).
     plant : the simulated robot's deviation from the nominal Phantom-like plant, for robustness:
         ``mass_scale`` (x 0.228 kg), ``coulomb_N``, ``command_delay_s``; the controller is not told.
+    rr_ms : (n,) a recorded RR series (ms) as the heart's rhythm (heart only); ``bpms`` is then
+        replaced by the series' own mean rate over the run (default duration: settling + 60 s).
     """
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
@@ -299,6 +310,15 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
         kw = {"mass_kg": 0.228 * float(plant.get("mass_scale", 1.0)), "coulomb_N": float(plant.get("coulomb_N", 0.0)),
               "command_delay_s": float(plant.get("command_delay_s", 0.0))}
         robot = lambda wrist0_mm: SimulatedPhantom(wrist_mm=wrist0_mm, **kw)  # noqa: E731
+    if rr_ms is not None:
+        from echoguide.experiments.rr_series import mean_bpm, rhythm_from_rr
+
+        if scene != "heart":
+            raise ValueError("rr_ms applies to the heart scene only")
+        if duration_s is None:
+            duration_s = SETTLE_S + 60.0
+        rhythm = rhythm_from_rr(rr_ms, duration_s + 2.0)  # fails here if the series is too short
+        bpms = [round(mean_bpm(rhythm, 0.0, duration_s), 1)]
     out = prepare_out_dir(out_dir)
     bpms = [float(b) for b in bpms]
     if not bpms or any(not (20.0 <= b <= 200.0) for b in bpms):
@@ -314,6 +334,9 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
                 "predictors": list(predictors), "variability": float(variability),
                 "premature_beat_rate": float(premature_beat_rate), "probe_drift_mm_s": float(probe_drift_mm_s),
                 "registration": registration, "scene": scene, "controller": controller, "plant": plant,
+                "rr_series": None if rr_ms is None else {"beats": int(np.asarray(rr_ms).size),
+                                                         "mean_ms": round(float(np.mean(rr_ms)), 1),
+                                                         "sd_ms": round(float(np.std(rr_ms)), 1)},
                 "duration_s": (float(duration_s) if duration_s is not None else
                                f"{SETTLE_S:g} + {'4' if quick else 'max(10, 4 cycles)'}"),
                 "tip_offset_us_mm": list(TIP_OFFSET_US_MM) if scene == "tank" else None, "settle_s": SETTLE_S,
@@ -330,7 +353,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
             case, _ = run_servo_case(bpm, predictor=pred, seed=seed, duration_s=dur, stroke_mm=stroke_mm,
                                      variability=variability, premature_beat_rate=premature_beat_rate,
                                      probe_drift_mm_s=probe_drift_mm_s, registration=registration,
-                                     scene=scene, controller=controller, robot=robot)
+                                     scene=scene, controller=controller, robot=robot, rr_ms=rr_ms)
             case.metrics["duration_s"] = float(dur)
             figures[pred][_bpm_key(bpm)] = case.metrics
             cases.append(case)

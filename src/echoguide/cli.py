@@ -448,6 +448,7 @@ def _cmd_experiment(args) -> int:
                                       probe_drift_mm_s=args.probe_drift, duration_s=args.duration,
                                       registration=args.registration, scene=args.scene,
                                       controller=args.controller, plant=_servo_plant(args), rr_ms=rr_ms,
+                                      systole_law=_systole_law(args),
                                       progress=not (args.quiet or args.json))
         payload = {"experiment": "servo", "predictors": result.figures,
                    "by_bpm": result.figures[predictors[0]], "settings": result.settings, "paths": result.paths}
@@ -476,6 +477,23 @@ def _cmd_experiment(args) -> int:
         for name, path in result.paths.items():
             print(f"  {name}: {path}")
     return 0
+
+
+def _systole_law(args):
+    """--systole-law qt:T60 (T60 * sqrt(RR)) or fixed:T (seconds), --scene heart only; None: the simulator's."""
+    spec = args.systole_law
+    if spec is None:
+        return None
+    if args.scene != "heart":
+        raise UsageError("--systole-law applies to --scene heart only")
+    kind, _, value = spec.partition(":")
+    try:
+        t = float(value)
+    except ValueError:
+        t = float("nan")
+    if kind not in ("qt", "fixed") or not (0.05 <= t <= 0.6):
+        raise UsageError(f"--systole-law: expected qt:T60 or fixed:T with T in 0.05-0.6 s, got {spec!r}")
+    return (t, 0.5 if kind == "qt" else 0.0)
 
 
 def _servo_plant(args) -> dict:
@@ -678,6 +696,9 @@ def build_parser() -> cli_args.ArgumentParser:
     g.add_argument("--rr-file", type=A.existing_file, metavar="FILE",
                    help="--scene heart: replay a recorded RR-interval series (ms, one per line, or .npy) as the "
                         "heart's rhythm, at its own rate (default duration: settling + 60 s)")
+    g.add_argument("--systole-law", metavar="LAW",
+                   help="--scene heart: another systole law than the simulator's 0.35 s * sqrt(RR): qt:T60 "
+                        "(T60 * sqrt(RR), e.g. qt:0.30) or fixed:T (a fixed systole of T s, e.g. fixed:0.30)")
     g.add_argument("--plant-mass-scale", type=A.number("factor", gt=0, le=10), metavar="X",
                    help="robustness: the simulated robot's mass times X (the controller is not told)")
     g.add_argument("--plant-coulomb", type=A.number("N", ge=0, le=2), default=0.0, metavar="N",

@@ -64,11 +64,12 @@ def load_rr_ms(path) -> np.ndarray:
     return rr
 
 
-def rhythm_from_rr(rr_ms, duration_s: float):
+def rhythm_from_rr(rr_ms, duration_s: float, systole_law=None):
     """A :class:`~echoguide.sim.cardiac.CardiacRhythm` from the first intervals covering ``duration_s``.
 
     R-peak 0 is one interval before t = 0, R-peak 1 at t = 0; the series must cover
-    ``duration_s`` plus one more interval (else ValueError).
+    ``duration_s`` plus one more interval (else ValueError). ``systole_law``: as for
+    :class:`~echoguide.sim.cardiac.CardiacRhythm`.
     """
     from echoguide.sim.cardiac import CardiacRhythm
 
@@ -79,7 +80,7 @@ def rhythm_from_rr(rr_ms, duration_s: float):
     n = int(np.searchsorted(peaks, duration_s, side="right")) + 1
     if n >= peaks.size:
         raise ValueError(f"the RR series covers {peaks[-1]:.1f} s, shorter than the {duration_s:g} s run")
-    return CardiacRhythm(peaks[: n + 1], np.zeros(n + 1, dtype=bool))
+    return CardiacRhythm(peaks[: n + 1], np.zeros(n + 1, dtype=bool), systole_law=systole_law)
 
 
 def mean_bpm(rhythm, start_s: float, end_s: float) -> float:

@@ -187,7 +187,7 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
                    stroke_mm: float = THESIS_CAM_STROKE_MM, variability: float = 0.0,
                    premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0, lead_s: float | None = None,
                    registration: str = "trajectory", scene: str = "tank", controller: str = "pd",
-                   robot=None, rr_ms=None, progress: bool = False) -> tuple[ServoCase, object]:
+                   robot=None, rr_ms=None, systole_law=None, progress: bool = False) -> tuple[ServoCase, object]:
     """Run one closed-loop case; returns the case and the full :class:`~echoguide.pipeline.ServoRun`.
 
     ``lead_s``: how far past "now" a predictor is asked; default :data:`PREDICTOR_LEAD_S`.
@@ -200,6 +200,8 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
     at the rig's resting wrist); a callable ``wrist0_mm -> plant`` builds it for the rig.
     ``rr_ms``: the heart's rhythm from a recorded RR series (ms; :mod:`echoguide.experiments.rr_series`)
     instead of the simulator's; ``bpm`` should be its mean rate over the run.
+    ``systole_law``: ``(T60_s, exponent)``, a systole law other than the simulator's default
+    (heart only; :class:`~echoguide.sim.cardiac.CardiacRhythm`), the predictor not told.
     """
     from echoguide.pipeline import servo_heart_rig, servo_metrics, servo_tank_rig, simulate_servo
     from echoguide.sim.cardiac import CardiacRhythm
@@ -211,8 +213,8 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
     irregular = variability > 0 or premature_beat_rate > 0 or rr_ms is not None
-    if rr_ms is not None and scene != "heart":
-        raise ValueError("rr_ms applies to the heart scene only")
+    if (rr_ms is not None or systole_law is not None) and scene != "heart":
+        raise ValueError("rr_ms and systole_law apply to the heart scene only")
     if scene == "heart":
         if probe_drift_mm_s:
             raise ValueError("probe_drift_mm_s applies to the tank scene only")
@@ -220,9 +222,9 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
         if rr_ms is not None:
             from echoguide.experiments.rr_series import rhythm_from_rr
 
-            given = rhythm_from_rr(rr_ms, duration_s + 2.0)
+            given = rhythm_from_rr(rr_ms, duration_s + 2.0, systole_law)
         rig = servo_heart_rig(bpm=bpm, variability=variability, premature_beat_rate=premature_beat_rate,
-                              seed=seed, duration_s=duration_s + 2.0, rhythm=given)
+                              seed=seed, duration_s=duration_s + 2.0, rhythm=given, systole_law=systole_law)
         rhythm = rig.scene.rhythm if irregular else None
     else:
         rhythm = None
@@ -266,7 +268,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
                          premature_beat_rate: float = 0.0, probe_drift_mm_s: float = 0.0,
                          duration_s: float | None = None, registration: str = "trajectory",
                          scene: str = "tank", controller: str | None = None, plant: dict | None = None,
-                         rr_ms=None, progress: bool = True) -> ServoExperimentResult:
+                         rr_ms=None, systole_law=None, progress: bool = True) -> ServoExperimentResult:
     """Run every predictor at every rate (same seed, same scene), write JSON, plots and a table.
 
     Parameters
@@ -291,6 +293,8 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
         ``mass_scale`` (x 0.228 kg), ``coulomb_N``, ``command_delay_s``; the controller is not told.
     rr_ms : (n,) a recorded RR series (ms) as the heart's rhythm (heart only); ``bpms`` is then
         replaced by the series' own mean rate over the run (default duration: settling + 60 s).
+    systole_law : (T60_s, exponent), the heart's systole ``T60_s * (RR / 1 s) ** exponent`` instead of
+        the simulator's ``0.35 s * sqrt(RR)`` (heart only); the predictors' settings unchanged.
     """
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; choose from {SCENES}")
@@ -334,6 +338,7 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
                 "predictors": list(predictors), "variability": float(variability),
                 "premature_beat_rate": float(premature_beat_rate), "probe_drift_mm_s": float(probe_drift_mm_s),
                 "registration": registration, "scene": scene, "controller": controller, "plant": plant,
+                "systole_law": None if systole_law is None else [float(v) for v in systole_law],
                 "rr_series": None if rr_ms is None else {"beats": int(np.asarray(rr_ms).size),
                                                          "mean_ms": round(float(np.mean(rr_ms)), 1),
                                                          "sd_ms": round(float(np.std(rr_ms)), 1)},
@@ -353,7 +358,8 @@ def run_servo_experiment(out_dir, *, bpms: Sequence[float] = (20.0, 40.0, 60.0),
             case, _ = run_servo_case(bpm, predictor=pred, seed=seed, duration_s=dur, stroke_mm=stroke_mm,
                                      variability=variability, premature_beat_rate=premature_beat_rate,
                                      probe_drift_mm_s=probe_drift_mm_s, registration=registration,
-                                     scene=scene, controller=controller, robot=robot, rr_ms=rr_ms)
+                                     scene=scene, controller=controller, robot=robot, rr_ms=rr_ms,
+                                     systole_law=systole_law)
             case.metrics["duration_s"] = float(dur)
             figures[pred][_bpm_key(bpm)] = case.metrics
             cases.append(case)

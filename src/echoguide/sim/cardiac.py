@@ -230,26 +230,30 @@ def _child_generators(seed, n):
 # rhythm generation
 
 
-def systole_duration_s(rr_s):
+def systole_duration_s(rr_s, law=None):
     """Duration of systole (s) after an RR interval of ``rr_s`` (s).
 
     ``0.35 s * sqrt(rr_s / 1 s)``: 0.35 s at 60 bpm. In a
     :class:`CardiacRhythm` ``rr_s`` is the interval *preceding* the beat
     (restitution), and the result is clamped to 0.8 of the beat's own length
     (see the module docstring and :attr:`CardiacRhythm.systole_durations_s`).
-    Vectorised; shape of ``rr_s``.
+    Vectorised; shape of ``rr_s``. ``law``: ``(T60_s, exponent)`` for another law
+    ``T60_s * (rr_s / 1 s) ** exponent`` (default ``(0.35, 0.5)``; exponent 0: a fixed systole).
     """
-    return SYSTOLE_S_AT_60BPM * np.sqrt(np.asarray(rr_s, dtype=np.float64))
+    if law is None:
+        return SYSTOLE_S_AT_60BPM * np.sqrt(np.asarray(rr_s, dtype=np.float64))
+    t60, ex = law
+    return float(t60) * np.power(np.asarray(rr_s, dtype=np.float64), float(ex))
 
 
-def _beat_systoles_s(r_peaks_s):
+def _beat_systoles_s(r_peaks_s, law=None):
     """Systole (s) of every beat: ``T_sys`` of the preceding RR (beat 0: its own), <= 0.8 RR.
 
     Shape ``(len(r_peaks_s) - 1,)``.
     """
     rr_s = np.diff(r_peaks_s)
     preceding_rr_s = np.concatenate((rr_s[:1], rr_s[:-1]))
-    return np.minimum(systole_duration_s(preceding_rr_s), SYSTOLE_MAX_FRACTION * rr_s)
+    return np.minimum(systole_duration_s(preceding_rr_s, law), SYSTOLE_MAX_FRACTION * rr_s)
 
 
 def _sinus_rr_s(rng, n, rr_nominal_s, variability):
@@ -298,13 +302,13 @@ def _covering_prefix(r_peaks_s, premature, end_s):
     return r_peaks_s[: last + 1], premature[: last + 1]
 
 
-def _unwrapped_phase_interpolant(r_peaks_s):
+def _unwrapped_phase_interpolant(r_peaks_s, law=None):
     """PCHIP through (r_k, k) and (r_k + S_k, k + SYSTOLE_PHASE), S_k from :func:`_beat_systoles_s`."""
     n = len(r_peaks_s) - 1
     knots_t = np.empty(2 * n + 1)
     knots_phase = np.empty(2 * n + 1)
     knots_t[0::2] = r_peaks_s
-    knots_t[1::2] = r_peaks_s[:-1] + _beat_systoles_s(r_peaks_s)
+    knots_t[1::2] = r_peaks_s[:-1] + _beat_systoles_s(r_peaks_s, law)
     knots_phase[0::2] = np.arange(n + 1)
     knots_phase[1::2] = np.arange(n) + SYSTOLE_PHASE
     return PchipInterpolator(knots_t, knots_phase, extrapolate=False)
@@ -351,6 +355,10 @@ class CardiacRhythm:
         True where an R-peak is a premature beat. Default all False.
     bpm : float, optional
         Nominal heart rate. Default: ``60 / mean(RR)``.
+    systole_law : (T60_s, exponent), optional
+        Another systole law, ``T60_s * (RR / 1 s) ** exponent`` (exponent 0: a fixed
+        systole), for evaluating predictors on a motion law they were not written for.
+        Default None: :func:`systole_duration_s`'s ``0.35 s * sqrt(RR)``.
 
     Notes
     -----
@@ -361,6 +369,7 @@ class CardiacRhythm:
     r_peaks_s: np.ndarray
     premature: np.ndarray | None = None
     bpm: float | None = None
+    systole_law: tuple | None = None
     _phase_pchip: PchipInterpolator = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -368,7 +377,15 @@ class CardiacRhythm:
         if r.ndim != 1 or r.size < 2:
             raise ValueError(f"r_peaks_s must have shape (n,) with n >= 2, got shape {r.shape}")
         rr = np.diff(r)
-        if np.any(rr <= systole_duration_s(np.maximum(rr, 0.0))):
+        law = None
+        if self.systole_law is not None:
+            t60, ex = (float(v) for v in self.systole_law)
+            if not (0.05 <= t60 <= 0.6 and 0.0 <= ex <= 1.0):
+                raise ValueError(f"systole_law must be (T60 in [0.05, 0.6] s, exponent in [0, 1]), "
+                                 f"got {self.systole_law!r}")
+            law = (t60, ex)
+            object.__setattr__(self, "systole_law", law)
+        if np.any(rr <= systole_duration_s(np.maximum(rr, 0.0), law)):
             raise ValueError(
                 "r_peaks_s must be strictly increasing with every RR interval longer "
                 f"than the systole it would set (> {SYSTOLE_S_AT_60BPM**2:.4f} s)"
@@ -388,7 +405,7 @@ class CardiacRhythm:
         object.__setattr__(self, "r_peaks_s", _readonly(r))
         object.__setattr__(self, "premature", _readonly(premature))
         object.__setattr__(self, "bpm", bpm)
-        object.__setattr__(self, "_phase_pchip", _unwrapped_phase_interpolant(r))
+        object.__setattr__(self, "_phase_pchip", _unwrapped_phase_interpolant(r, law))
 
     def __repr__(self):
         return (
@@ -408,6 +425,7 @@ class CardiacRhythm:
         premature_beat_rate=0.0,
         seed=0,
         t0_s=0.0,
+        systole_law=None,
     ):
         """Draw a random rhythm covering ``[t0_s - RR, t0_s + duration_s + RR]``.
 
@@ -455,7 +473,7 @@ class CardiacRhythm:
         r_peaks_s = start_s + np.concatenate(([0.0], np.cumsum(rr_s)))
         premature = np.concatenate(([False], coupling))
         r_peaks_s, premature = _covering_prefix(r_peaks_s, premature, end_s)
-        return cls(r_peaks_s, premature=premature, bpm=bpm)
+        return cls(r_peaks_s, premature=premature, bpm=bpm, systole_law=systole_law)
 
     # ---- properties
 
@@ -486,7 +504,7 @@ class CardiacRhythm:
         Beat ``k``: ``min(systole_duration_s(RR_{k-1}), 0.8 * RR_k)``, the
         preceding RR interval setting it (beat 0: its own RR).
         """
-        return _beat_systoles_s(self.r_peaks_s)
+        return _beat_systoles_s(self.r_peaks_s, self.systole_law)
 
     # ---- time -> beat
 
@@ -588,7 +606,7 @@ class CardiacRhythm:
             raise TypeError("beat must be an integer or array of integers")
         if np.any(k < 0) or np.any(k >= self.n_beats):
             raise ValueError(f"beat must be in [0, {self.n_beats - 1}]")
-        return (self.r_peaks_s[k] + _beat_systoles_s(self.r_peaks_s)[k])[()]
+        return (self.r_peaks_s[k] + _beat_systoles_s(self.r_peaks_s, self.systole_law)[k])[()]
 
     # ---- EKG
 
@@ -615,7 +633,7 @@ class CardiacRhythm:
         k = self._beat_index(t)
         rr = np.diff(self.r_peaks_s)
         # QT stretch of each R-peak's beat; the last R-peak's beat: the RR before it
-        stretch_of_peak = np.append(_beat_systoles_s(self.r_peaks_s) / SYSTOLE_S_AT_60BPM,
+        stretch_of_peak = np.append(_beat_systoles_s(self.r_peaks_s, self.systole_law) / SYSTOLE_S_AT_60BPM,
                                     np.sqrt(rr[-1]))
         n_peaks = len(self.r_peaks_s)
         out = np.zeros_like(t)

@@ -125,7 +125,7 @@ def servo_tank_rig(*, bpm: float = 60.0, rhythm=None, seed: int = 0, cam_stroke_
 def servo_heart_rig(*, bpm: float = 60.0, variability: float = 0.0, premature_beat_rate: float = 0.0,
                     seed: int = 0, duration_s: float = 3600.0, tip_offset_us_mm=(0.0, 0.0, 5.0),
                     approach_deg: float = 70.0, roll_rad: float = math.pi, shaft_length_mm: float = 150.0,
-                    port_distance_mm: float = 40.0, probe=None, rhythm=None) -> ServoRig:
+                    port_distance_mm: float = 40.0, probe=None, rhythm=None, systole_law=None) -> ServoRig:
     """The servo inside the simulated beating heart (:class:`~echoguide.sim.BeatingHeartScene`).
 
     The probe is on the apex; the X fiducial rides on the annuloplasty ring
@@ -139,13 +139,14 @@ def servo_heart_rig(*, bpm: float = 60.0, variability: float = 0.0, premature_be
     The rhythm (``bpm``, ``variability``, ``premature_beat_rate``, ``seed``)
     drives both the valve and the simulated EKG's R-peaks; it is generated
     for ``duration_s``; ``rhythm``: a given :class:`~echoguide.sim.cardiac.CardiacRhythm` instead
-    (``bpm`` should then be its mean rate: the tip's rest point is the target's mean over one beat of it).
+    (``bpm`` should then be its mean rate: the tip's rest point is the target's mean over one beat of it);
+    ``systole_law``: ``(T60_s, exponent)``, another systole law for the generated rhythm.
     """
     probe = THESIS_PROBE if probe is None else probe
     holder: dict = {}
     scene = BeatingHeartScene(bpm=bpm, variability=variability, premature_beat_rate=premature_beat_rate,
                               duration_s=duration_s, instrument_pose=lambda t: holder["rig"].instrument_placement(t),
-                              seed=seed, probe=probe, rhythm=rhythm)
+                              seed=seed, probe=probe, rhythm=rhythm, systole_law=systole_law)
     beat = np.linspace(0.0, 60.0 / bpm, 50, endpoint=False) + float(scene.rhythm.r_peaks_s[0])
     centre = np.mean([scene.target_at(float(t)).center_mm for t in beat], axis=0)
     a = math.radians(approach_deg)

@@ -351,17 +351,20 @@ class BeatingHeartScene(Scene):
     with_target : put the X target on the annulus.
     rhythm : a given :class:`~echoguide.sim.cardiac.CardiacRhythm` (e.g. a recorded RR series) instead
         of the generated one (``bpm`` and the rest then only describe it).
+    systole_law : (T60_s, exponent) for the generated rhythm (see
+        :class:`~echoguide.sim.cardiac.CardiacRhythm`); default the simulator's.
     """
 
     name = "beating-heart"
 
     def __init__(self, *, bpm: float = 60.0, variability: float = 0.0, premature_beat_rate: float = 0.0,
                  duration_s: float = 120.0, instrument: Instrument | None = None, instrument_pose: PoseSpec = None,
-                 with_target: bool = True, rhythm: CardiacRhythm | None = None, **kw) -> None:
+                 with_target: bool = True, rhythm: CardiacRhythm | None = None, systole_law=None, **kw) -> None:
         probe = kw.get("probe", THESIS_PROBE)
         seed = int(kw.get("seed", 0))
         self.rhythm = rhythm if rhythm is not None else CardiacRhythm.generate(
-            duration_s, bpm=bpm, variability=variability, premature_beat_rate=premature_beat_rate, seed=seed)
+            duration_s, bpm=bpm, variability=variability, premature_beat_rate=premature_beat_rate, seed=seed,
+            systole_law=systole_law)
         # PC1 toward the apex = toward the probe (-z); PC2 lateral (+x); PC3 completes a rotation.
         self.scene_from_pc = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
         self.motion = MitralMotion(self.rhythm, scene_from_pc=self.scene_from_pc)

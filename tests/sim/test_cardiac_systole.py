@@ -78,3 +78,17 @@ def test_steady_rhythm_is_unchanged_and_generation_deterministic():
     np.testing.assert_array_equal(a.systole_durations_s, b.systole_durations_s)
     t = np.linspace(a.start_s, a.end_s, 5_001)[:-1]
     np.testing.assert_array_equal(a.phase(t), b.phase(t))
+
+
+def test_another_systole_law_sets_every_beat_systole():
+    from echoguide.sim.cardiac import CardiacRhythm
+
+    r = np.array([0.0, 1.0, 1.5, 2.5, 3.3])
+    fixed = CardiacRhythm(r, systole_law=(0.30, 0.0))
+    np.testing.assert_allclose(fixed.systole_durations_s, 0.30)  # every beat, whatever its RR
+    qt = CardiacRhythm(r, systole_law=(0.28, 0.5))
+    prev = np.array([1.0, 1.0, 0.5, 1.0])  # the RR before each beat (beat 0: its own)
+    np.testing.assert_allclose(qt.systole_durations_s, 0.28 * np.sqrt(prev))
+    np.testing.assert_allclose(CardiacRhythm(r).systole_durations_s, 0.35 * np.sqrt(prev))
+    with pytest.raises(ValueError, match="systole_law"):
+        CardiacRhythm(r, systole_law=(0.9, 0.5))

@@ -53,7 +53,7 @@ def test_control_overruns_as_a_fraction_of_the_steps():
     s = servo_samples(5, late_per_s=28.4)  # 142 late steps in 5 s
     h = assess(s[0], s[-1], rate_hz=RATE, control_hz=CONTROL)
     assert h.kinds == ("control loop",) and h.late_fraction == pytest.approx(142 / 5000)
-    assert "started 2.84 % of its steps late (limit 1 %)" in h.reasons[0]
+    assert "missed 2.84 % of its steps (a period or more late; limit 1 %)" in h.reasons[0]
     # no control loop (an outside sender): overruns are not judged
     assert not assess(s[0], s[-1], rate_hz=RATE, control_hz=None).degraded
 
@@ -88,6 +88,9 @@ def test_from_metrics_reads_the_live_loops_metrics():
     m = {"frames": 120, "dropped_volumes": {"instrument": 3, "target": 7}, "control_overruns": 42,
          "robot_watchdog_trips": 1}
     assert LoopSample.from_metrics(4.0, m) == LoopSample(4.0, 120, 7, None, 42, 1)
+    # the servo loop's missed steps (a whole period late) are what counts, not every step begun late
+    m = {"frames": 120, "dropped_volumes": {}, "control_overruns": 900, "control_missed_steps": 12}
+    assert LoopSample.from_metrics(4.0, m).control_overruns == 12
     m = {"frames": 9, "dropped_volumes": {}, "tip_error_rms_mm": None}  # RealtimeTracking's
     assert LoopSample.from_metrics(1.0, m, arrived=11) == LoopSample(1.0, 9, 0, 11, None, None)
 

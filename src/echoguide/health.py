@@ -24,9 +24,11 @@ The limits (:class:`HealthLimits`) are stated policies, not fitted to any
 run: a volume rate under 80 % of the source's means more than one volume in
 five missing, so the pose the controller acts on is regularly one period
 (40 ms at 25 Hz) older than the 60 ms the servo's timing and predictor lead
-are designed for; a control loop late on more than 1 % of its steps spends
-over 10 ms a second behind its schedule, several times the occasional
-15-35 ms gaps a 2-core machine shows a few times a minute.
+are designed for; a control loop that misses more than 1 % of its steps (begins
+them a whole period or more late) spends over 10 ms a second behind its
+schedule, several times the occasional 15-35 ms gaps a 2-core machine shows a
+few times a minute. (A step begun a few microseconds late, as the sleep's
+granularity makes ~5 % of them on a 2-core VM, is not a missed step.)
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ class LoopSample:
         they were handed on; None for the built-in simulator (paced at the
         nominal rate).
     control_overruns : int or None
-        Control steps that started late (None: no control loop).
+        Control steps missed: begun a whole period or more late (the metrics' ``control_missed_steps``;
+        None: no control loop).
     watchdog_trips : int or None
         How often the robot's command watchdog braked it (None: no such robot).
     """
@@ -77,7 +80,8 @@ class LoopSample:
             skipped = max((int(v) for v in dropped.values()), default=0)
         else:
             skipped = int(dropped)
-        overruns = metrics.get("control_overruns")
+        # the live servo loop's missed steps (a whole period late); an older loop's overruns otherwise
+        overruns = metrics.get("control_missed_steps", metrics.get("control_overruns"))
         trips = metrics.get("robot_watchdog_trips")
         return cls(float(t_s), int(metrics.get("frames") or 0), skipped,
                    None if arrived is None else int(arrived),
@@ -205,8 +209,8 @@ def assess(start: LoopSample, end: LoopSample, *, rate_hz: float | None, control
     if control_hz is not None and overruns is not None:
         late = overruns / (span * float(control_hz))
         if late > limits.max_late_fraction:
-            reasons.append(("control loop", f"the {control_hz / 1e3:g} kHz control loop started "
-                                            f"{100 * late:.2f} % of its steps late (limit "
+            reasons.append(("control loop", f"the {control_hz / 1e3:g} kHz control loop missed "
+                                            f"{100 * late:.2f} % of its steps (a period or more late; limit "
                                             f"{100 * limits.max_late_fraction:g} %)"))
     trips = _delta(start.watchdog_trips, end.watchdog_trips) or 0
     if trips > 0:

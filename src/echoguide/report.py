@@ -44,6 +44,7 @@ _ROWS = (
     ("instrument_found", "instrument found in", "%", 1),
     ("target_found", "target found in", "%", 1),
     ("control_overruns", "1 kHz control steps that started late", "", 0),
+    ("control_missed_steps", "1 kHz control steps missed (begun a period or more late)", "", 0),
     ("control_step_max_ms", "longest interval between control steps", "ms", 1),
     ("robot_watchdog_trips", "robot command watchdog trips (control loop silent 25 ms)", "", 0),
     ("control_real_time", "control thread under SCHED_FIFO", "", 0),

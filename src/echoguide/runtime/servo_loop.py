@@ -207,6 +207,7 @@ class RealtimeServo(ThreadedLoop):
         self.frames = 0
         self.r_peaks = 0  # R-peaks the EKG source reported
         self.control_overruns = 0
+        self.control_missed_steps = 0  # steps begun a whole control period or more late
         self.control_step_max_s = 0.0
         self.t0_unix_s = math.nan
 
@@ -354,6 +355,8 @@ class RealtimeServo(ThreadedLoop):
                 time.sleep(wait)
             else:
                 self.control_overruns += 1
+                if wait < -dt:  # a whole period late: a step missed, not only begun a few microseconds late
+                    self.control_missed_steps += 1
                 if self.control_real_time:  # a real-time thread that never sleeps would starve its CPU
                     time.sleep(1e-5)
                 if wait < -0.05:  # far behind (process stalled): resynchronise
@@ -422,7 +425,7 @@ class RealtimeServo(ThreadedLoop):
              "imaging_delay_ms": None, "found_fraction": found_fractions(results),
              "tip_error_rms_mm": None, "tip_error_rms_mm_all": None, "tip_error_max_mm_all": None,
              "registered": bool(self.servo.registered),
-             "control_overruns": self.control_overruns,
+             "control_overruns": self.control_overruns, "control_missed_steps": self.control_missed_steps,
              "control_step_max_ms": 1e3 * self.control_step_max_s,
              "control_real_time": self.control_real_time,
              "tracking_real_time": self.tracking_real_time,

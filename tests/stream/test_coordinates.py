@@ -10,7 +10,6 @@ whatever its coordinate field says (``igtlioImageConverter``).
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 
 import nrrd
@@ -25,18 +24,13 @@ from echoguide.stream.sources import open_source
 from echoguide.stream.transport import IgtlClient
 
 from inbox_support import WAIT_S, Inbox
+from pose_stub import StubPose
 
 pyigtl = pytest.importorskip("pyigtl")
 
 F = np.diag([-1.0, -1.0, 1.0, 1.0])  # LPS <-> RAS
 
 
-@dataclasses.dataclass
-class _Pose:
-    found: bool
-    status: str
-    us_from_instr: np.ndarray | None = None
-    us_from_target: np.ndarray | None = None
 
 
 class _FixedInstrument:
@@ -47,12 +41,12 @@ class _FixedInstrument:
         self.m[:3, 3] = tip_us
 
     def update(self, volume):
-        return _Pose(True, "tracking", us_from_instr=self.m)
+        return StubPose(True, "tracking", us_from_instr=self.m)
 
 
 class _NoTarget:
     def update(self, volume, exclude=None):
-        return _Pose(False, "lost")
+        return StubPose(False, "lost")
 
 
 def _slicer_ras_from_ijk_of_file(path):

@@ -53,6 +53,7 @@ import pytest
 import echoguide
 from echoguide import io
 from echoguide.stream.serve import TrackingServer
+from pose_stub import StubPose
 
 pytestmark = pytest.mark.slow  # compiles C++ and runs the reference programs and echoguide's CLI
 
@@ -216,12 +217,6 @@ def _simulated(n, *, dt_s=0.04, seed=1):
     return vols
 
 
-@dataclasses.dataclass
-class _Pose:
-    found: bool
-    status: str
-    us_from_instr: np.ndarray | None = None
-    us_from_target: np.ndarray | None = None
 
 
 def _pose_at(p):
@@ -232,12 +227,12 @@ def _pose_at(p):
 
 class _StubInstrument:
     def update(self, volume):
-        return _Pose(True, "tracking", us_from_instr=_pose_at([1.0, 2.0, 30.0]))
+        return StubPose(True, "tracking", us_from_instr=_pose_at([1.0, 2.0, 30.0]))
 
 
 class _StubTarget:
     def update(self, volume, exclude=None):
-        return _Pose(True, "tracking", us_from_target=_pose_at([-4.0, 5.0, 60.0]))
+        return StubPose(True, "tracking", us_from_target=_pose_at([-4.0, 5.0, 60.0]))
 
 
 def _stub_trackers():

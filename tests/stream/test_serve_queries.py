@@ -15,7 +15,6 @@ The trackers are stand-ins (one pose each, no search): these tests are about the
 
 from __future__ import annotations
 
-import dataclasses
 import socket
 import struct
 import threading
@@ -27,30 +26,25 @@ from echoguide.stream import codec as c
 from echoguide.stream.serve import TrackingServer, _Flow
 from echoguide.stream.transport import IgtlClient, IgtlServer
 from inbox_support import Inbox
+from pose_stub import StubPose
 
 WAIT_S = 120.0  # generous: every wait ends as soon as its condition holds
 
 
-@dataclasses.dataclass
-class _Pose:
-    found: bool
-    status: str
-    us_from_instr: np.ndarray | None = None
-    us_from_target: np.ndarray | None = None
 
 
 class _Instrument:
     def update(self, volume):
         m = np.eye(4)
         m[:3, 3] = [1.0, 2.0, 3.0]
-        return _Pose(True, "tracking", us_from_instr=m)
+        return StubPose(True, "tracking", us_from_instr=m)
 
 
 class _Target:
     def update(self, volume, exclude=None):
         m = np.eye(4)
         m[:3, 3] = [4.0, 5.0, 6.0]
-        return _Pose(True, "tracking", us_from_target=m)
+        return StubPose(True, "tracking", us_from_target=m)
 
 
 def _trackers():

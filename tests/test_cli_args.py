@@ -20,23 +20,10 @@ import pytest
 import echoguide
 from echoguide import _cli_args as A
 from echoguide.cli import build_parser, main
+from cli_support import listing as _listing, run_main as _run
 
 SRC = str(Path(echoguide.__file__).resolve().parents[1])
 WAIT_S = 600.0  # a bound on waits that end on a condition (first numba compile on a loaded machine)
-
-
-def _run(argv, capsys) -> tuple[int, str, str]:
-    """``main(argv)`` in this process: (exit status, stdout, stderr), argparse's SystemExit included."""
-    try:
-        rc = main(argv)
-    except SystemExit as exc:
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def _listing(folder: Path) -> list[str]:
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -12,9 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from echoguide.cli import build_parser, main
+from echoguide.cli import build_parser
 from echoguide.instruments import SHIPPED, load_instrument
 from echoguide.track import InstrumentModel
+from cli_support import listing as _listing, run_main as _run
 
 PHYSICS = Path(__file__).resolve().parents[1] / "validation" / "physics" / "volumes"
 
@@ -30,19 +31,6 @@ def _argv(command: str, tmp: Path) -> list[str]:
             "record": ["record", "--source", "igtl://127.0.0.1:18944", "--out", str(tmp / "r.seq.nrrd"), "--track"],
             "demo": ["demo", "--headless", "--quiet"],
             "validate": ["validate", str(tmp), "--out", str(tmp / "out")]}[command]
-
-
-def _run(argv, capsys) -> tuple[int, str, str]:
-    try:
-        rc = main(argv)
-    except SystemExit as exc:
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def _listing(folder: Path) -> list[str]:
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
 
 
 COMMANDS = ("serve", "record", "demo", "validate")

@@ -19,6 +19,7 @@ from echoguide.track.search import (
     perturbation_bases,
     perturbation_basis,
     refine_line,
+    ridge_contrast,
 )
 
 LAYOUT = MarkerLayout()  # rings at 3 and 8 mm, helix over 11-21 mm
@@ -124,3 +125,24 @@ def test_background_median_by_histogram_equals_numpy(shape):
         assert _Background.of(v).median == float(np.median(v[::4, ::4, ::4]))
     f = rng.random(shape).astype(np.float32)
     assert _Background.of(f).median == float(np.median(f[::4, ::4, ::4]))
+
+
+def test_ridge_contrast_outside_the_field_is_not_a_dark_side():
+    """A bright line one voxel inside the box's edge, its outer side line outside the volume: with
+    ``field_only`` the ridge is not shown (-inf), without it the outside (read as 0) passes for dark."""
+    vox = np.zeros((40, 40, 40), np.uint8)
+    vox[20, :, 1] = 200  # along y, at x = 1 voxel from the x = 0 face
+    vox[20, :, 20] = 200  # and the same line well inside
+    vol = Volume(vox, np.eye(4))
+    sampler = RadonSampler(vol, backend="numpy")
+    c, d = np.array([[1.0, 20.0, 20.0]]), np.array([[0.0, 1.0, 0.0]])
+    e1, e2 = np.array([[0.0, 0.0, -1.0]]), np.array([[1.0, 0.0, 0.0]])
+    value = sampler.segment_means(c, d, 20.0)
+    kw = dict(offset_mm=4.0, behind=False, bases=(e1, e2))
+    assert ridge_contrast(sampler, c, d, value, 20.0, **kw)[0] > 150
+    assert ridge_contrast(sampler, c, d, value, 20.0, field_only=True, **kw)[0] == -np.inf
+    # the same line well inside: both agree
+    c_in = np.array([[20.0, 20.0, 20.0]])
+    v_in = sampler.segment_means(c_in, d, 20.0)
+    assert ridge_contrast(sampler, c_in, d, v_in, 20.0, field_only=True, **kw)[0] == \
+        ridge_contrast(sampler, c_in, d, v_in, 20.0, **kw)[0]

@@ -257,6 +257,29 @@ def test_tip_accuracy_with_markers(summary):
 
 
 @pytest.mark.slow
+def test_gates_that_reject_a_line_along_the_beam_and_a_sheet_cut_by_the_field_edge(results):
+    """Each no-instrument volume that one of the physical detection gates rejects gives no pose: a line
+    within 20 degrees of the beam (empty_A_4, a sector) and a leaflet cut by the box edge, whose far side
+    lies outside the field (empty_B_3). Both gave a false pose before those gates."""
+    by = {r.name: r for r in results}
+    assert not by["empty_A_4"].instrument_found
+    assert not by["empty_B_3"].instrument_found
+
+
+@pytest.mark.slow
+def test_markers_read_from_the_surface_profile_through_a_wide_psf(results):
+    """Anchor drivers whose markers the NCC template misses through a PSF wider than the bands, or with no
+    speckle to measure it: the profile fallback identifies them, and the tip they give is within the
+    issue's 1 mm (measured 0.42 and 0.62 mm). anchor_B_phi10's far shaft fades 7 mm short of the field's
+    edge: it is found only through the second pass, with its markers."""
+    by = {r.name: r for r in results}
+    for name in ("anchor_A_phi40_roll200", "anchor_B_phi10_roll135"):
+        r = by[name]
+        assert r.instrument_found and r.tip_source == "markers", name
+        assert r.instrument.tip_mm <= 1.0, (name, r.instrument.tip_mm)
+
+
+@pytest.mark.slow
 def test_x_target(summary):
     """The issue's X figure through the public path (the instrument tracker's pose excluded): RMS of the
     crossing over the X volumes where it is found <= 0.5 mm. Measured when written: 4 of 5 found, RMS

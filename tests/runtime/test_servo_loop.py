@@ -22,6 +22,7 @@ from echoguide.sim.rigs import servo_tank_rig
 from echoguide.track import InstrumentModel, InstrumentTracker
 from echoguide.track.target import TargetTracker
 from echoguide.volume import Volume
+from wait_support import wait_until
 
 OFFSET = (-4.0, 0.0, -5.0)
 WAIT_S = 240.0  # real-time tests wait this long at most, and stop as soon as their condition holds
@@ -303,13 +304,7 @@ def test_realtime_servo_runs_on_any_devices_with_their_clock_converted():
 
 
 def _wait(cond, what):
-    deadline = time.monotonic() + WAIT_S
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f"not within {WAIT_S:g} s: {what}")
+    return wait_until(cond, what, WAIT_S)
 
 
 @pytest.mark.realtime

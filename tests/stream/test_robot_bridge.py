@@ -17,19 +17,14 @@ import pytest
 from echoguide.devices import PositionRobot, RobotLinkError
 from echoguide.runtime.sim_robot_server import SimulatedRobotServer
 from echoguide.stream.robot_bridge import IgtlRobot, parse_robot_spec
+from wait_support import wait_until
 
 WAIT_S = 60.0  # every wait ends as soon as its condition holds
 GOAL_MM = np.array([12.0, -4.0, 6.0])
 
 
 def _wait_for(cond, what):
-    deadline = time.monotonic() + WAIT_S
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f"not within {WAIT_S:g} s: {what}")
+    return wait_until(cond, what, WAIT_S)
 
 
 class _Commander:

@@ -2,6 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
+# The tests run side by side (pytest-xdist): no test may ask for SCHED_FIFO, or one test's real-time tracker
+# processes starve another test's simulated robot (Linux here grants real-time threads the whole CPU), whose
+# link then reports it silent. Inherited by every process a test starts. tests/runtime/test_scheduling.py
+# checks the real-time request itself, on a thread that only sleeps.
+os.environ["ECHOGUIDE_REALTIME"] = "0"
+
 
 def pytest_terminal_summary(terminalreporter):
     """Print the OpenIGTLink C++ interop counts (tests/stream/test_igtl_cpp_interop.py), also under xdist."""

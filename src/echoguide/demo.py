@@ -79,6 +79,7 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
     from echoguide.robot.servo import UltrasoundServo
     from echoguide.runtime.servo_loop import RealtimeServo
     from echoguide.runtime.simulated import simulated_devices
+    from echoguide.runtime.tracker_process import warm_up_trackers
     from echoguide.sim.rigs import servo_heart_rig, servo_tank_rig
     from echoguide.track import InstrumentModel, InstrumentTracker
     from echoguide.track.target import TargetTracker
@@ -110,7 +111,7 @@ def build_demo(*, scene: str = "beating-heart", bpm: float = 60.0, seed: int = 0
     try:
         first = devices.source.prepare()  # starts the scanner process (simulator_process)
         if not tracker_process:  # the tracker processes warm up their own copies
-            _warm_up(itrack, ttrack, first)
+            warm_up_trackers(itrack, ttrack, first)
     except BaseException:
         devices.source.close()
         raise
@@ -159,14 +160,6 @@ def kernels_cached() -> bool:
     return True
 
 
-def _warm_up(itrack, ttrack, volume) -> None:
-    """Compile / load the numba kernels before the clock starts."""
-    itrack.update(volume)
-    ttrack.update(volume)
-    itrack.reset()
-    ttrack.reset()
-
-
 def _build_tracking(source_spec: str, on_volume=None, on_state=None, tracker_process: bool = True, status=None,
                     instrument=None):
     from echoguide.instruments import load_instrument
@@ -206,6 +199,10 @@ def _build_outside_servo(source_spec: str, robot_spec: str, *, port_calibration,
         raise ValueError("--robot needs --port-calibration FILE (the robot's measured port geometry)")
     kin = load_port_calibration(port_calibration)
     host, port = parse_robot_spec(robot_spec)
+    if not tracker_process:  # compiled here, not on the first volume with the robot link open (GIL held)
+        from echoguide.track.kernels import compile_kernels
+
+        compile_kernels()
     ekg = source = None
     try:
         if ekg_spec is not None:

@@ -263,6 +263,30 @@ def _current_cpu() -> int | None:
     return cpu if cpu >= 0 else None
 
 
+def warm_up_trackers(itrack, ttrack, volume: Volume | None, updates: int = 3) -> None:
+    """Compile / load every numba kernel the trackers use before the clock starts, then reset them.
+
+    One update only reaches the search (detection) paths; the second and later reach the tracking
+    paths (a small region around the last pose, single-threaded kernels), which would otherwise
+    compile on the first tracked volume of a run, seconds late; the Radon kernels a scene may reach
+    later are compiled for every argument type first (:func:`~echoguide.track.kernels.compile_kernels`).
+    Either tracker may be ``None``; ``volume`` None (no volume before the clock starts, an outside
+    scanner): the kernels only.
+    """
+    from echoguide.track.kernels import compile_kernels
+
+    compile_kernels()
+    if volume is None:
+        return
+    for _ in range(updates):
+        pose = itrack.update(volume) if itrack is not None else None
+        if ttrack is not None:
+            ttrack.update(volume, exclude=pose)
+    for tracker in (itrack, ttrack):
+        if tracker is not None:
+            tracker.reset()
+
+
 def _serve(conn, blob: bytes, parent_pid: int) -> None:
     """The child's loop (see the module docstring)."""
     itrack = ttrack = None
@@ -270,13 +294,7 @@ def _serve(conn, blob: bytes, parent_pid: int) -> None:
     def start():
         nonlocal itrack, ttrack
         itrack, ttrack, warm_up = pickle.loads(blob)
-        if warm_up is not None:
-            pose = itrack.update(warm_up) if itrack is not None else None
-            if ttrack is not None:
-                ttrack.update(warm_up, exclude=pose)
-            for tracker in (itrack, ttrack):
-                if tracker is not None:
-                    tracker.reset()
+        warm_up_trackers(itrack, ttrack, warm_up)  # without a volume: the kernels only
         gc.collect()
         gc.freeze()  # a full collection would scan numba's objects, ~80 ms in the middle of a volume
         return ("ready", os.getpid())

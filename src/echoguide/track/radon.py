@@ -234,13 +234,22 @@ class RadonSampler:
         if self.backend == "numba":
             pooled = np.empty(((nz + 1) // 2, (ny + 1) // 2, (nx + 1) // 2), dtype=np.float32)
             kernel = _k.pool_smooth_serial if sub.size < _POOL_SERIAL_BELOW else _k.pool_smooth
-            kernel(np.ascontiguousarray(sub), pooled)
+            kernel(_readonly(np.ascontiguousarray(sub)), pooled)
         else:
             pooled = pool_smooth_numpy(sub)
         fine_from_coarse = np.array([[2.0, 0, 0, 0.5 + lo[0]], [0, 2.0, 0, 0.5 + lo[1]],
                                      [0, 0, 2.0, 0.5 + lo[2]], [0, 0, 0, 1]])
         coarse_from_us = np.linalg.inv(fine_from_coarse) @ self.ijk_from_us
         return RadonSampler(self.volume, backend=self.backend, _voxels=pooled, _ijk_from_us=coarse_from_us)
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    """``a`` as a read-only view: a whole volume (read-only) and a copied region then reach a kernel as
+    one numba type, so a tracking region does not compile a second specialisation in the middle of a run."""
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
 
 
 def line_integral(volume: Volume, center_mm, direction, length_mm: float, *, step_mm: float = 0.25,

@@ -52,3 +52,24 @@ def test_report_refuses_a_file_as_folder(tmp_path):
     with pytest.raises((ValueError, OSError)):
         write_run_report(f, {}, _traces())
     assert f.read_text() == "keep me"
+
+
+def test_the_heart_figures_from_the_traces_and_beside_the_thesis_in_the_report(tmp_path):
+    from echoguide.demo import heart_figures
+
+    t = np.arange(2000) * 0.01  # 20 s, every 10 ms (the monitor's rate)
+    target = 6.0 * np.sin(2 * np.pi * t)  # 60 bpm along the axis
+    tip = 6.0 * np.sin(2 * np.pi * (t - 0.04))  # 40 ms behind
+    err = np.abs(tip - target)
+    traces = {"t_s": t, "error_mm": err, "tip_axis_mm": tip, "target_axis_mm": target}
+    h = heart_figures(traces, bpm=60.0, settle_s=5.0)
+    settled = err[t >= 5.0]
+    assert h["tip_rms_mm"] == pytest.approx(np.sqrt(np.mean(settled ** 2)))
+    assert h["tip_max_mm"] == pytest.approx(settled.max())
+    assert h["lag_ms"] == pytest.approx(40.0, abs=1.0)
+    assert h["thesis"] == {"rms_mm": 1.5, "max_mm": 3.9, "lag_ms": 130}  # the thesis at 60 bpm, no prediction
+    assert heart_figures(traces, bpm=75.0, settle_s=5.0)["thesis"] is None  # no thesis figure at that rate
+    assert heart_figures(traces, bpm=60.0, settle_s=19.95) is None  # too short a trace
+    write_run_report(tmp_path, {"frames": 1, "heart": h}, _traces())
+    page = (tmp_path / "report.html").read_text()
+    assert "Beating heart at 60 bpm" in page and f"{h['tip_rms_mm']:.2f}" in page and "130" in page

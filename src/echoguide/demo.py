@@ -387,6 +387,8 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
     m["settle_s"] = SETTLE_S  # tip_error_*_all count from here on (registration and approach left out)
     m["frames_dropped"] = int(max(m.pop("dropped_volumes").values(), default=0))  # skipped by a tracker
     m = {k: (float(v) if isinstance(v, np.floating) else v) for k, v in m.items()}
+    if source is None and scene == "beating-heart":
+        m["heart"] = heart_figures(loop.traces(), bpm=bpm, settle_s=SETTLE_S)
     if report_dir is not None:
         from echoguide.report import write_run_report
 
@@ -400,6 +402,35 @@ def run_demo(*, scene: str = "beating-heart", source: str | None = None, host: s
                                  title="echoguide demo run")
         m["report"] = paths["html"]
     return m
+
+
+def heart_figures(traces, *, bpm: float, settle_s: float) -> dict | None:
+    """The beating heart's figures of a run, as ``echoguide experiment servo --scene heart`` reports them.
+
+    ``traces``: :meth:`RealtimeServo.traces` with a truth monitor (``t_s``,
+    ``error_mm``, ``tip_axis_mm``, ``target_axis_mm``). Returns ``bpm``,
+    ``tip_rms_mm`` and ``tip_max_mm`` (3-D tip error from ``settle_s`` on),
+    ``lag_ms`` (the tip's motion behind the target's along its axis, by
+    cross-correlation within 0.45 beat), ``window_s`` and ``thesis`` (the
+    thesis' servo figures at that rate, without prediction; None where it
+    gives none); None with too short a trace, or without a truth monitor.
+    """
+    from echoguide.experiments._output import thesis_figures
+    from echoguide.pipeline import lag_by_xcorr_s
+
+    if not all(k in traces for k in ("t_s", "error_mm", "tip_axis_mm", "target_axis_mm")):
+        return None  # no truth monitor
+    t = np.asarray(traces["t_s"], dtype=float)
+    m = t >= settle_s
+    if np.count_nonzero(m) < 20:
+        return None
+    t, err = t[m], np.asarray(traces["error_mm"], dtype=float)[m]
+    dt = float(np.median(np.diff(t)))
+    lag = lag_by_xcorr_s(np.asarray(traces["target_axis_mm"], dtype=float)[m],
+                         np.asarray(traces["tip_axis_mm"], dtype=float)[m], dt, max_lag_s=min(0.5, 0.45 * 60.0 / bpm))
+    thesis = thesis_figures("robot_servo")["by_bpm"].get(f"{bpm:g}")
+    return {"bpm": float(bpm), "tip_rms_mm": float(np.sqrt(np.mean(err ** 2))), "tip_max_mm": float(err.max()),
+            "lag_ms": 1e3 * lag, "window_s": [float(t[0]), float(t[-1])], "thesis": thesis}
 
 
 def _metrics(loop) -> dict:

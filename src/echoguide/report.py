@@ -63,6 +63,21 @@ def _flat(metrics: Mapping) -> dict:
     return m
 
 
+def _heart_table(heart) -> str:
+    """The beating heart's figures beside the thesis' (no prediction), as HTML; '' without them."""
+    if not heart:
+        return ""
+    th = heart.get("thesis") or {}
+    rows = "".join(f"<tr><td>{label}</td><td class=n>{_cell(heart.get(key), nd)}</td>"
+                   f"<td class=n>{_cell(th.get(tkey), nd)}</td><td>{unit}</td></tr>"
+                   for label, key, tkey, unit, nd in (("tip error RMS", "tip_rms_mm", "rms_mm", "mm", 2),
+                                                      ("tip error max", "tip_max_mm", "max_mm", "mm", 2),
+                                                      ("lag behind the target", "lag_ms", "lag_ms", "ms", 0)))
+    return (f"<h2>Beating heart at {_cell(heart.get('bpm'), 0)} bpm</h2>"
+            "<table><tr><th>quantity</th><th>this run</th><th>thesis (no prediction)</th><th>unit</th></tr>"
+            f"{rows}</table>")
+
+
 def _cell(v, nd: int) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "—"
@@ -174,6 +189,7 @@ def write_run_report(out_dir, metrics: Mapping, traces: Mapping, *, settings: Ma
                   f'machine that keeps up):</p><ul class=warn>{items}</ul>')
     elif "degraded" in metrics:
         health = "<p>The run kept up with real time (volume rate, tracking rate, control loop, robot watchdog).</p>"
+    heart = _heart_table(metrics.get("heart"))
     figs = "\n".join(f'<figure><img alt="{n}" src="data:image/png;base64,{b}"></figure>' for n, b in images)
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
@@ -192,6 +208,7 @@ img {{ max-width: 100%; }}
 {health}
 <table><tr><th>quantity</th><th>value</th><th>unit</th></tr>
 {rows}</table>
+{heart}
 <p>Latency is measured from a volume's acquisition (simulated scanner clock) to the moment a pose computed
 from it is available to the control loop; the imaging delay part models the scanner and its link.
 Tip error is the true robot tip against the true target plus the desired offset (the simulator's

@@ -14,13 +14,14 @@ NOISE_MM = 0.15
 
 
 def simulate(name, *, bpm, variability=0.0, premature=0.0, seed=1, duration_s=20.0, h_s=0.09, drift_mm_s=None,
-             **kwargs):
+             systole_law=None, **kwargs):
     """Run a predictor on a simulated rhythm; returns (errors, target times, settled mask, rhythm, predictor).
 
     ``drift_mm_s``: (3,) velocity of a drift added to the motion (a probe sliding relative to the robot).
+    ``systole_law``: the heart's ``(T60_s, exponent)`` (:func:`echoguide.sim.cardiac.systole_duration_s`).
     """
     rhythm = CardiacRhythm.generate(duration_s + 2.0, bpm=bpm, variability=variability,
-                                    premature_beat_rate=premature, seed=seed)
+                                    premature_beat_rate=premature, seed=seed, systole_law=systole_law)
     mitral = MitralMotion(rhythm)
     drift = np.zeros(3) if drift_mm_s is None else np.asarray(drift_mm_s, dtype=float)
 

@@ -77,6 +77,6 @@ def test_warp_follows_the_preceding_interval_like_the_simulator():
         assert p._shape(k)[0] == pytest.approx(r0 - peaks[k - 1])  # the RR before the beat
         tau = np.linspace(0.0, rr, 400, endpoint=False)
         truth = rhythm.phase(r0 + tau)
-        model = np.array([_warp(x, rr, 0.35, *p._shape(k))[0] for x in tau])
+        model = np.array([_warp(x, rr, (0.35, 0.5), *p._shape(k))[0] for x in tau])
         keep = truth < 1.0 - _HOLD_EPS
         np.testing.assert_allclose(model[keep], truth[keep], atol=1e-9)

@@ -53,7 +53,8 @@ wall, the tip is held 5 mm from the fiducial. The default controller there is
 trajectory through the robot's online-identified dynamics, the PD correcting
 the residual); the ``"none"`` predictor has no trajectory to feed forward and
 is the thesis' PD on the newest target, the baseline measured in the same
-run. Per run the identified model is reported (``identified_model``).
+run. Per run the identified model is reported (``identified_model``), and
+the EKG-aided predictor's learned systole law (``learned_systole_law``).
 ``plant`` runs a robot that is not the nominal one (mass scale, Coulomb
 friction, extra command delay), the controller not told.
 
@@ -245,6 +246,10 @@ def run_servo_case(bpm: float, *, predictor: str = "none", seed: int = 0, durati
         from echoguide.experiments.rhythm import recovery_summary
 
         metrics["rhythm"] = recovery_summary(run, rhythm.r_peaks_s, rhythm.premature, start_s=SETTLE_S)
+    law = getattr(servo.predictor, "systole_law", None)
+    if law is not None:  # the EKG-aided predictor's systole law, learned from the motion (its start: 0.35 s, 1/2)
+        metrics["learned_systole_law"] = {"T60_s": round(float(law[0]), 4), "exponent": round(float(law[1]), 3),
+                                          "changes": int(servo.predictor.n_law_changes)}
     ctl = servo.controller
     if getattr(ctl, "model", None) is not None:
         m = ctl.model

@@ -80,6 +80,15 @@ PREDICTORS = ("none", "fourier-ekf", "ekg-fourier")
 _TWO_PI = 2.0 * math.pi
 _TABLE_SIZE = 1024
 _HOLD_EPS = 0.02  # cycles before the next R-peak where an overdue beat waits
+# A beat's systole is at most this fraction of it: the warp keeps a diastole in every beat (ventricular
+# ejection ends well before the next R-peak at any rate: QT / RR stays under ~0.6 even at 180 bpm).
+_SYSTOLE_MAX_FRACTION = 0.8
+# The systole law's search (EKGAidedFourier): steps, the range of T60, and the least relative drop of the
+# fit's residual that changes the law (below it the law is not identifiable from the samples).
+_LAW_T60_STEP = 1.08
+_LAW_B_STEP = 0.25
+_LAW_T60_RANGE_S = (0.15, 0.6)
+_LAW_MIN_GAIN = 0.03
 _REFRACTORY_S = 0.15  # R-peaks closer than this to the previous one are ignored
 _RATE_RANGE_HZ = (0.5, 3.4)  # heart rates searched at start-up (30..204 bpm)
 _ACQUIRE_EVERY_S = 0.2  # start-up / re-acquisition attempts at most this often (s)
@@ -713,14 +722,17 @@ class FourierEKF(_FourierBase):
         return True
 
 
-def _systole_s(rr, systole_s_at_60bpm, rr_sys=None):
+def _systole_s(rr, law, rr_sys=None):
     """Systole (s) of a beat of ``rr`` s after an RR interval of ``rr_sys`` s (default ``rr``).
 
-    ``systole_s_at_60bpm * sqrt(rr_sys / 1 s)``, at most ``0.8 rr`` -- the rule
-    of :mod:`echoguide.sim.cardiac` (restitution: the preceding interval sets
-    the systole).
+    ``law = (T60_s, b)``: ``T60_s * (rr_sys / 1 s) ** b``, the power law of the QT/RR relation
+    (Bazett: b = 1/2, Fridericia: b = 1/3; its constants differ from one person to the next,
+    Malik et al., Heart 2002), which :class:`EKGAidedFourier` learns from the motion;
+    restitution: the preceding interval sets the systole. At most ``_SYSTOLE_MAX_FRACTION``
+    of the beat, so that every beat keeps a diastole (the warp's second segment).
     """
-    return min(systole_s_at_60bpm * math.sqrt(rr if rr_sys is None else rr_sys), 0.8 * rr)
+    t60, b = law
+    return min(t60 * (rr if rr_sys is None else rr_sys) ** b, _SYSTOLE_MAX_FRACTION * rr)
 
 
 def _pchip_slope(m_left, h_left, m_right, h_right):
@@ -748,13 +760,14 @@ def _largest_phase_gap(w):
     return float(max(np.max(np.diff(u)) if u.size > 1 else 0.0, 1.0 - u[-1] + u[0]))
 
 
-def _warp_phase(tau, rr, sigma, ts, prev_diastole_s):
+def _warp_phase(tau, rr, law, ts, prev_diastole_s):
     """Phase and d phase / d tau of the C1 warp of :func:`_warp` at ``0 <= tau < rr`` (scalars)."""
+    sigma = law[0]
     td = rr - ts
     m_sys = sigma / ts
     m_dia = (1.0 - sigma) / td
     h_prev = td if prev_diastole_s is None else prev_diastole_s
-    ts_next = min(sigma * math.sqrt(rr), 0.8 * rr)  # the next beat's systole, set by this beat's length
+    ts_next = _systole_s(rr, law)  # the next beat's systole, set by this beat's length
     d_r = _pchip_slope((1.0 - sigma) / h_prev, h_prev, m_sys, ts)
     d_s = _pchip_slope(m_sys, ts, m_dia, td)
     if tau < ts:
@@ -763,22 +776,22 @@ def _warp_phase(tau, rr, sigma, ts, prev_diastole_s):
     return _hermite(tau - ts, td, sigma, 1.0, d_s, d_e)
 
 
-def _warp(tau, rr, systole_s_at_60bpm, rr_sys=None, prev_diastole_s=None, with_rr=True):
+def _warp(tau, rr, law, rr_sys=None, prev_diastole_s=None, with_rr=True):
     """Phase within a beat at ``tau`` s after its R-peak, for a beat of ``rr`` s.
 
-    The warp of :mod:`echoguide.sim.cardiac`: the monotone cubic Hermite
-    (PCHIP) interpolant through phase 0 at the R-peak, ``sigma`` at the end
-    of systole and 1 at the next R-peak (``sigma = systole_s_at_60bpm / 1 s``,
-    so phase equals time at 60 bpm), continuously differentiable (the phase
-    rate changes smoothly, across R-peaks too). Systole lasts
-    ``systole_s_at_60bpm * sqrt(rr_sys / 1 s)`` (Bazett-like: systole barely
-    changes with the heart rate), at most ``0.8 rr`` (:func:`_systole_s`):
+    The monotone cubic Hermite (PCHIP) interpolant through phase 0 at the
+    R-peak, ``sigma`` at the end of systole and 1 at the next R-peak, for a
+    systole law ``law = (T60_s, b)`` (``sigma = T60_s / 1 s``, so phase equals
+    time at 60 bpm), continuously differentiable (the phase rate changes
+    smoothly, across R-peaks too). Systole lasts ``T60_s * (rr_sys / 1 s) ** b``
+    (systole changes far less with the heart rate than diastole), at most
+    ``_SYSTOLE_MAX_FRACTION rr`` (:func:`_systole_s`):
     ``rr_sys`` is the RR interval *before* the beat, which sets its systole
     (restitution; default ``rr``); diastole fills the rest of the beat. The
     slopes at the knots are PCHIP's, from the neighbouring segments: the
     previous beat's diastole (``prev_diastole_s`` long, from phase
     ``sigma - 1`` to 0; default: as long as this beat's) and the next beat's
-    systole (set by ``rr``). ``systole_s_at_60bpm=None``: phase linear in
+    systole (set by ``rr``). ``law=None``: phase linear in
     time, ``tau / rr``. Capped at ``1 - _HOLD_EPS`` (end-diastole) for an
     overdue beat. Returns ``(phase, d phase/d tau, d phase/d rr)``; the last
     by a central difference (0 unless ``with_rr``: :meth:`Predictor.predict`
@@ -787,17 +800,16 @@ def _warp(tau, rr, systole_s_at_60bpm, rr_sys=None, prev_diastole_s=None, with_r
     slightly (through the slope at its end).
     """
     tau = max(0.0, tau)
-    if systole_s_at_60bpm is None:
+    if law is None:
         w, w_tau, w_rr = tau / rr, 1.0 / rr, -tau / (rr * rr)
     elif tau >= rr:
         return 1.0 - _HOLD_EPS, 0.0, 0.0
     else:
-        sigma = systole_s_at_60bpm
-        w, w_tau = _warp_phase(tau, rr, sigma, _systole_s(rr, sigma, rr_sys), prev_diastole_s)
+        w, w_tau = _warp_phase(tau, rr, law, _systole_s(rr, law, rr_sys), prev_diastole_s)
         h = 1e-4 * rr
         if with_rr and tau < rr - h:
-            wp = _warp_phase(tau, rr + h, sigma, _systole_s(rr + h, sigma, rr_sys), prev_diastole_s)[0]
-            wm = _warp_phase(tau, rr - h, sigma, _systole_s(rr - h, sigma, rr_sys), prev_diastole_s)[0]
+            wp = _warp_phase(tau, rr + h, law, _systole_s(rr + h, law, rr_sys), prev_diastole_s)[0]
+            wm = _warp_phase(tau, rr - h, law, _systole_s(rr - h, law, rr_sys), prev_diastole_s)[0]
             w_rr = (wp - wm) / (2.0 * h)
         else:
             w_rr = 0.0
@@ -820,18 +832,23 @@ def _pchip_slope_array(m_left, h_left, m_right, h_right):
     return (w1 + w2) / (w1 / m_left + w2 / m_right)
 
 
-def _warp_array(tau, rr, systole_s_at_60bpm, rr_sys=None, prev_diastole_s=None):
-    """Vectorised phase of :func:`_warp` only; ``tau`` (n,), ``rr`` (g, 1), the others scalars -> (g, n)."""
+def _warp_array(tau, rr, law, rr_sys=None, prev_diastole_s=None):
+    """Vectorised phase of :func:`_warp` only.
+
+    ``tau`` (n,) and ``rr`` (g, 1) -> (g, n), the others scalars; or all of them (n,) arrays
+    (one beat per sample), where NaN in ``rr_sys`` / ``prev_diastole_s`` stands for None.
+    """
     tau = np.maximum(tau, 0.0)
-    if systole_s_at_60bpm is None:
+    if law is None:
         return np.minimum(tau / rr, 1.0 - _HOLD_EPS)
-    sigma = systole_s_at_60bpm
-    ts = np.minimum(sigma * np.sqrt(rr if rr_sys is None else rr_sys), 0.8 * rr)
+    sigma, b = law
+    rr_sys = rr if rr_sys is None else np.where(np.isnan(rr_sys), rr, rr_sys)
+    ts = np.minimum(sigma * rr_sys**b, _SYSTOLE_MAX_FRACTION * rr)
     td = rr - ts
     m_sys = sigma / ts
     m_dia = (1.0 - sigma) / td
-    h_prev = td if prev_diastole_s is None else prev_diastole_s
-    ts_next = np.minimum(sigma * np.sqrt(rr), 0.8 * rr)
+    h_prev = td if prev_diastole_s is None else np.where(np.isnan(prev_diastole_s), td, prev_diastole_s)
+    ts_next = np.minimum(sigma * rr**b, _SYSTOLE_MAX_FRACTION * rr)
     d_r = _pchip_slope_array((1.0 - sigma) / h_prev, h_prev, m_sys, ts)
     d_s = _pchip_slope_array(m_sys, ts, m_dia, td)
     d_e = _pchip_slope_array(m_dia, td, sigma / ts_next, ts_next)
@@ -850,11 +867,10 @@ class EKGAidedFourier(_FourierBase):
     The motion is modelled as a function of the time since the last R-peak
     and of the length of the beat: phase ``k + W(t - r_k; RR_k) + delta`` in
     beat ``k`` (R-peak at ``r_k``), with ``W`` the warp of :func:`_warp` and
-    the Fourier series of :class:`FourierEKF` in that phase. ``W`` is the
-    simulator's (:mod:`echoguide.sim.cardiac`): a C1 monotone cubic through
-    phase 0 at the R-peak, 0.35 at the end of systole and 1 at the next
-    R-peak, with a systole of nearly constant duration set by the RR
-    interval *before* the beat, ``RR_{k-1}`` (restitution: the duration of
+    the Fourier series of :class:`FourierEKF` in that phase. ``W`` is a C1
+    monotone cubic through phase 0 at the R-peak, ``sigma`` at the end of
+    systole and 1 at the next R-peak, with a systole ``T60 * RR_{k-1} ** b``
+    set by the RR interval *before* the beat, ``RR_{k-1}`` (restitution: the duration of
     systole follows the preceding interval, observed at the R-peak, not the
     beat's own length, which only the next R-peak decides), and a diastole
     filling the rest of the beat. So the systole of every beat is known
@@ -876,6 +892,20 @@ class EKGAidedFourier(_FourierBase):
     cut the current beat short: the simulator compresses that coupling
     beat's whole diastole into the time left, which shows only once its
     E wave comes early.
+
+    The systole law ``(T60, b)`` is learned from the motion and the EKG, not
+    assumed: the power law of the QT/RR relation, whose constants are
+    individual (Malik et al., "Relation between QT and RR intervals is highly
+    individual among healthy subjects", Heart 2002) and of the same form for
+    electromechanical systole. When the template is fitted at start-up, and
+    again every ``relearn_s`` seconds, a coordinate search over ``T60`` and
+    ``b`` (steps of 8 % and 0.25, ``b`` in [0, 1]) keeps the law whose warp
+    lets the Fourier series fit the completed beats' samples with the lowest
+    residual, by more than 3 % (below that the law is not identifiable: at a
+    steady rate only ``T60 * RR ** b`` shows, and the law stays); the template
+    is then refitted in the new phase. ``systole_s_at_60bpm`` and
+    ``systole_exponent`` are the start (the textbook 0.35 s, and Bazett's
+    1/2); ``learn_warp=False`` keeps them.
 
     Premature beats. An R-peak that comes earlier than ``premature_fraction``
     of the running median RR after the previous one is taken as premature
@@ -899,10 +929,16 @@ class EKGAidedFourier(_FourierBase):
     Parameters
     ----------
     systole_s_at_60bpm : float or None
-        Duration of systole (s) after a 1 s RR interval, scaled by
-        ``sqrt`` of the RR interval before the beat and at most 0.8 of the
-        beat (default 0.35 s, the textbook electromechanical systole); None
-        for a phase linear in the time since the R-peak.
+        Duration of systole (s) after a 1 s RR interval, the start of the
+        learned law (default 0.35 s, the textbook electromechanical
+        systole); None for a phase linear in the time since the R-peak
+        (nothing learned).
+    systole_exponent : float
+        ``b`` of the start law (default 0.5, Bazett's), in [0, 1].
+    learn_warp : bool
+        Learn the systole law from the motion (default True; see above).
+    relearn_s : float
+        Search the law again this often (s of measurements; default 5).
     r_peak_jitter_s : float
         Standard deviation (s) of the R-peak detection time (default 0.005).
     rr_noise_s : float
@@ -950,13 +986,21 @@ class EKGAidedFourier(_FourierBase):
 
     name = "ekg-fourier"
 
-    def __init__(self, *, systole_s_at_60bpm=0.35, r_peak_jitter_s=0.005, rr_noise_s=0.01,
-                 overdue_tolerance_s=0.03, premature_fraction=0.75, compensatory_pause=True, **kwargs):
+    def __init__(self, *, systole_s_at_60bpm=0.35, systole_exponent=0.5, learn_warp=True, relearn_s=5.0,
+                 r_peak_jitter_s=0.005, rr_noise_s=0.01, overdue_tolerance_s=0.03, premature_fraction=0.75,
+                 compensatory_pause=True, **kwargs):
         if systole_s_at_60bpm is not None:
             systole_s_at_60bpm = _positive(systole_s_at_60bpm, "systole_s_at_60bpm")
             if systole_s_at_60bpm >= 0.8:
                 raise ValueError(f"systole_s_at_60bpm must be < 0.8 s, got {systole_s_at_60bpm}")
         self.systole_s_at_60bpm = systole_s_at_60bpm
+        self.systole_exponent = float(systole_exponent)
+        if not 0.0 <= self.systole_exponent <= 1.0:
+            raise ValueError(f"systole_exponent must be in [0, 1], got {systole_exponent}")
+        if not isinstance(learn_warp, bool):
+            raise TypeError(f"learn_warp must be a bool, got {type(learn_warp).__name__}")
+        self.learn_warp = learn_warp
+        self.relearn_s = _positive(relearn_s, "relearn_s")
         self.r_peak_jitter_s = _positive(r_peak_jitter_s, "r_peak_jitter_s")
         self.rr_noise_s = _positive(rr_noise_s, "rr_noise_s", allow_zero=True)
         self.overdue_tolerance_s = _positive(overdue_tolerance_s, "overdue_tolerance_s", allow_zero=True)
@@ -985,6 +1029,14 @@ class EKGAidedFourier(_FourierBase):
         self._r_beat = math.nan  # its R-peak time
         self._provisional = False  # template fitted with the first observed beat's guessed systole
         self._t_refit = math.inf
+        self._law = None if self.systole_s_at_60bpm is None else (self.systole_s_at_60bpm, self.systole_exponent)
+        self._t_relearn = math.inf
+        self.n_law_changes = 0
+
+    @property
+    def systole_law(self):
+        """The systole law in use, ``(T60_s, b)``: systole ``T60_s * (RR before / 1 s) ** b`` (None: linear phase)."""
+        return self._law
 
     # ---- R-peaks
 
@@ -1019,10 +1071,10 @@ class EKGAidedFourier(_FourierBase):
         """Warp shape ``(rr_sys, prev_diastole_s)`` of the beat of an R-peak ``rr_before`` s after the last."""
         if not math.isfinite(rr_before):
             return (None, None)
-        if self.systole_s_at_60bpm is None:
+        if self._law is None:
             return (rr_before, None)
         prev_rr_sys = self._shapes[-1][0] if self._shapes else None
-        return (rr_before, rr_before - _systole_s(rr_before, self.systole_s_at_60bpm, prev_rr_sys))
+        return (rr_before, rr_before - _systole_s(rr_before, self._law, prev_rr_sys))
 
     def _prior(self, k):
         """RR prior and its sd of the beat R-peak ``k`` (global index) starts."""
@@ -1088,7 +1140,7 @@ class EKGAidedFourier(_FourierBase):
         y = np.array([p[1] for p in pts])
         rr_now = float(ekf.x[1])
         cand = np.concatenate(([rr_now], self._rr * _RR_GRID))[:, None]
-        theta = _warp_array(tau, cand, self.systole_s_at_60bpm, *self._beat_shape)
+        theta = _warp_array(tau, cand, self._law, *self._beat_shape)
         theta[0] += float(ekf.x[0])
         model = _design(self._beat + theta, self.n_harmonics) @ ekf.coef.T  # (g, n, 3)
         r2 = np.sum((model - y) ** 2, axis=2) / self.measurement_noise_mm**2
@@ -1107,7 +1159,7 @@ class EKGAidedFourier(_FourierBase):
 
     def _theta_jac(self):
         ekf = self._ekf
-        w, _, w_rr = _warp(ekf.t - self._r_beat, float(ekf.x[1]), self.systole_s_at_60bpm, *self._beat_shape)
+        w, _, w_rr = _warp(ekf.t - self._r_beat, float(ekf.x[1]), self._law, *self._beat_shape)
         theta = w + float(ekf.x[0])
         if theta >= 1.0 - _HOLD_EPS:
             return self._beat + 1.0 - _HOLD_EPS, 0.0, 0.0
@@ -1115,6 +1167,7 @@ class EKGAidedFourier(_FourierBase):
 
     def _before_correct(self):
         self._refit()
+        self._relearn()
         self._check_beat_length()
 
     def _irregular(self):
@@ -1154,7 +1207,7 @@ class EKGAidedFourier(_FourierBase):
         j = np.searchsorted(peaks, t, side="right") - 1
         rr = np.append(np.diff(peaks), self._priors[-1][0])
         shapes = list(self._shapes)  # the RR before each beat sets its systole
-        sys60 = self.systole_s_at_60bpm
+        sys60 = self._law
         last = len(peaks) - 1
         if sys60 is None:
             keep = j < last
@@ -1178,9 +1231,91 @@ class EKGAidedFourier(_FourierBase):
             return None
         return coef, cov, t, j, rr
 
+    # ---- learning the systole law
+
+    def _completed_beats(self):
+        """The buffered samples of completed beats whose preceding RR was observed, for the law search.
+
+        Returns ``(tau, rr, rr_before, rr_before_prev, y, beat)`` (n,) arrays (NaN: not observed;
+        ``y`` (n, 3), ``beat`` the global beat index), or None with too few samples.
+        """
+        if len(self._peaks) < 3:
+            return None
+        peaks = np.array(self._peaks)
+        t = np.array([p[0] for p in self._buf])
+        y = np.array([p[1] for p in self._buf])
+        j = np.searchsorted(peaks, t, side="right") - 1
+        rb = np.array([np.nan if sh[0] is None else sh[0] for sh in self._shapes])
+        rbp = np.concatenate(([np.nan], rb[:-1]))
+        keep = (j >= 0) & (j < len(peaks) - 1)
+        keep[keep] &= np.isfinite(rb[j[keep]])
+        if np.count_nonzero(keep) < 3 * (1 + 2 * self.n_harmonics):
+            return None
+        t, y, j = t[keep], y[keep], j[keep]
+        first = self._n_peaks - len(self._peaks)
+        return t - peaks[j], np.diff(peaks)[j], rb[j], rbp[j], y, first + j
+
+    def _law_rms(self, law, tau, rr, rb, rbp, y, beat):
+        """Residual RMS (mm) of the template's Bayesian LS fit to the samples, in the warp of ``law``."""
+        t60, b = law
+        prev_dia = rb - np.minimum(t60 * np.where(np.isnan(rbp), rb, rbp) ** b, _SYSTOLE_MAX_FRACTION * rb)
+        w = _warp_array(tau, rr, law, rb, prev_dia)
+        return _ls_fit(beat + w, y, self.n_harmonics, self.measurement_noise_mm)[1]
+
+    def _learn_law(self, max_steps) -> bool:
+        """Coordinate search of the systole law (see the class docstring); True where it changed."""
+        if not self.learn_warp or self._law is None:
+            return False
+        data = self._completed_beats()
+        if data is None:
+            return False
+        best, best_rms = self._law, self._law_rms(self._law, *data)
+        for _ in range(max_steps):
+            t60, b = best
+            cands = [(t60 / _LAW_T60_STEP, b), (t60 * _LAW_T60_STEP, b), (t60, b - _LAW_B_STEP), (t60, b + _LAW_B_STEP)]
+            cands = [(t, e) for t, e in cands if _LAW_T60_RANGE_S[0] <= t <= _LAW_T60_RANGE_S[1] and 0.0 <= e <= 1.0]
+            rms = [self._law_rms(c, *data) for c in cands]
+            i = int(np.argmin(rms))
+            if rms[i] >= (1.0 - _LAW_MIN_GAIN) * best_rms:
+                break
+            best, best_rms = cands[i], rms[i]
+        if best == self._law:
+            return False
+        self._law = best
+        rbs = [sh[0] for sh in self._shapes]
+        self._shapes = deque(maxlen=self._shapes.maxlen)
+        for rb in rbs:  # the previous diastole of each beat follows the law too
+            self._shapes.append(self._shape_after(math.nan if rb is None else rb))
+        j = self._beat - (self._n_peaks - len(self._peaks))
+        if 0 <= j < len(self._shapes):
+            self._beat_shape = self._shapes[j]
+        self.n_law_changes += 1
+        return True
+
+    def _relearn(self):
+        """Every ``relearn_s``: search the law again; refit the template in its phase where it changed."""
+        ekf = self._ekf
+        if ekf.t < self._t_relearn:
+            return
+        self._t_relearn = ekf.t + self.relearn_s
+        if not self._learn_law(max_steps=2):
+            return
+        fit = self._template_fit(strict=True)
+        if fit is None:
+            return
+        coef, cov = fit[0], fit[1]
+        ekf.x[0] = 0.0  # the beat's phase offset was relative to the old warp
+        ekf.x[2:] = coef.reshape(-1)
+        ekf.P[2:, :] = 0.0
+        ekf.P[:, 2:] = 0.0
+        for d in range(3):
+            sl = slice(2 + d * ekf.p, 2 + (d + 1) * ekf.p)
+            ekf.P[sl, sl] = cov
+
     def _acquire(self) -> bool:
         if len(self._peaks) < 2 or not math.isfinite(self._rr):
             return False
+        self._learn_law(max_steps=8)
         fit = self._template_fit(strict=True)
         self._provisional = fit is None
         if fit is None:
@@ -1197,6 +1332,7 @@ class EKGAidedFourier(_FourierBase):
         self._beat = first + jl
         self._r_beat = float(self._peaks[jl])
         self._t_refit = float(t[-1]) + _ACQUIRE_EVERY_S
+        self._t_relearn = float(t[-1]) + self.relearn_s
         return True
 
     def _refit(self):
@@ -1220,7 +1356,7 @@ class EKGAidedFourier(_FourierBase):
     # ---- prediction
 
     def _phase_at(self, t_s, now_s):
-        sys60 = self.systole_s_at_60bpm
+        sys60 = self._law
         k_new = self._n_peaks - 1
         if k_new > self._tab_beat and t_s >= self._peaks[-1]:
             # an R-peak newer than the EKF's beat: phase-lock to it now

@@ -63,4 +63,7 @@ def test_heart_servo_feedforward_follows_the_annulus_far_better_than_the_thesis_
     # identified from the robot's own response, not read from the plant: the nominal 0.228 kg within 10 %
     assert all(ff["identified_model"]["valid"])
     assert ff["identified_model"]["mass_kg"] == pytest.approx([0.228] * 3, rel=0.10)
+    # the systole law is reported; at this steady rate it cannot be told apart, and stays at its start
+    assert ff["learned_systole_law"] == {"T60_s": 0.35, "exponent": 0.5, "changes": 0}
+    assert "learned_systole_law" not in base
     assert (tmp_path / "heart" / "heart_servo.png").stat().st_size > 1000

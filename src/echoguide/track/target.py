@@ -128,7 +128,10 @@ class TargetModel:
         fraction of their medians over the last 25 found poses (an X's echo changes slowly;
         when it leaves, or something hides it, the best match nearby scores far lower).
     min_string_extent_mm : a detected string's ridge (see ``max_string_extent_mm``) must be at
-        least this long (mm); tracking does not ask for it.
+        least this long (mm); tracking does not ask for it. Default: 3/4 of ``string_length_mm``
+        (a string's echo is its length widened by the PSF, so a whole string shows at least its
+        length: detection asks for most of each string, and waits for an X that something hides
+        more of; a short streak of tissue crossing another is not a string).
     calibration : {"measured", "thesis"}
         ``"measured"`` (default): the strings' echo widths are measured on the X
         (:class:`StringEcho`: a string is a line scatterer, so its echo *is* the imaging
@@ -166,7 +169,7 @@ class TargetModel:
     detect_candidates: int = 20
     partner_step_deg: float = 10.0
     roi_radius_mm: float = 15.0
-    min_string_extent_mm: float = 8.0
+    min_string_extent_mm: float | None = None  # None: 0.75 * string_length_mm (see above)
     min_x_score: float = 20.0
     track_min_contrast: float = 12.0
     track_min_x_score: float = 10.0
@@ -191,6 +194,11 @@ class TargetModel:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v}")
+        if self.min_string_extent_mm is None:
+            object.__setattr__(self, "min_string_extent_mm", 0.75 * float(self.string_length_mm))
+        v = float(self.min_string_extent_mm)
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"min_string_extent_mm must be >= 0, got {self.min_string_extent_mm}")
         if not 0.0 <= self.track_relative < 1.0:
             raise ValueError(f"track_relative must be in [0, 1), got {self.track_relative}")
         if not 0.0 <= self.prediction_gain <= 1.0:

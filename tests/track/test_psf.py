@@ -95,3 +95,16 @@ def test_along_projects_the_ellipsoid():
     assert s.along(np.array([0.0, 0.0, 1.0])) == pytest.approx(0.5)
     d = np.array([1.0, 1.0, 1.0]) / math.sqrt(3.0)
     assert s.along(d) == pytest.approx(math.sqrt((1.0 + 4.0 + 0.25) / 3.0))
+
+
+def test_speckle_past_the_last_whole_block_is_found():
+    """Texture only in the remainder past the corner tiling's last whole block along z (a tissue slab at the
+    bottom of a water-filled field): the tiling from the far end finds it, with the same sigmas."""
+    grey = _log_compressed(_envelope(5))
+    blk_z = int(round(10.0 / SPACING_XYZ[2]))  # the estimator's 10 mm blocks: 40 voxels along z
+    assert SHAPE_ZYX[0] % blk_z > 0
+    slab = grey.copy()
+    slab[: (SHAPE_ZYX[0] // blk_z) * blk_z] = 0  # water above: below the display's floor
+    est = estimate_psf(slab, SPACING_XYZ)
+    assert est is not None
+    np.testing.assert_allclose(est.sigma_xyz_mm, EXPECTED, rtol=REL_TOL)

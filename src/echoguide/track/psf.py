@@ -103,20 +103,40 @@ def estimate_psf(voxels: np.ndarray, spacing_mm, *, imaged: np.ndarray | None = 
     nb = [m // b_ for m, b_ in zip(t.shape, blk)]
     if min(nb) < 1:
         return None
-    crop = tuple(slice(0, n_ * b_) for n_, b_ in zip(nb, blk))
-    t, w = t[crop], w[crop]
+    # Whole blocks tiled from the volume's corner never look at the remainder past the last whole block
+    # of each axis, which can hold all the speckle there is (a tissue slab 8 mm thick at the bottom of a
+    # water-filled field). Where that tiling finds too little texture, the tiling from the far end of
+    # every axis is added (elsewhere the estimate stays the corner tiling's).
+    near = tuple(slice(0, n_ * b_) for n_, b_ in zip(nb, blk))
+    far = tuple(slice(m - n_ * b_, m) for m, n_, b_ in zip(t.shape, nb, blk))
+    rho = _block_correlations(t[near], w[near], blk, nb)
+    if len(rho) < 3 and far != near:
+        rho = np.concatenate([rho, _block_correlations(t[far], w[far], blk, nb)])
+    if len(rho) < 3:
+        return None
+    sigmas = []
+    for axis, s in enumerate((sx, sy, sz)):
+        half = np.array([_half_lag(r) for r in rho[:, axis]])
+        sigma = float(np.median(half)) * s / math.sqrt(2.0 * math.log(2.0))
+        sigmas.append(math.sqrt(sigma ** 2 + s ** 2 / 6.0))
+    return SpeckleSize(tuple(sigmas), n)
 
+
+def _block_correlations(t: np.ndarray, w: np.ndarray, blk, nb) -> np.ndarray:
+    """Autocorrelation coefficients of the detrended texture ``t`` per textured block of one tiling.
+
+    ``t``, ``w``: (nz, ny, nx) texture and textured-voxel weight, cropped to whole blocks ``blk``
+    (voxels per block along z, y, x; ``nb`` blocks). Returns (blocks, 3, lags + 1) along x, y, z for the
+    blocks at least a quarter textured (possibly none).
+    """
     def block_sums(x):
         return x.reshape(nb[0], blk[0], nb[1], blk[1], nb[2], blk[2]).sum(axis=(1, 3, 5)).ravel()
 
     good = block_sums(w) >= 0.25 * blk[0] * blk[1] * blk[2]
     p0 = block_sums(t * t)
     good &= p0 > 0
-    if good.sum() < 3:
-        return None
-    sigmas = []
-    for axis, s in ((2, sx), (1, sy), (0, sz)):
-        rho = [np.ones(int(good.sum()))]
+    out = np.ones((int(good.sum()), 3, _MAX_LAG + 1))
+    for a, axis in enumerate((2, 1, 0)):
         for lag in range(1, _MAX_LAG + 1):
             shifted = np.zeros_like(t)
             dst = [slice(None)] * 3
@@ -124,9 +144,5 @@ def estimate_psf(voxels: np.ndarray, spacing_mm, *, imaged: np.ndarray | None = 
             dst[axis] = slice(0, -lag)
             src[axis] = slice(lag, None)
             shifted[tuple(dst)] = t[tuple(src)]
-            rho.append(block_sums(t * shifted)[good] / p0[good])
-        rho = np.stack(rho, axis=1)  # (blocks, lags)
-        half = np.array([_half_lag(r) for r in rho])
-        sigma = float(np.median(half)) * s / math.sqrt(2.0 * math.log(2.0))
-        sigmas.append(math.sqrt(sigma ** 2 + s ** 2 / 6.0))
-    return SpeckleSize(tuple(sigmas), n)
+            out[:, a, lag] = block_sums(t * shifted)[good] / p0[good]
+    return out

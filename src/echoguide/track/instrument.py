@@ -745,7 +745,11 @@ class InstrumentTracker:
         # height above the volume's median (invariant to gain, dynamic range and grey-level scale), and
         # by at least min_ridge_fraction of what an ideal shaft shows through the fitted PSF and range.
         # (while tracking, continuity is evidence too: tissue beside a followed shaft makes it less of a ridge)
-        need = max(m.min_ridge_ratio, 0.0 if local else m.min_ridge_fraction * float(m.template_ridge[best]))
+        # The ideal shaft's ridge is taken with its side lines where the measurement put them (``side``, from
+        # the PSF measured from the speckle), not where the template's own PSF would: nearer side lines see more
+        # of the shaft's blur, for the ideal shaft as for the real one.
+        ideal = ridge_ratio(m.radius_mm, su, sw, dr, _lobe, side)
+        need = max(m.min_ridge_ratio, 0.0 if local else m.min_ridge_fraction * ideal)
         if contrast < need * (value - bg.median) or (m.min_contrast is not None and contrast < m.min_contrast):
             return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f} < {need:.2f}")
         tip_source, roll, found = "extent", None, None
@@ -807,8 +811,9 @@ class InstrumentTracker:
         length = float(np.clip(end_s - tip_s, 15.0, m.segment_length_mm))
         centre = surface_tip + 0.5 * length * d
         us_from_instr = geometry.frame_from_axis(tip, axis_d, roll if roll is not None else 0.0)
-        logger.debug("pose: ridge ratio %.2f (ideal %.2f), ncc %.2f, psf %s", contrast / max(value - bg.median, 1e-9),
-                     m.template_ridge[best], score, m.template_params[best])
+        logger.debug("pose: ridge ratio %.2f (ideal %.2f), ncc %.2f, psf %s, visible %.1f mm, bloom %.1f mm, handle gap "
+                     "%.1f mm", contrast / max(value - bg.median, 1e-9), ideal, score, m.template_params[best],
+                     end_s - tip_s, bloom, handle_gap)
         kw = {"tip_mm": tip, "direction": axis_d, "roll_rad": roll, "us_from_instr": us_from_instr,
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
         return contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr)

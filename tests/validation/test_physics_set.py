@@ -230,20 +230,20 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session): 0.69 of the 29 instrument volumes (box 0.64, pyramidal 1.0; was 0.621 before the markers read from the surface profile); 9 missed: anchor_A_phi20/30 and anchor_B_phi50, rods crossing or beside a wall, rod_A_phi10/30/50; the thesis gate finds 0')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17): 0.793 of the 29 instrument volumes (box 0.80, pyramidal 0.75; was 0.69 before the far speckle tiling, the ideal ridge at the measured side offset and the bloom per end); 6 missed: anchor_B_phi30 (handle gap 6-8 mm) and anchor_B_phi50 (handle gap ~11 mm, markers not identified), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_A_phi50 (handle gap 7.5 mm: its echo ends where the receive aperture no longer reaches, ~5-7 mm inside the box), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83); the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session): 2 false poses (was 4): empty_B_1 (a streak inside the slab) and xtarget_A_0 (an X string blurred to ~22 mm that nearly reaches the field edge); empty_A_4 (a line along the beam) and empty_B_3 (a leaflet cut by the box edge) are now rejected')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17): 2 false poses: xtarget_A_0 (an X string blurred to ~21 mm that nearly reaches the field edge; no speckle in view to measure the PSF, so no bloom comes off) and xtarget_A_4 (a string taken for the anchor driver, its profile peaks for markers); empty_B_1 (a streak inside the slab) is rejected since its PSF is measured (far speckle tiling); empty_A_4 (a line along the beam) and empty_B_3 (a leaflet cut by the box edge) as before')
 def test_no_pose_on_volumes_without_an_instrument(results):
     false = [r.name for r in results if not r.has_instrument and r.instrument_found]
     assert false == []
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-18 (third session): angle RMS 3.90 deg, max 9.46 deg (pyr_rod_B_phi40), centreline offset max 2.86 mm, over the 20 volumes found (was 3.78 / 9.46 / 2.86 over 18 at the session's start: the anchors now found add theirs; their raised, brighter markers tilt the fit toward the probe at the tip end); speckle of the coating and the diverging wave's curved PSF at 4-5 mm lateral resolution")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (physics17): angle RMS 2.80 deg, max 5.65 deg (pyr_anchor_A_phi30), centreline offset max 2.34 mm, over the 23 volumes found (was 3.90 / 9.46 / 2.86 over 20: a measured PSF where the slab lies past the last whole speckle block, and through a wide PSF the candidate that saw the longest stretch of the shaft); speckle of the coating and the diverging wave's curved PSF at 4-5 mm lateral resolution")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0
@@ -251,7 +251,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session): tip RMS 1.65 mm (max 2.87) on the marker volumes found, markers found on 6 of the 12 marker volumes (was 2.15 mm, 1 of 12), roll RMS 20.5 deg')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17): tip RMS 1.44 mm (max 1.91) on the marker volumes found, markers found on 4 of the 12 marker volumes (was 1.65 mm, 6 of 12: with a PSF now measured, the markers of anchor_A_phi60 are no longer identified and anchor_B_phi30 and pyr_anchor_B_phi20 are missed; those of anchor_B_phi20_crossed now are), roll RMS 17.8 deg')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
@@ -288,19 +288,19 @@ def test_x_target(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-18: 4 of 5 X volumes: on xtarget_A_0 the instrument "
-                   "tracker takes an X string for the shaft (a false instrument pose), and the target tracker "
-                   "excludes it; with the true instrument excluded all 5 are found (test_x_target_with_the_true_instrument)")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (physics17): 3 of 5 X volumes: on xtarget_A_0 and "
+                   "xtarget_A_4 the instrument tracker takes an X string for the shaft (a false instrument pose), and "
+                   "the target tracker excludes it; with the true instrument excluded all 5 are found "
+                   "(test_x_target_with_the_true_instrument)")
 def test_x_target_is_detected(summary):
     assert summary["target_detected_fraction"] >= 0.95
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-18: 1 target on the 32 volumes without an X, where the "
-                   "instrument tracker misses the anchor driver (anchor_A_phi30_roll045_beside: a helix band "
-                   "across its shaft; the thesis calibration takes its tip on anchor_A_phi20_roll090 instead); "
-                   "none with the true instrument excluded (test_x_target_with_the_true_instrument)")
 def test_no_target_without_an_x(summary):
+    """No X target on the 32 volumes without one (the public path: the instrument tracker's pose excluded).
+    Measured 2026-12-18: 1 (anchor_A_phi30_roll045_beside, where the instrument tracker missed the anchor
+    driver); 0 since the instrument tracker finds it (2026-12-25)."""
     assert summary["target_false_poses"] == 0
 
 
@@ -415,7 +415,7 @@ def _display_variants(lv):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-18 (third session) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range; anchor_B_phi20_roll330_crossed at 1.3 x spacing now holds); up to 9.0 deg and 5.3 mm apart (pyr_rod_B_phi40, 20 % narrower range)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 4.6 deg (anchor_B_phi20_roll330_crossed at -6 dB) and 4.4 mm (the same at +6 dB) apart (was 9.0 deg / 5.3 mm, pyr_rod_B_phi40)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

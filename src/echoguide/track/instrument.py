@@ -49,6 +49,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -110,7 +111,8 @@ class InstrumentModel:
         wide: the axis direction comes from a weighted fit through the shaft's whole ribbon rather than
         from the ridge centres of its cross-sections (``InstrumentTracker._ribbon_direction``), and the
         blur's bloom past the tip (``InstrumentTracker._bloom_mm``) is taken off the visible extent: off
-        the tip found without markers, and off the length a detection needs. None: never.
+        the tip found without markers, and off the length a detection needs; of the candidates on one
+        shaft, the one with the longest visible extent gives the pose (``_longest_on_the_line``). None: never.
     min_contrast : optional absolute floor on that difference, in the volume's grey levels
         (None: no absolute floor).
     template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and
@@ -391,6 +393,30 @@ class _Psf:
 _SHARP_PSF = _Psf(0.5, 0.9, 25.0)  # the thesis template's
 
 
+class _Candidate(NamedTuple):
+    """A candidate that passed the gates (``InstrumentTracker._evaluate``).
+
+    ``score``: ridge contrast x NCC; ``line``, ``length_mm``: the next frame's search segment (on the
+    leading surface from the tip); ``pose_kw``: the pose's fields; ``psf``: the gate's fitted PSF;
+    ``deblurred_mm``: the visible shaft's length less the bloom at its ends; ``surface_tip_mm``,
+    ``visible_mm``: where the visible leading surface starts and how long it is; ``ribbon_mm``: the
+    ribbon half width the axis fit looked at; ``wide``: the measured PSF is wide across the shaft;
+    ``sigma_along_mm``: the measured PSF's sigma along it (0 unmeasured).
+    """
+
+    score: float
+    line: Line
+    length_mm: float
+    pose_kw: dict
+    psf: _Psf
+    deblurred_mm: float
+    surface_tip_mm: np.ndarray
+    visible_mm: float
+    ribbon_mm: float
+    wide: bool
+    sigma_along_mm: float
+
+
 class InstrumentTracker:
     """Track an instrument from volume to volume.
 
@@ -621,6 +647,7 @@ class InstrumentTracker:
     def _best_pose(self, sampler, bg, candidates, t_s, status, prev, ncc_threshold=None,
                    min_length_mm=None, require_markers: bool = False, local: bool = False) -> InstrumentPose:
         best = None
+        accepted = []
         self._rejected = []
         # Second pass, only when the first finds nothing and the model has markers: a visible shaft that
         # ends short of the field's edge (its far part faded) is accepted with its markers identified.
@@ -632,7 +659,9 @@ class InstrumentTracker:
                                         self.model.ncc_threshold if ncc_threshold is None else ncc_threshold,
                                         self.model.min_visible_length_mm if min_length_mm is None else min_length_mm,
                                         t_s, require_markers, local)
-                    if ev is not None and (best is None or ev[0] > best[0]):
+                    if ev is not None:
+                        accepted.append(ev)
+                    if ev is not None and (best is None or ev.score > best.score):
                         best = ev
             finally:
                 self._gap_with_markers = False
@@ -640,7 +669,8 @@ class InstrumentTracker:
                 break
         if best is None:
             return InstrumentPose("lost", float(t_s))
-        _, line, length, pose_kw, psf = best
+        best = _longest_on_the_line(best, accepted)
+        line, length, pose_kw, psf = best.line, best.length_mm, best.pose_kw, best.psf
         self._line = line
         self._line_length_mm = length
         self._psf = psf
@@ -653,7 +683,7 @@ class InstrumentTracker:
     def _evaluate(self, sampler: RadonSampler, bg: _Background, line: Line, prev: InstrumentPose | None,
                   ncc_threshold: float, min_length_mm: float, t_s: float, require_markers: bool = False,
                   local: bool = False):
-        """Gate a candidate and turn it into pose fields; None if rejected.
+        """Gate a candidate and turn it into a :class:`_Candidate` (its pose fields and more); None if rejected.
 
         ``local``: the candidate comes from the search around the previous segment (tracking), so
         the markers may be matched with the previous frame's tip and roll as priors (pairs, fainter
@@ -669,6 +699,7 @@ class InstrumentTracker:
         psf = self._candidate_psf(sampler, c, d, local)
         r = m.radius_mm
         ribbon, side = psf.ribbon_half_width_mm(r), psf.side_offset_mm(r)
+        ribbon_mm = ribbon  # (``ribbon`` names the refit below)
         ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
         if ext is None or ext[1] - ext[0] < min_length_mm:
             # The search's segment may be a degree or two off a shaft that is only partly in view
@@ -813,12 +844,13 @@ class InstrumentTracker:
         length = float(np.clip(end_s - tip_s, 15.0, m.segment_length_mm))
         centre = surface_tip + 0.5 * length * d
         us_from_instr = geometry.frame_from_axis(tip, axis_d, roll if roll is not None else 0.0)
-        logger.debug("pose: ridge ratio %.2f (ideal %.2f), ncc %.2f, psf %s, visible %.1f mm, bloom %.1f mm, handle gap "
-                     "%.1f mm", contrast / max(value - bg.median, 1e-9), ideal, score, m.template_params[best],
-                     end_s - tip_s, bloom, handle_gap)
+        logger.debug("pose: ridge ratio %.2f (ideal %.2f), ncc %.2f, psf %s, visible %.1f mm, bloom %.1f mm, "
+                     "handle gap %.1f mm", contrast / max(value - bg.median, 1e-9), ideal, score,
+                     m.template_params[best], end_s - tip_s, bloom, handle_gap)
         kw = {"tip_mm": tip, "direction": axis_d, "roll_rad": roll, "us_from_instr": us_from_instr,
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
-        return contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr)
+        return _Candidate(contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr), float(deblurred),
+                          surface_tip, float(end_s - tip_s), ribbon_mm, self._wide(w), self._speckle_along(d))
 
     def _bloom_mm(self, w, d, range_db: float, drop_grey: float) -> float:
         """How far past an end a shaft's echo stays visible through a wide PSF (mm; 0 for a sharp one).
@@ -943,6 +975,11 @@ class InstrumentTracker:
         _, k = self._cross_section_ncc(sampler, c, d, u, w, allowed=self._allowed_templates(u, w))
         su, sw, dr, _ = m.template_params[k]
         return _Psf(su, sw, dr)
+
+    def _speckle_along(self, d) -> float:
+        """The PSF's sigma (mm) along ``d`` measured from the volume's speckle (0 where unmeasured)."""
+        speckle = None if self._speckle is None else self._speckle[1]
+        return 0.0 if speckle is None else speckle.along(d)
 
     def _wide(self, w) -> bool:
         """Whether the PSF measured from the volume's speckle is wide across the shaft (``wide_psf_mm``)."""
@@ -1132,6 +1169,43 @@ class InstrumentTracker:
         frac = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1.0), -0.5, 0.5), 0.0)
         peak_mm = offset0 + (pk + frac) * px  # sub-pixel (parabolic) marker positions
         return mk.assign_markers(peak_mm, score[peaks], **kw)
+
+
+def _longest_on_the_line(best: _Candidate, accepted: list[_Candidate]) -> _Candidate:
+    """The accepted candidate that saw the most of the best one's shaft.
+
+    The visible extent is the instrument's, not the search's: a walk along the shaft that starts on its
+    far part can be stopped by a dark gap (between marker bands, a stretch at grazing incidence) that a
+    walk started nearer the tip bridges, and a shorter stretch is often the brighter ridge but fixes the
+    axis less well (a line fitted over a length L is good to ~L^-1.5 in angle). A longer candidate whose
+    visible shaft holds the best one's (its segment's ends and middle within the longer one's ribbon: the
+    radius and the measured PSF's lateral blur, :meth:`_Psf.ribbon_half_width_mm`, and along its visible
+    extent) is the same shaft seen better. Of those whose deblurred visible extent is within one PSF sigma
+    along the shaft of the longest (extents closer than that are the same to the measurement), the best
+    score gives the pose; never one without markers in place of one whose markers were identified (they
+    are the instrument's own signature, and fix its tip). Only through a wide PSF
+    (``InstrumentModel.wide_psf_mm``): through a sharp one every candidate's fit settles on the same axis
+    to a fraction of a degree, and the best score stands.
+    """
+    if not best.wide:
+        return best
+    ends = np.array([[-0.5], [0.0], [0.5]]) * best.length_mm
+    pts = best.line.center_mm[None] + ends * best.line.direction[None]
+
+    def holds(ev: _Candidate) -> bool:
+        d = ev.line.direction
+        v = pts - ev.surface_tip_mm[None]
+        along = v @ d
+        off = v - along[:, None] * d[None]
+        return bool(np.all(np.sqrt((off * off).sum(axis=1)) <= ev.ribbon_mm)
+                    and np.all((along >= -ev.ribbon_mm) & (along <= ev.visible_mm + ev.ribbon_mm)))
+
+    marked = best.pose_kw["tip_source"] == "markers"
+    same = [ev for ev in accepted
+            if ev is best or (ev.deblurred_mm > best.deblurred_mm and holds(ev)
+                              and (ev.pose_kw["tip_source"] == "markers" or not marked))]
+    longest = max(ev.deblurred_mm for ev in same)
+    return max((ev for ev in same if ev.deblurred_mm >= longest - best.sigma_along_mm), key=lambda ev: ev.score)
 
 
 def _extent_walk_python(ridge, q, inside, q_thr: float, c0: int, sign: int, gap: int, bridge: int, resume: int):

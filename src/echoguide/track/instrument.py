@@ -49,6 +49,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -110,7 +111,8 @@ class InstrumentModel:
         wide: the axis direction comes from a weighted fit through the shaft's whole ribbon rather than
         from the ridge centres of its cross-sections (``InstrumentTracker._ribbon_direction``), and the
         blur's bloom past the tip (``InstrumentTracker._bloom_mm``) is taken off the visible extent: off
-        the tip found without markers, and off the length a detection needs. None: never.
+        the tip found without markers, and off the length a detection needs; of the candidates on one
+        shaft, the one with the longest visible extent gives the pose (``_longest_on_the_line``). None: never.
     min_contrast : optional absolute floor on that difference, in the volume's grey levels
         (None: no absolute floor).
     template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and
@@ -391,6 +393,30 @@ class _Psf:
 _SHARP_PSF = _Psf(0.5, 0.9, 25.0)  # the thesis template's
 
 
+class _Candidate(NamedTuple):
+    """A candidate that passed the gates (``InstrumentTracker._evaluate``).
+
+    ``score``: ridge contrast x NCC; ``line``, ``length_mm``: the next frame's search segment (on the
+    leading surface from the tip); ``pose_kw``: the pose's fields; ``psf``: the gate's fitted PSF;
+    ``deblurred_mm``: the visible shaft's length less the bloom at its ends; ``surface_tip_mm``,
+    ``visible_mm``: where the visible leading surface starts and how long it is; ``ribbon_mm``: the
+    ribbon half width the axis fit looked at; ``wide``: the measured PSF is wide across the shaft;
+    ``sigma_along_mm``: the measured PSF's sigma along it (0 unmeasured).
+    """
+
+    score: float
+    line: Line
+    length_mm: float
+    pose_kw: dict
+    psf: _Psf
+    deblurred_mm: float
+    surface_tip_mm: np.ndarray
+    visible_mm: float
+    ribbon_mm: float
+    wide: bool
+    sigma_along_mm: float
+
+
 class InstrumentTracker:
     """Track an instrument from volume to volume.
 
@@ -621,6 +647,7 @@ class InstrumentTracker:
     def _best_pose(self, sampler, bg, candidates, t_s, status, prev, ncc_threshold=None,
                    min_length_mm=None, require_markers: bool = False, local: bool = False) -> InstrumentPose:
         best = None
+        accepted = []
         self._rejected = []
         # Second pass, only when the first finds nothing and the model has markers: a visible shaft that
         # ends short of the field's edge (its far part faded) is accepted with its markers identified.
@@ -632,7 +659,9 @@ class InstrumentTracker:
                                         self.model.ncc_threshold if ncc_threshold is None else ncc_threshold,
                                         self.model.min_visible_length_mm if min_length_mm is None else min_length_mm,
                                         t_s, require_markers, local)
-                    if ev is not None and (best is None or ev[0] > best[0]):
+                    if ev is not None:
+                        accepted.append(ev)
+                    if ev is not None and (best is None or ev.score > best.score):
                         best = ev
             finally:
                 self._gap_with_markers = False
@@ -640,7 +669,8 @@ class InstrumentTracker:
                 break
         if best is None:
             return InstrumentPose("lost", float(t_s))
-        _, line, length, pose_kw, psf = best
+        best = _longest_on_the_line(best, accepted)
+        line, length, pose_kw, psf = best.line, best.length_mm, best.pose_kw, best.psf
         self._line = line
         self._line_length_mm = length
         self._psf = psf
@@ -653,7 +683,7 @@ class InstrumentTracker:
     def _evaluate(self, sampler: RadonSampler, bg: _Background, line: Line, prev: InstrumentPose | None,
                   ncc_threshold: float, min_length_mm: float, t_s: float, require_markers: bool = False,
                   local: bool = False):
-        """Gate a candidate and turn it into pose fields; None if rejected.
+        """Gate a candidate and turn it into a :class:`_Candidate` (its pose fields and more); None if rejected.
 
         ``local``: the candidate comes from the search around the previous segment (tracking), so
         the markers may be matched with the previous frame's tip and roll as priors (pairs, fainter
@@ -669,6 +699,7 @@ class InstrumentTracker:
         psf = self._candidate_psf(sampler, c, d, local)
         r = m.radius_mm
         ribbon, side = psf.ribbon_half_width_mm(r), psf.side_offset_mm(r)
+        ribbon_mm = ribbon  # (``ribbon`` names the refit below)
         ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
         if ext is None or ext[1] - ext[0] < min_length_mm:
             # The search's segment may be a degree or two off a shaft that is only partly in view
@@ -681,7 +712,7 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
             if ext is None:
                 return self._reject("extent")
-        tip_s, end_s, d, firm_s, handle_gap = ext
+        tip_s, end_s, d, firm_s, handle_gap, drops = ext
         if end_s - tip_s < min_length_mm:
             return self._reject("short")  # too short for a shaft entering the field (e.g. a target string)
         # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
@@ -706,7 +737,7 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
             if ext is None:
                 return self._reject(f"extent after {name}")
-            tip_s, end_s, d, firm_s, handle_gap = ext
+            tip_s, end_s, d, firm_s, handle_gap, drops = ext
             if end_s - tip_s < min_length_mm:
                 return self._reject(f"short after {name}")
         surface_tip = c + tip_s * d
@@ -745,7 +776,11 @@ class InstrumentTracker:
         # height above the volume's median (invariant to gain, dynamic range and grey-level scale), and
         # by at least min_ridge_fraction of what an ideal shaft shows through the fitted PSF and range.
         # (while tracking, continuity is evidence too: tissue beside a followed shaft makes it less of a ridge)
-        need = max(m.min_ridge_ratio, 0.0 if local else m.min_ridge_fraction * float(m.template_ridge[best]))
+        # The ideal shaft's ridge is taken with its side lines where the measurement put them (``side``, from
+        # the PSF measured from the speckle), not where the template's own PSF would: nearer side lines see more
+        # of the shaft's blur, for the ideal shaft as for the real one.
+        ideal = ridge_ratio(m.radius_mm, su, sw, dr, _lobe, side)
+        need = max(m.min_ridge_ratio, 0.0 if local else m.min_ridge_fraction * ideal)
         if contrast < need * (value - bg.median) or (m.min_contrast is not None and contrast < m.min_contrast):
             return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f} < {need:.2f}")
         tip_source, roll, found = "extent", None, None
@@ -762,6 +797,7 @@ class InstrumentTracker:
                 if flip is not None and (fit_m is None or flip.scores.sum() > fit_m.scores.sum()):
                     fit_m, d, surface_tip, u_tip = flip, -d, far_tip, toward_probe(fov, far_tip, -d)
                     c, tip_s, end_s, firm_s = far_tip, 0.0, end_s - tip_s, 0.0
+                    drops = drops[::-1]
                     u, w = cross_section_frame(fov, surface_tip + 0.5 * length * d, d)
             if fit_m is not None:
                 surface_tip = surface_tip + fit_m.tip_offset_mm * d
@@ -777,11 +813,12 @@ class InstrumentTracker:
             return self._reject("no markers")
         if handle_gap > m.max_handle_gap_mm and tip_source != "markers":
             return self._reject(f"handle gap {handle_gap:.1f} mm without markers")
-        bloom = self._bloom_mm(w, d, dr)
+        bloom = self._bloom_mm(w, d, dr, drops[0])
         if tip_source == "extent":
             surface_tip = surface_tip + bloom * d  # the visible echo blooms past the tip
-        # a visible end short of the field's edge blooms too: it is an end, not the shaft leaving the field
-        deblurred = end_s - tip_s - bloom * (2.0 if handle_gap > 0.5 else 1.0)
+        # the far end blooms too where its echo fades inside the field (an end, not the shaft cut by the
+        # field's edge: there the echo is still at the shaft's level, and the bloom comes out ~0)
+        deblurred = end_s - tip_s - bloom - self._bloom_mm(w, d, dr, drops[1])
         if (tip_source != "markers" or not local) and deblurred < m.min_visible_length_mm:
             # A shaft shorter than a detection accepts (the tracking minimum lets one leaving the field
             # be followed) must show its markers: a line that runs off a short visible shaft into
@@ -807,25 +844,30 @@ class InstrumentTracker:
         length = float(np.clip(end_s - tip_s, 15.0, m.segment_length_mm))
         centre = surface_tip + 0.5 * length * d
         us_from_instr = geometry.frame_from_axis(tip, axis_d, roll if roll is not None else 0.0)
-        logger.debug("pose: ridge ratio %.2f (ideal %.2f), ncc %.2f, psf %s", contrast / max(value - bg.median, 1e-9),
-                     m.template_ridge[best], score, m.template_params[best])
+        logger.debug("pose: ridge ratio %.2f (ideal %.2f), ncc %.2f, psf %s, visible %.1f mm, bloom %.1f mm, "
+                     "handle gap %.1f mm", contrast / max(value - bg.median, 1e-9), ideal, score,
+                     m.template_params[best], end_s - tip_s, bloom, handle_gap)
         kw = {"tip_mm": tip, "direction": axis_d, "roll_rad": roll, "us_from_instr": us_from_instr,
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
-        return contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr)
+        return _Candidate(contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr), float(deblurred),
+                          surface_tip, float(end_s - tip_s), ribbon_mm, self._wide(w), self._speckle_along(d))
 
-    def _bloom_mm(self, w, d, range_db: float) -> float:
-        """How far past its tip a shaft's echo stays visible through a wide PSF (mm; 0 for a sharp one).
+    def _bloom_mm(self, w, d, range_db: float, drop_grey: float) -> float:
+        """How far past an end a shaft's echo stays visible through a wide PSF (mm; 0 for a sharp one).
 
-        The extent ends about halfway down the display's range (its ridge test is at 0.4 of the shaft's
-        level): a step blurred by a Gaussian of sigma ``s`` along the shaft falls to ``10^(-DR / 40)`` of its
-        amplitude ``sqrt(2) s erfcinv(2 * 10^(-DR / 40))`` past the edge (DR from the gate's best template).
+        The visible extent ends where the line's echo has fallen ``drop_grey`` grey levels below the
+        shaft's, i.e. ``drop_grey / 255 * DR`` dB on a display linear in dB over ``DR`` (from the gate's best
+        template): a step blurred by a Gaussian of sigma ``s`` along the shaft falls to an amplitude ratio
+        ``a = 10^(-dB / 20)`` at ``sqrt(2) s erfcinv(2 a)`` past the edge; 0 where ``a >= 1/2`` (an end still
+        bright is cut there, by the field's edge or tissue, not blurred).
         """
         from scipy.special import erfcinv
 
         if not self._wide(w):  # w: across the shaft, perpendicular to the beam
             return 0.0
         speckle = self._speckle[1]
-        return float(math.sqrt(2.0) * speckle.along(d) * erfcinv(2.0 * 10 ** (-range_db / 40.0)))
+        a = 10 ** (-float(np.clip(drop_grey, 0.0, 255.0)) / 255.0 * range_db / 20.0)
+        return float(math.sqrt(2.0) * speckle.along(d) * max(float(erfcinv(2.0 * a)), 0.0))
 
     def _ribbon_direction(self, sampler, c, d, tip_s: float, end_s: float) -> np.ndarray | None:
         """The shaft's direction from a weighted fit through its whole bright ribbon, where the PSF is wide.
@@ -934,6 +976,11 @@ class InstrumentTracker:
         su, sw, dr, _ = m.template_params[k]
         return _Psf(su, sw, dr)
 
+    def _speckle_along(self, d) -> float:
+        """The PSF's sigma (mm) along ``d`` measured from the volume's speckle (0 where unmeasured)."""
+        speckle = None if self._speckle is None else self._speckle[1]
+        return 0.0 if speckle is None else speckle.along(d)
+
     def _wide(self, w) -> bool:
         """Whether the PSF measured from the volume's speckle is wide across the shaft (``wide_psf_mm``)."""
         speckle = None if self._speckle is None else self._speckle[1]
@@ -941,11 +988,12 @@ class InstrumentTracker:
                     and speckle.along(w) >= self.model.wide_psf_mm)
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False, side_mm: float | None = None):
-        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap):
+        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap, drops):
         offsets from ``center`` along the returned direction, oriented tip -> handle; the firm tip
         is where the ridge from the centre was first interrupted (the tip end is less sure beyond
-        it); the handle gap (mm) is how far the visible echo ends before the field's edge. None if the
-        line is not a ridge there."""
+        it); the handle gap (mm) is how far the visible echo ends before the field's edge; drops: how far
+        (grey levels) the line's echo has fallen below the shaft's level at the tip and at the far end
+        (:meth:`_bloom_mm`). None if the line is not a ridge there."""
         nz, ny, nx = sampler.voxels.shape
         reach = sampler.half_diagonal_mm
         step = 0.25
@@ -1013,10 +1061,13 @@ class InstrumentTracker:
             # shaft's far part can fade below the display's floor before the field's edge (its echo falls
             # with the incidence angle)
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
+        # How far the line's echo has fallen below the shaft's level where the visible shaft ends (grey
+        # levels; ~0 where it ends still bright: cut by the field's edge, not blooming past an end).
+        drop_lo, drop_hi = max(q_level - float(q[lo]), 0.0), max(q_level - float(q[hi]), 0.0)
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         if handle_plus:
-            return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm
-        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm
+            return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm, (drop_lo, drop_hi)
+        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm, (drop_hi, drop_lo)
 
     def _markers(self, sampler, surface_tip, d, u, prev, t_s: float, firm_mm: float = 0.0,
                  local: bool = False, visible_mm: float = 0.0) -> mk.MarkerFit | None:
@@ -1118,6 +1169,43 @@ class InstrumentTracker:
         frac = np.where(den < 0, np.clip(0.5 * (fm - fp) / np.where(den < 0, den, -1.0), -0.5, 0.5), 0.0)
         peak_mm = offset0 + (pk + frac) * px  # sub-pixel (parabolic) marker positions
         return mk.assign_markers(peak_mm, score[peaks], **kw)
+
+
+def _longest_on_the_line(best: _Candidate, accepted: list[_Candidate]) -> _Candidate:
+    """The accepted candidate that saw the most of the best one's shaft.
+
+    The visible extent is the instrument's, not the search's: a walk along the shaft that starts on its
+    far part can be stopped by a dark gap (between marker bands, a stretch at grazing incidence) that a
+    walk started nearer the tip bridges, and a shorter stretch is often the brighter ridge but fixes the
+    axis less well (a line fitted over a length L is good to ~L^-1.5 in angle). A longer candidate whose
+    visible shaft holds the best one's (its segment's ends and middle within the longer one's ribbon: the
+    radius and the measured PSF's lateral blur, :meth:`_Psf.ribbon_half_width_mm`, and along its visible
+    extent) is the same shaft seen better. Of those whose deblurred visible extent is within one PSF sigma
+    along the shaft of the longest (extents closer than that are the same to the measurement), the best
+    score gives the pose; never one without markers in place of one whose markers were identified (they
+    are the instrument's own signature, and fix its tip). Only through a wide PSF
+    (``InstrumentModel.wide_psf_mm``): through a sharp one every candidate's fit settles on the same axis
+    to a fraction of a degree, and the best score stands.
+    """
+    if not best.wide:
+        return best
+    ends = np.array([[-0.5], [0.0], [0.5]]) * best.length_mm
+    pts = best.line.center_mm[None] + ends * best.line.direction[None]
+
+    def holds(ev: _Candidate) -> bool:
+        d = ev.line.direction
+        v = pts - ev.surface_tip_mm[None]
+        along = v @ d
+        off = v - along[:, None] * d[None]
+        return bool(np.all(np.sqrt((off * off).sum(axis=1)) <= ev.ribbon_mm)
+                    and np.all((along >= -ev.ribbon_mm) & (along <= ev.visible_mm + ev.ribbon_mm)))
+
+    marked = best.pose_kw["tip_source"] == "markers"
+    same = [ev for ev in accepted
+            if ev is best or (ev.deblurred_mm > best.deblurred_mm and holds(ev)
+                              and (ev.pose_kw["tip_source"] == "markers" or not marked))]
+    longest = max(ev.deblurred_mm for ev in same)
+    return max((ev for ev in same if ev.deblurred_mm >= longest - best.sigma_along_mm), key=lambda ev: ev.score)
 
 
 def _extent_walk_python(ridge, q, inside, q_thr: float, c0: int, sign: int, gap: int, bridge: int, resume: int):

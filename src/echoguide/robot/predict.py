@@ -1303,14 +1303,8 @@ class EKGAidedFourier(_FourierBase):
         fit = self._template_fit(strict=True)
         if fit is None:
             return
-        coef, cov = fit[0], fit[1]
         ekf.x[0] = 0.0  # the beat's phase offset was relative to the old warp
-        ekf.x[2:] = coef.reshape(-1)
-        ekf.P[2:, :] = 0.0
-        ekf.P[:, 2:] = 0.0
-        for d in range(3):
-            sl = slice(2 + d * ekf.p, 2 + (d + 1) * ekf.p)
-            ekf.P[sl, sl] = cov
+        self._replace_template(fit[0], fit[1])
 
     def _acquire(self) -> bool:
         if len(self._peaks) < 2 or not math.isfinite(self._rr):
@@ -1344,14 +1338,19 @@ class EKGAidedFourier(_FourierBase):
         fit = self._template_fit(strict=True)
         if fit is None:
             return
-        coef, cov = fit[0], fit[1]
+        self._replace_template(fit[0], fit[1])
+        self._provisional = False
+
+    def _replace_template(self, coef, cov):
+        """Put a template fit (``coef`` (3, p), per-axis covariance ``cov`` (p, p)) into the EKF's state,
+        uncorrelated with its phase and RR."""
+        ekf = self._ekf
         ekf.x[2:] = coef.reshape(-1)
         ekf.P[2:, :] = 0.0
         ekf.P[:, 2:] = 0.0
         for d in range(3):
             sl = slice(2 + d * ekf.p, 2 + (d + 1) * ekf.p)
             ekf.P[sl, sl] = cov
-        self._provisional = False
 
     # ---- prediction
 

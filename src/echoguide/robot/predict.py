@@ -1207,19 +1207,19 @@ class EKGAidedFourier(_FourierBase):
         j = np.searchsorted(peaks, t, side="right") - 1
         rr = np.append(np.diff(peaks), self._priors[-1][0])
         shapes = list(self._shapes)  # the RR before each beat sets its systole
-        sys60 = self._law
+        law = self._law
         last = len(peaks) - 1
-        if sys60 is None:
+        if law is None:
             keep = j < last
         else:
-            keep = (j < last) | (t - peaks[last] < _systole_s(rr[last], sys60, shapes[last][0]))
+            keep = (j < last) | (t - peaks[last] < _systole_s(rr[last], law, shapes[last][0]))
             if strict:
                 keep &= np.array([sh[0] is not None for sh in shapes])[j]
         t, y, j = t[keep], y[keep], j[keep]
         p = 1 + 2 * self.n_harmonics
         if len(t) < 1.5 * p:
             return None
-        w = np.array([_warp(ti - peaks[ji], rr[ji], sys60, *shapes[ji], with_rr=False)[0]
+        w = np.array([_warp(ti - peaks[ji], rr[ji], law, *shapes[ji], with_rr=False)[0]
                       for ti, ji in zip(t, j)])
         if _largest_phase_gap(w) > 1.0 / 8.0:
             return None
@@ -1355,7 +1355,7 @@ class EKGAidedFourier(_FourierBase):
     # ---- prediction
 
     def _phase_at(self, t_s, now_s):
-        sys60 = self._law
+        law = self._law
         k_new = self._n_peaks - 1
         if k_new > self._tab_beat and t_s >= self._peaks[-1]:
             # an R-peak newer than the EKF's beat: phase-lock to it now
@@ -1366,7 +1366,7 @@ class EKGAidedFourier(_FourierBase):
             shape = self._tab_shape
         tau = t_s - r
         if tau < rr:
-            w, w_tau, _ = _warp(tau, rr, sys60, *shape, with_rr=False)
+            w, w_tau, _ = _warp(tau, rr, law, *shape, with_rr=False)
             theta = w + delta
             if theta >= 1.0 - _HOLD_EPS:
                 return k + 1.0 - _HOLD_EPS, 0.0
@@ -1376,8 +1376,8 @@ class EKGAidedFourier(_FourierBase):
         now = t_s - self.assumed_horizon_s if now_s is None else now_s
         if now <= r_expected + self.overdue_tolerance_s:
             # anticipate the contraction; its systole follows this beat's (expected) length
-            prev_dia = None if sys60 is None else rr - _systole_s(rr, sys60, shape[0])
-            w, w_tau, _ = _warp(t_s - r_expected, self._rr, sys60, rr, prev_dia, with_rr=False)
+            prev_dia = None if law is None else rr - _systole_s(rr, law, shape[0])
+            w, w_tau, _ = _warp(t_s - r_expected, self._rr, law, rr, prev_dia, with_rr=False)
             return k + 1.0 + w, w_tau
         return k + 1.0 - _HOLD_EPS, 0.0  # overdue: wait at end-diastole
 

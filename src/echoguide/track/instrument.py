@@ -699,7 +699,6 @@ class InstrumentTracker:
         psf = self._candidate_psf(sampler, c, d, local)
         r = m.radius_mm
         ribbon, side = psf.ribbon_half_width_mm(r), psf.side_offset_mm(r)
-        ribbon_mm = ribbon  # (``ribbon`` names the refit below)
         ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
         if ext is None or ext[1] - ext[0] < min_length_mm:
             # The search's segment may be a degree or two off a shaft that is only partly in view
@@ -723,12 +722,12 @@ class InstrumentTracker:
         fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0), half_width_mm=ribbon,
                              leading_peak=0.7,
                              **({"iterations": 4, "tol_deg": 0.3} if prev is not None else {"iterations": 2}))
-        def ribbon(c_, d_, t_, e_):
+        def ribbon_refit(c_, d_, t_, e_):
             # through a wide PSF, the direction of the whole ribbon, pivoting at the visible shaft's middle
             turned = self._ribbon_direction(sampler, c_, d_, t_, e_)
             return None if turned is None else (c_ + 0.5 * (t_ + min(e_, t_ + 60.0)) * d_, turned)
 
-        refits = [] if fit is None else [("fit", lambda *_: (fit.center_mm, fit.direction)), ("ribbon fit", ribbon)]
+        refits = [] if fit is None else [("fit", lambda *_: (fit.center_mm, fit.direction)), ("ribbon fit", ribbon_refit)]
         for name, refit in refits:
             new = refit(c, d, tip_s, end_s)
             if new is None:
@@ -779,7 +778,8 @@ class InstrumentTracker:
         # The ideal shaft's ridge is taken with its side lines where the measurement put them (``side``, from
         # the PSF measured from the speckle), not where the template's own PSF would: nearer side lines see more
         # of the shaft's blur, for the ideal shaft as for the real one.
-        ideal = ridge_ratio(m.radius_mm, su, sw, dr, _lobe, side)
+        # (not while tracking, which asks only min_ridge_ratio: the ~60 us would be on every update's candidates)
+        ideal = math.nan if local else ridge_ratio(m.radius_mm, su, sw, dr, _lobe, side)
         need = max(m.min_ridge_ratio, 0.0 if local else m.min_ridge_fraction * ideal)
         if contrast < need * (value - bg.median) or (m.min_contrast is not None and contrast < m.min_contrast):
             return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f} < {need:.2f}")
@@ -850,7 +850,7 @@ class InstrumentTracker:
         kw = {"tip_mm": tip, "direction": axis_d, "roll_rad": roll, "us_from_instr": us_from_instr,
               "axis_score": float(contrast), "ncc": float(score), "markers": found, "tip_source": tip_source}
         return _Candidate(contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr), float(deblurred),
-                          surface_tip, float(end_s - tip_s), ribbon_mm, self._wide(w), self._speckle_along(d))
+                          surface_tip, float(end_s - tip_s), ribbon, self._wide(w), self._speckle_along(d))
 
     def _bloom_mm(self, w, d, range_db: float, drop_grey: float) -> float:
         """How far past an end a shaft's echo stays visible through a wide PSF (mm; 0 for a sharp one).

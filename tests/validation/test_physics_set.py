@@ -243,7 +243,7 @@ def test_no_pose_on_volumes_without_an_instrument(results):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (physics17): angle RMS 2.80 deg, max 5.65 deg (pyr_anchor_A_phi30), centreline offset max 2.34 mm, over the 23 volumes found (was 3.90 / 9.46 / 2.86 over 20: a measured PSF where the slab lies past the last whole speckle block, and through a wide PSF the candidate that saw the longest stretch of the shaft); speckle of the coating and the diverging wave's curved PSF at 4-5 mm lateral resolution")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25: angle RMS 2.50 deg, max 5.26 deg (pyr_anchor_A_phi30), centreline offset max 1.49 mm, over the 23 volumes found (was 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo of each cross-section instead of the leading peak, and 3.90 / 9.46 / 2.86 before physics17); the coating's speckle and the diverging wave's depth-dependent PSF tails, at 4-5 mm lateral resolution")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0
@@ -251,7 +251,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17): tip RMS 1.44 mm (max 1.91) on the marker volumes found, markers found on 4 of the 12 marker volumes (was 1.65 mm, 6 of 12: with a PSF now measured, the markers of anchor_A_phi60 are no longer identified and anchor_B_phi30 and pyr_anchor_B_phi20 are missed; those of anchor_B_phi20_crossed now are), roll RMS 17.8 deg')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25: tip RMS 1.27 mm (max 1.83) on the marker volumes found (1.44 mm before the pose was measured on the brightest echo), markers identified on 4 of the 12 marker volumes, roll RMS 17.8 deg; the tip comes from the visible extent where the markers are not identified')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
@@ -415,7 +415,7 @@ def _display_variants(lv):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 4.6 deg (anchor_B_phi20_roll330_crossed at -6 dB) and 4.4 mm (the same at +6 dB) apart (was 9.0 deg / 5.3 mm, pyr_rod_B_phi40)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 3.4 deg (pyr_rod_B_phi40 at -6 dB) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (was 4.6 deg / 4.4 mm before the brightest-echo pose, 9.0 deg / 5.3 mm before physics17)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

@@ -719,7 +719,8 @@ class InstrumentTracker:
         # search started from last frame's accurate axis; a shaft that moved far needs up to four).
         # On each cross-section the ridge is the leading surface: the strong peak nearest the probe, not
         # a metal shaft's reverberation a chord length deeper (or tissue below it).
-        fit = fit_ridge_line(sampler, c, d, tip_s + 1.5, min(end_s, tip_s + 60.0), half_width_mm=ribbon,
+        fit_from, fit_to = tip_s + 1.5, min(end_s, tip_s + 60.0)
+        fit = fit_ridge_line(sampler, c, d, fit_from, fit_to, half_width_mm=ribbon,
                              leading_peak=0.7,
                              **({"iterations": 4, "tol_deg": 0.3} if prev is not None else {"iterations": 2}))
         def ribbon_refit(c_, d_, t_, e_):
@@ -833,6 +834,27 @@ class InstrumentTracker:
             if (prev_s < 1.5) if local else (abs(prev_s) > m.max_tip_jump_mm):
                 surface_tip = surface_tip + prev_s * d
                 tip_source = "previous"
+        if fit is not None and not local:
+            # The gates above saw the leading-peak line (robust to a metal shaft's reverberation or tissue
+            # below the shaft pulling the fit away). A detection's pose is measured on the brightest echo of
+            # each cross-section instead, within the fit's +-1.4 mm window about that line (two passes): the
+            # primary reflection of the rim facing the beam. The leading peak is biased toward the probe
+            # where the PSF's tails bloom above a bright surface, the more so the deeper the shaft lies (a
+            # fixed aperture's PSF widens with depth), which tilts a shaft that crosses depths. Measured
+            # (2026-12-25): physics set angle RMS 2.80 -> 2.49 deg, centreline offset max 2.34 -> 1.49 mm;
+            # `experiment tank` tape steel 0.24 -> 0.20 deg mean error, anchor driver 0.41 -> 0.40 deg RMS.
+            # Only the pose moves: which candidates pass is unchanged. Not while tracking: the second ribbon
+            # fit there cost 0.6 ms median and 3 ms p90 per update (bench/track_step.py), and a tracked
+            # shaft's fit starts from the previous pose's line.
+            bright = fit_ridge_line(sampler, fit.center_mm, fit.direction, fit_from, fit_to, half_width_mm=ribbon,
+                                    iterations=2)
+            if bright is not None:
+                c_b, d_b = bright.center_mm, bright.direction
+                turned = ribbon_refit(c_b, d_b, fit_from - 1.5, fit_to)
+                c_b, d_b = (c_b, d_b) if turned is None else turned
+                d_b = d_b if float(d_b @ d) > 0 else -d_b
+                surface_tip = c_b + float((surface_tip - c_b) @ d_b) * d_b
+                d = d_b
         # The axis lies one radius from the leading surface, away from the probe along the beam at each
         # point (the surface seen is the part of the rim facing the beam): move both ends of the visible
         # surface line (up to one segment) and join them.

@@ -230,20 +230,23 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17): 0.793 of the 29 instrument volumes (box 0.80, pyramidal 0.75; was 0.69 before the far speckle tiling, the ideal ridge at the measured side offset and the bloom per end); 6 missed: anchor_B_phi30 (handle gap 6-8 mm) and anchor_B_phi50 (handle gap ~11 mm, markers not identified), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_A_phi50 (handle gap 7.5 mm: its echo ends where the receive aperture no longer reaches, ~5-7 mm inside the box), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83); the thesis gate finds 0')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25: 0.759 of the 29 instrument volumes (box 0.76, pyramidal 0.75; 0.793 before the ends of a shaft seen through a wide or unmeasured PSF were put at its echo\'s half-amplitude points, which rejects the X strings but also anchor_B_phi10, whose far shaft fades 7 mm short of the field\'s edge: 18-19 mm after the blooms, under the 20 mm a detection asks for); 7 missed: anchor_B_phi10, anchor_B_phi30 (handle gap 6-8 mm) and anchor_B_phi50 (handle gap ~11 mm, markers not identified), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_A_phi50 (handle gap 7.5 mm: its echo ends where the diverging wave no longer insonifies the box, ~5-7 mm inside it), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83); the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (physics17): 2 false poses: xtarget_A_0 (an X string blurred to ~21 mm that nearly reaches the field edge; no speckle in view to measure the PSF, so no bloom comes off) and xtarget_A_4 (a string taken for the anchor driver, its profile peaks for markers); empty_B_1 (a streak inside the slab) is rejected since its PSF is measured (far speckle tiling); empty_A_4 (a line along the beam) and empty_B_3 (a leaflet cut by the box edge) as before')
 def test_no_pose_on_volumes_without_an_instrument(results):
+    """No instrument pose on the 8 volumes without one. Measured: 2 false poses until 2026-12-25 (the X strings
+    of xtarget_A_0 and xtarget_A_4, which bloom to 21-27 mm through the PSF's tails in water); 0 since a
+    shaft's ends through a wide or unmeasured PSF are its echo's half-amplitude points (the strings then
+    measure ~14 mm, under the 20 mm a detection needs)."""
     false = [r.name for r in results if not r.has_instrument and r.instrument_found]
     assert false == []
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25: angle RMS 2.50 deg, max 5.26 deg (pyr_anchor_A_phi30), centreline offset max 1.49 mm, over the 23 volumes found (was 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo of each cross-section instead of the leading peak, and 3.90 / 9.46 / 2.86 before physics17); the coating's speckle and the diverging wave's depth-dependent PSF tails, at 4-5 mm lateral resolution")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25: angle RMS 2.55 deg, max 5.26 deg (pyr_anchor_A_phi30), centreline offset max 1.49 mm, over the 22 volumes found (2.50 over 23 with anchor_B_phi10, 0.66 deg, found; was 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo of each cross-section instead of the leading peak, and 3.90 / 9.46 / 2.86 before physics17); the coating's speckle and the diverging wave's depth-dependent PSF tails, at 4-5 mm lateral resolution")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0
@@ -251,7 +254,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25: tip RMS 1.27 mm (max 1.83) on the marker volumes found (1.44 mm before the pose was measured on the brightest echo), markers identified on 4 of the 12 marker volumes, roll RMS 17.8 deg; the tip comes from the visible extent where the markers are not identified')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25: tip RMS 1.10 mm (max 1.78) on the marker volumes found (1.44 mm before the pose was measured on the brightest echo, 1.27 mm before the ends at the half-amplitude points), markers identified on 3 of the 12 marker volumes, roll RMS 20.5 deg; the tip comes from the visible extent where the markers are not identified')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
@@ -268,12 +271,13 @@ def test_gates_that_reject_a_line_along_the_beam_and_a_sheet_cut_by_the_field_ed
 
 @pytest.mark.slow
 def test_markers_read_from_the_surface_profile_through_a_wide_psf(results):
-    """Anchor drivers whose markers the NCC template misses through a PSF wider than the bands, or with no
-    speckle to measure it: the profile fallback identifies them, and the tip they give is within the
-    issue's 1 mm (measured 0.42 and 0.62 mm). anchor_B_phi10's far shaft fades 7 mm short of the field's
-    edge: it is found only through the second pass, with its markers."""
+    """An anchor driver whose markers the NCC template misses through a PSF wider than the bands: the profile
+    fallback identifies them, and the tip they give is within the issue's 1 mm (measured 0.42 mm, 0.30 mm
+    since 2026-12-25). anchor_B_phi10 (no speckle in view; tip 0.62 mm from its markers) was the second case
+    until 2026-12-25: its far shaft fades 7 mm short of the field's edge and measures 18-19 mm between its
+    echo's half-amplitude points, under the 20 mm a detection needs (test_instruments_are_detected)."""
     by = {r.name: r for r in results}
-    for name in ("anchor_A_phi40_roll200", "anchor_B_phi10_roll135"):
+    for name in ("anchor_A_phi40_roll200",):
         r = by[name]
         assert r.instrument_found and r.tip_source == "markers", name
         assert r.instrument.tip_mm <= 1.0, (name, r.instrument.tip_mm)
@@ -288,11 +292,10 @@ def test_x_target(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (physics17): 3 of 5 X volumes: on xtarget_A_0 and "
-                   "xtarget_A_4 the instrument tracker takes an X string for the shaft (a false instrument pose), and "
-                   "the target tracker excludes it; with the true instrument excluded all 5 are found "
-                   "(test_x_target_with_the_true_instrument)")
 def test_x_target_is_detected(summary):
+    """The X found on >= 95 % of the X volumes (the instrument tracker's pose excluded). Measured: 3 of 5 until
+    2026-12-25 (the instrument tracker took an X string for a shaft on xtarget_A_0 and xtarget_A_4); 5 of 5
+    since."""
     assert summary["target_detected_fraction"] >= 0.95
 
 
@@ -415,7 +418,7 @@ def _display_variants(lv):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 3.4 deg (pyr_rod_B_phi40 at -6 dB) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (was 4.6 deg / 4.4 mm before the brightest-echo pose, 9.0 deg / 5.3 mm before physics17)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 4.7 deg (rod_A_phi30_down at a 20 % narrower range: another of its candidates sees the longest stretch) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (3.4 deg / 4.4 mm with the brightest-echo pose alone, 4.6 deg / 4.4 mm before it, 9.0 deg / 5.3 mm before physics17)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

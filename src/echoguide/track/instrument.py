@@ -110,7 +110,7 @@ class InstrumentModel:
     wide_psf_mm : where the measured lateral PSF sigma across the shaft exceeds this (mm), the PSF is
         wide: the axis direction comes from a weighted fit through the shaft's whole ribbon rather than
         from the ridge centres of its cross-sections (``InstrumentTracker._ribbon_direction``), and the
-        blur's bloom past the tip (``InstrumentTracker._bloom_mm``) is taken off the visible extent: off
+        blur's bloom past the ends (``InstrumentTracker._half_amplitude_blooms``) is taken off the visible extent: off
         the tip found without markers, and off the length a detection needs; of the candidates on one
         shaft, the one with the longest visible extent gives the pose (``_longest_on_the_line``). None: never.
     min_contrast : optional absolute floor on that difference, in the volume's grey levels
@@ -711,7 +711,7 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
             if ext is None:
                 return self._reject("extent")
-        tip_s, end_s, d, firm_s, handle_gap, drops = ext
+        tip_s, end_s, d, firm_s, handle_gap = ext
         if end_s - tip_s < min_length_mm:
             return self._reject("short")  # too short for a shaft entering the field (e.g. a target string)
         # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
@@ -737,7 +737,7 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
             if ext is None:
                 return self._reject(f"extent after {name}")
-            tip_s, end_s, d, firm_s, handle_gap, drops = ext
+            tip_s, end_s, d, firm_s, handle_gap = ext
             if end_s - tip_s < min_length_mm:
                 return self._reject(f"short after {name}")
         surface_tip = c + tip_s * d
@@ -798,7 +798,6 @@ class InstrumentTracker:
                 if flip is not None and (fit_m is None or flip.scores.sum() > fit_m.scores.sum()):
                     fit_m, d, surface_tip, u_tip = flip, -d, far_tip, toward_probe(fov, far_tip, -d)
                     c, tip_s, end_s, firm_s = far_tip, 0.0, end_s - tip_s, 0.0
-                    drops = drops[::-1]
                     u, w = cross_section_frame(fov, surface_tip + 0.5 * length * d, d)
             if fit_m is not None:
                 surface_tip = surface_tip + fit_m.tip_offset_mm * d
@@ -814,12 +813,18 @@ class InstrumentTracker:
             return self._reject("no markers")
         if handle_gap > m.max_handle_gap_mm and tip_source != "markers":
             return self._reject(f"handle gap {handle_gap:.1f} mm without markers")
-        bloom = self._bloom_mm(w, d, dr, drops[0])
+        # Through a wide PSF, or one that could not be measured (no speckle in view), the visible echo blooms
+        # past the shaft's ends; through a sharp one the visible extent is the shaft's.
+        speckle = None if self._speckle is None else self._speckle[1]
+        if speckle is None or self._wide(w):
+            bloom, bloom_far = self._half_amplitude_blooms(sampler, c, d, tip_s, end_s, dr)
+        else:
+            bloom, bloom_far = 0.0, 0.0
         if tip_source == "extent":
             surface_tip = surface_tip + bloom * d  # the visible echo blooms past the tip
         # the far end blooms too where its echo fades inside the field (an end, not the shaft cut by the
         # field's edge: there the echo is still at the shaft's level, and the bloom comes out ~0)
-        deblurred = end_s - tip_s - bloom - self._bloom_mm(w, d, dr, drops[1])
+        deblurred = end_s - tip_s - bloom - bloom_far
         if (tip_source != "markers" or not local) and deblurred < m.min_visible_length_mm:
             # A shaft shorter than a detection accepts (the tracking minimum lets one leaving the field
             # be followed) must show its markers: a line that runs off a short visible shaft into
@@ -874,22 +879,30 @@ class InstrumentTracker:
         return _Candidate(contrast * score, Line(centre, d, value), length, kw, _Psf(su, sw, dr), float(deblurred),
                           surface_tip, float(end_s - tip_s), ribbon, self._wide(w), self._speckle_along(d))
 
-    def _bloom_mm(self, w, d, range_db: float, drop_grey: float) -> float:
-        """How far past an end a shaft's echo stays visible through a wide PSF (mm; 0 for a sharp one).
+    @staticmethod
+    def _half_amplitude_blooms(sampler, c, d, tip_s: float, end_s: float, range_db: float) -> tuple[float, float]:
+        """How far the visible shaft runs past its ends (mm, at the tip and at the far end) through a wide PSF.
 
-        The visible extent ends where the line's echo has fallen ``drop_grey`` grey levels below the
-        shaft's, i.e. ``drop_grey / 255 * DR`` dB on a display linear in dB over ``DR`` (from the gate's best
-        template): a step blurred by a Gaussian of sigma ``s`` along the shaft falls to an amplitude ratio
-        ``a = 10^(-dB / 20)`` at ``sqrt(2) s erfcinv(2 a)`` past the edge; 0 where ``a >= 1/2`` (an end still
-        bright is cut there, by the field's edge or tissue, not blurred).
+        A blurred step falls to half its amplitude (-6 dB) at the step itself, whatever the blur's shape
+        and size: the shaft ends at the outermost points of its visible extent where the line's echo
+        (box-filtered over 1.5 mm) is within 6 dB of the shaft's median level along it, ``6 / DR * 255``
+        grey levels on a display linear in dB over ``DR`` (``range_db``, from the gate's best template). An
+        end cut by the field's edge is still at the shaft's level there: 0. This needs no PSF model, so it
+        holds where no speckle is in view to measure one, and where a strong echo in water (a target
+        string) blooms far past its ends through the PSF's tails.
         """
-        from scipy.special import erfcinv
-
-        if not self._wide(w):  # w: across the shaft, perpendicular to the beam
-            return 0.0
-        speckle = self._speckle[1]
-        a = 10 ** (-float(np.clip(drop_grey, 0.0, 255.0)) / 255.0 * range_db / 20.0)
-        return float(math.sqrt(2.0) * speckle.along(d) * max(float(erfcinv(2.0 * a)), 0.0))
+        step = 0.25
+        s = np.arange(tip_s, end_s + 1e-9, step)
+        if len(s) < 8:
+            return 0.0, 0.0
+        line = sampler.sample_offsets(c[None], s[:, None] * d[None])[0]
+        k = max(1, int(round(1.5 / step)))
+        q = np.convolve(line, np.ones(k) / k, mode="same")
+        level = float(np.median(q))
+        above = np.flatnonzero(q >= level - 6.0 / max(range_db, 1e-6) * 255.0)
+        if above.size == 0:
+            return 0.0, 0.0
+        return float(above[0] * step), float((len(s) - 1 - above[-1]) * step)
 
     def _ribbon_direction(self, sampler, c, d, tip_s: float, end_s: float) -> np.ndarray | None:
         """The shaft's direction from a weighted fit through its whole bright ribbon, where the PSF is wide.
@@ -1010,12 +1023,11 @@ class InstrumentTracker:
                     and speckle.along(w) >= self.model.wide_psf_mm)
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False, side_mm: float | None = None):
-        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap, drops):
+        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap):
         offsets from ``center`` along the returned direction, oriented tip -> handle; the firm tip
         is where the ridge from the centre was first interrupted (the tip end is less sure beyond
-        it); the handle gap (mm) is how far the visible echo ends before the field's edge; drops: how far
-        (grey levels) the line's echo has fallen below the shaft's level at the tip and at the far end
-        (:meth:`_bloom_mm`). None if the line is not a ridge there."""
+        it); the handle gap (mm) is how far the visible echo ends before the field's edge. None if the
+        line is not a ridge there."""
         nz, ny, nx = sampler.voxels.shape
         reach = sampler.half_diagonal_mm
         step = 0.25
@@ -1083,13 +1095,10 @@ class InstrumentTracker:
             # shaft's far part can fade below the display's floor before the field's edge (its echo falls
             # with the incidence angle)
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
-        # How far the line's echo has fallen below the shaft's level where the visible shaft ends (grey
-        # levels; ~0 where it ends still bright: cut by the field's edge, not blooming past an end).
-        drop_lo, drop_hi = max(q_level - float(q[lo]), 0.0), max(q_level - float(q[hi]), 0.0)
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         if handle_plus:
-            return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm, (drop_lo, drop_hi)
-        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm, (drop_hi, drop_lo)
+            return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm
+        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm
 
     def _markers(self, sampler, surface_tip, d, u, prev, t_s: float, firm_mm: float = 0.0,
                  local: bool = False, visible_mm: float = 0.0) -> mk.MarkerFit | None:

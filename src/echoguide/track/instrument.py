@@ -848,9 +848,10 @@ class InstrumentTracker:
             # fixed aperture's PSF widens with depth), which tilts a shaft that crosses depths. Measured
             # (2026-12-25): physics set angle RMS 2.80 -> 2.49 deg, centreline offset max 2.34 -> 1.49 mm;
             # `experiment tank` tape steel 0.24 -> 0.20 deg mean error, anchor driver 0.41 -> 0.40 deg RMS.
-            # Only the pose moves: which candidates pass is unchanged. Not while tracking: the second ribbon
-            # fit there cost 0.6 ms median and 3 ms p90 per update (bench/track_step.py), and a tracked
-            # shaft's fit starts from the previous pose's line.
+            # Only the pose moves: which candidates pass is unchanged. Not while tracking: there one pass of it
+            # costs 0.42 ms median per update (the update is ~6 ms; the demo's p99 receive-to-pose has little
+            # room), though it would lower the servo tank's tracked errors from 0.52 deg / 0.32 mm to 0.41 deg /
+            # 0.25 mm (250 volumes, bench track's sequence).
             bright = fit_ridge_line(sampler, fit.center_mm, fit.direction, fit_from, fit_to, half_width_mm=ribbon,
                                     iterations=2)
             if bright is not None:

@@ -98,3 +98,31 @@ def test_tracker_wakeup_says_what_its_baseline_ran():
     assert cfg["n_volumes"] == {"per_run": 150, "timed_per_run": 140, "timed_total": 420}
     assert cfg["repetitions"]["rounds"] == 3 and cfg["threads"] == {"cpus": 2} and cfg["load"]
     json.dumps(cfg)
+
+
+def test_physics_echo_line_finds_a_straight_echo_parallel_to_its_axis_and_a_tilted_one_tilted():
+    """bench/physics_echo_line.py's centroid line on a synthetic rim echo: a blurred line one radius above a
+    known axis (toward the probe). Parallel to the axis it converges within 0.2 deg of it; an echo tilted by
+    3 deg from the axis is reported 3 deg off (within 0.3 deg)."""
+    echo = _load_script("physics_echo_line")
+    sp = 0.4
+    z, y, x = np.meshgrid(np.arange(100) * sp + 10.0, np.arange(40) * sp - 8.0, np.arange(120) * sp - 24.0,
+                          indexing="ij")
+    A = np.diag([sp, sp, sp, 1.0])
+    A[:3, 3] = (-24.0, -8.0, 10.0)
+    tip = np.array([-15.0, 0.0, 34.0])
+    phi = np.radians(20.0)
+    d = np.array([np.cos(phi), 0.0, -np.sin(phi)])
+    e1 = np.array([-np.sin(phi), 0.0, -np.cos(phi)])  # perpendicular to d, toward the probe
+    for tilt_deg in (0.0, 3.0):
+        t = np.radians(tilt_deg)
+        de = np.cos(t) * d + np.sin(t) * e1  # the echo's own direction
+        start = tip + 2.5 * e1
+        rel = np.stack([x, y, z], axis=-1) - start
+        along = rel @ de
+        dist = np.linalg.norm(rel - along[..., None] * de, axis=-1)
+        amp_db = -40.0 * (dist / 1.2) ** 2  # a Gaussian echo across the line, in dB
+        vox = np.where(along > 0, np.clip(255 * (1 + amp_db / 50.0), 0, 255), 0).astype(np.uint8)
+        dirs = echo.centroid_line(vox, A, tip, d, 2.5, 3.0, 6)
+        assert dirs, tilt_deg
+        assert abs(echo._angle_deg(dirs[-1], d) - tilt_deg) <= (0.2 if tilt_deg == 0 else 0.3), tilt_deg

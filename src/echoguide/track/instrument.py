@@ -110,9 +110,10 @@ class InstrumentModel:
     wide_psf_mm : where the measured lateral PSF sigma across the shaft exceeds this (mm), the PSF is
         wide: the axis direction comes from a weighted fit through the shaft's whole ribbon rather than
         from the ridge centres of its cross-sections (``InstrumentTracker._ribbon_direction``), and the
-        blur's bloom past the ends (``InstrumentTracker._half_amplitude_blooms``) is taken off the visible extent: off
-        the tip found without markers, and off the length a detection needs; of the candidates on one
-        shaft, the one with the longest visible extent gives the pose (``_longest_on_the_line``). None: never.
+        blur's bloom past the ends (``InstrumentTracker._half_amplitude_blooms``, also where no PSF could be
+        measured) is taken off the visible extent: off the tip found without markers, and off the length a
+        detection needs; of the candidates on one shaft, the one with the longest visible extent gives the
+        pose (``_longest_on_the_line``). None: never.
     min_contrast : optional absolute floor on that difference, in the volume's grey levels
         (None: no absolute floor).
     template_pixel_mm, template_margin_mm : cross-section image sampling (None: 0.3 mm and

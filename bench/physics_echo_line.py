@@ -36,19 +36,13 @@ from scipy.ndimage import map_coordinates
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _basis(d):
-    """(e1, e2): e1 perpendicular to d, toward the probe (-z side); e2 = d x e1."""
-    e1 = np.cross(d, [0.0, 1.0, 0.0])
-    if np.linalg.norm(e1) < 1e-9:
-        e1 = np.cross(d, [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    if e1[2] > 0:
-        e1 = -e1
-    return e1, np.cross(d, e1)
-
-
 def centroid_line(voxels, us_from_ijk, tip, d, radius_mm, margin_mm, iterations, dr_db=50.0):
-    """Directions (unit, one per pass) of the centroid line, starting on the line ``tip + s d``."""
+    """Directions (unit, one per pass) of the centroid line, starting on the line ``tip + s d``.
+
+    Cross-sections use :func:`echoguide.geometry.roll_reference`: e1 toward the probe (-z made
+    perpendicular to the shaft), e2 = d x e1."""
+    from echoguide.geometry import roll_reference
+
     g = np.asarray(voxels, dtype=np.float64)
     ijk_from_us = np.linalg.inv(np.asarray(us_from_ijk, dtype=np.float64))
     a = np.arange(-radius_mm, radius_mm + margin_mm + 1e-9, 0.25)
@@ -57,7 +51,7 @@ def centroid_line(voxels, us_from_ijk, tip, d, radius_mm, margin_mm, iterations,
     p0, out, lift = np.asarray(tip, float).copy(), [], None
     d = np.asarray(d, float) / np.linalg.norm(d)
     for _ in range(iterations):
-        e1, e2 = _basis(d)
+        e1, e2 = roll_reference(d)
         cents, heights = [], []
         for s in np.arange(3.0, 60.0, 0.5):
             pts = p0 + s * d + A[:, None] * e1 + B[:, None] * e2
@@ -80,7 +74,7 @@ def centroid_line(voxels, us_from_ijk, tip, d, radius_mm, margin_mm, iterations,
         nd = vt[0] * np.sign(vt[0] @ d)
         if lift is None:
             lift = float(np.mean(heights))
-        axis_pt = mu - lift * _basis(nd)[0]
+        axis_pt = mu - lift * roll_reference(nd)[0]
         p0 = axis_pt + float((p0 - axis_pt) @ nd) * nd
         d = nd
         out.append(d)
@@ -88,8 +82,9 @@ def centroid_line(voxels, us_from_ijk, tip, d, radius_mm, margin_mm, iterations,
 
 
 def _angle_deg(a, b):
-    c = abs(float(a @ b)) / (np.linalg.norm(a) * np.linalg.norm(b))
-    return math.degrees(math.acos(min(1.0, c)))
+    from echoguide.geometry import line_angle_rad
+
+    return math.degrees(float(line_angle_rad(a, b)))
 
 
 def _stats(v):

@@ -246,7 +246,7 @@ def test_no_pose_on_volumes_without_an_instrument(results):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25: angle RMS 2.55 deg, max 5.26 deg (pyr_anchor_A_phi30), centreline offset max 1.49 mm, over the 22 volumes found (2.50 over 23 with anchor_B_phi10, 0.66 deg, found; was 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo of each cross-section instead of the leading peak, and 3.90 / 9.46 / 2.86 before physics17). The echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.40-2.50 deg RMS from it on the same 22 volumes (bench/physics_echo_line.py): likely the coating's speckle and the diverging wave's depth-dependent PSF tails, at 4-5 mm lateral resolution")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25: angle RMS 2.55 deg, max 5.26 deg (pyr_anchor_A_phi30), centreline offset max 1.49 mm, over the 22 volumes found (2.50 over 23 with anchor_B_phi10, 0.66 deg, found; was 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo of each cross-section instead of the leading peak, and 3.90 / 9.46 / 2.86 before physics17). The echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the same 22 volumes (bench/physics_echo_line.py): likely the coating's speckle and the diverging wave's depth-dependent PSF tails, at 4-5 mm lateral resolution")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0

@@ -857,6 +857,7 @@ class InstrumentTracker:
                                     iterations=2)
             if bright is not None:
                 c_b, d_b = bright.center_mm, bright.direction
+                # (the fit's own offsets: a marker flip above may since have re-based c, tip_s and d)
                 turned = ribbon_refit(c_b, d_b, fit_from - 1.5, fit_to)
                 c_b, d_b = (c_b, d_b) if turned is None else turned
                 d_b = d_b if float(d_b @ d) > 0 else -d_b

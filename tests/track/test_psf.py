@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from echoguide.track.psf import SpeckleSize, estimate_psf
+from echoguide.track.psf import SpeckleSize, estimate_dynamic_range_db, estimate_psf
 
 SIGMA_XYZ = np.array([1.0, 1.5, 0.4])     # amplitude-PSF sigmas (mm) along x, y, z
 SPACING_XYZ = np.array([0.5, 0.5, 0.25])  # voxel spacing (mm)
@@ -108,3 +108,66 @@ def test_speckle_past_the_last_whole_block_is_found():
     est = estimate_psf(slab, SPACING_XYZ)
     assert est is not None
     np.testing.assert_allclose(est.sigma_xyz_mm, EXPECTED, rtol=REL_TOL)
+
+
+# ------------------------------------------------------------------ the display's dynamic range
+def _display(env, dynamic_range_db, level_db=-25.0):
+    """A display linear in dB over ``dynamic_range_db``: the speckle's rms amplitude at ``level_db`` below full scale."""
+    rms = np.sqrt(np.mean(env ** 2))
+    grey = 255.0 * (1.0 + (20.0 * np.log10(env / rms) + level_db) / dynamic_range_db)
+    return np.clip(np.rint(grey), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("dynamic_range_db", [40.0, 50.0, 60.0])
+@pytest.mark.parametrize("sigma_xyz", [tuple(SIGMA_XYZ), (2.0, 1.0, 0.6)])
+def test_dynamic_range_of_fully_developed_speckle(dynamic_range_db, sigma_xyz):
+    """Rayleigh speckle's log-amplitude spreads by 5.57 dB: shown mid-display, the range comes back
+    within 12 % (measured +4 to +9 %: a 4 mm window spreads a little less than the population)."""
+    grey = _display(_envelope(3, sigma_xyz=sigma_xyz), dynamic_range_db, level_db=-0.5 * dynamic_range_db + 2.5)
+    got = estimate_dynamic_range_db(grey, SPACING_XYZ)
+    assert got == pytest.approx(dynamic_range_db, rel=0.12)
+
+
+def test_dynamic_range_does_not_depend_on_gain():
+    """The spread of log-Rayleigh speckle is the same at any mean level the display does not clip."""
+    env = _envelope(4)
+    a = estimate_dynamic_range_db(_display(env, 60.0, level_db=-24.0), SPACING_XYZ)
+    b = estimate_dynamic_range_db(_display(env, 60.0, level_db=-30.0), SPACING_XYZ)
+    assert a == pytest.approx(b, rel=0.05)
+
+
+def test_no_dynamic_range_without_speckle():
+    """Water with one bright line, or a volume of a single grey level: nothing to measure."""
+    vol = np.zeros(SHAPE_ZYX, np.uint8)
+    vol[30:33, 30:33, :] = 200
+    assert estimate_dynamic_range_db(vol, SPACING_XYZ) is None
+    assert estimate_dynamic_range_db(np.full(SHAPE_ZYX, 120, np.uint8), SPACING_XYZ) is None
+
+
+def test_dynamic_range_on_the_physics_set():
+    """On pymust's volumes (40-60 dB) the estimate, where made, lies within 30 % of the generator's range.
+
+    Measured 2026-12-25: made on 20 of the 37 volumes (the others hold too little tissue), -26 % to +25 %
+    of the true range, median 6 %: the tolerance is the worst case rounded up, not a fit.
+    """
+    from echoguide.track.field import field_of_view
+    from echoguide.track.intensity import tracking_voxels
+    from echoguide.validation.labels import load_labelled_folder
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "validation" / "physics" / "volumes"
+    made = []
+    for lv in load_labelled_folder(folder):
+        v = lv.volume
+        fov = field_of_view(v)
+        imaged = None
+        if fov.half_angles_deg is not None:
+            nz, ny, nx = v.voxels.shape
+            k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+            imaged = fov.contains(v.us_from_ijk_points(np.stack([i, j, k], axis=-1).astype(float)))
+        got = estimate_dynamic_range_db(tracking_voxels(v), v.spacing_mm, imaged=imaged)
+        if got is not None:
+            made.append((lv.name, got, lv.extra["scene"]["dynamic_range_db"]))
+    assert len(made) >= 15
+    for name, got, true in made:
+        assert got == pytest.approx(true, rel=0.30), name

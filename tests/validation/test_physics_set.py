@@ -246,7 +246,7 @@ def test_no_pose_on_volumes_without_an_instrument(results):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25: angle RMS 2.55 deg, max 5.26 deg (pyr_anchor_A_phi30), centreline offset max 1.49 mm, over the 22 volumes found (2.50 over 23 with anchor_B_phi10, 0.66 deg, found; was 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo of each cross-section instead of the leading peak, and 3.90 / 9.46 / 2.86 before physics17). The echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the same 22 volumes (bench/physics_echo_line.py): likely the coating's speckle and the diverging wave's depth-dependent PSF tails, at 4-5 mm lateral resolution")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (second session): angle RMS 2.32 deg, max 5.23 deg (pyr_anchor_A_phi30), centreline offset max 1.57 mm, over the 22 volumes found (2.55 / 5.26 / 1.49 before the brightest-echo fit spanned the refined line's visible shaft through a wide PSF, 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo, 3.90 / 9.46 / 2.86 before physics17). The error is mostly across the shaft (1.9 deg RMS, against 1.35 deg in elevation), and the echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the same volumes (bench/physics_echo_line.py): likely the coating's speckle through a 2-3 mm lateral PSF")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0
@@ -254,7 +254,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25: tip RMS 1.10 mm (max 1.78) on the marker volumes found (1.44 mm before the pose was measured on the brightest echo, 1.27 mm before the ends at the half-amplitude points), markers identified on 3 of the 12 marker volumes, roll RMS 20.5 deg; the tip comes from the visible extent where the markers are not identified')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): tip RMS 1.14 mm (max 1.87) on the marker volumes found (1.10 mm before the brightest-echo fit spanned the refined shaft through a wide PSF, 1.44 mm before the pose was measured on the brightest echo), markers identified on 3 of the 12 marker volumes, roll RMS 20.5 deg; the tip comes from the visible extent where the markers are not identified')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
@@ -418,7 +418,7 @@ def _display_variants(lv):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 4.7 deg (rod_A_phi30_down at a 20 % narrower range: another of its candidates sees the longest stretch) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (3.4 deg / 4.4 mm with the brightest-echo pose alone, 4.6 deg / 4.4 mm before it, 9.0 deg / 5.3 mm before physics17)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 3.4 deg (pyr_rod_B_phi40 at -6 dB) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (4.7 deg / 4.4 mm before the brightest-echo fit spanned the refined shaft through a wide PSF, 9.0 deg / 5.3 mm before physics17)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

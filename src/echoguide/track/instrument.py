@@ -61,7 +61,7 @@ from echoguide.track.cross_section import (cross_section_basis, cross_section_gr
                                            shaft_template_bank)
 from echoguide.track.field import cross_section_frame, field_of_view, toward_probe
 from echoguide.track.intensity import tracking_voxels
-from echoguide.track.psf import estimate_psf
+from echoguide.track.psf import estimate_dynamic_range_db, estimate_psf
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
 from echoguide.track.search import (Line, _norm, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
                                     local_candidates, refine_line, ridge_contrast)
@@ -455,6 +455,7 @@ class InstrumentTracker:
         self._psf: _Psf | None = None  # fitted by the gate on the last found pose (a stream's PSF is steady)
         self._field_cache = None  # (geometry key, FieldOfView, imaged mask of the background grid)
         self._speckle: tuple | None = None  # (geometry key, SpeckleSize or None): measured when detecting
+        self._range_db: float | None = None  # the display's dynamic range from the speckle (dB), with _speckle
         self._bank_cache = None  # (allowed mask bytes, indices, rows) of the gate's template bank
         self._rejected: list[str] = []  # why the last candidates were rejected (debug logging)
         self._gap_with_markers = False  # _best_pose's second pass: a handle gap is allowed with markers
@@ -469,6 +470,7 @@ class InstrumentTracker:
         self._line_hint = None
         self._psf = None
         self._speckle = None
+        self._range_db = None
         self._ever_found = False
         self.reinit_count = 0
         self.recover_count = 0
@@ -554,7 +556,8 @@ class InstrumentTracker:
             self._last = None
 
     def _measure_speckle(self, sampler: RadonSampler) -> None:
-        """The PSF from the volume's speckle, once per stream geometry (the scanner's PSF is steady)."""
+        """The PSF and the display's dynamic range from the volume's speckle, once per stream geometry (the
+        scanner's PSF and display are steady)."""
         vol = sampler.volume
         key = (vol.voxels.shape, vol.us_from_ijk.tobytes())
         if self.model.gate == "thesis" or (self._speckle is not None and self._speckle[0] == key):
@@ -566,6 +569,7 @@ class InstrumentTracker:
             k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
             imaged = fov.contains(vol.us_from_ijk_points(np.stack([i, j, k], axis=-1).astype(float)))
         self._speckle = (key, estimate_psf(sampler.voxels, vol.spacing_mm, imaged=imaged))
+        self._range_db = estimate_dynamic_range_db(sampler.voxels, vol.spacing_mm, imaged=imaged)
 
     def _allowed_templates(self, u, w) -> np.ndarray | None:
         """Templates whose PSF fits the measured speckle on this cross-section (None: all)."""
@@ -741,6 +745,8 @@ class InstrumentTracker:
             tip_s, end_s, d, firm_s, handle_gap = ext
             if end_s - tip_s < min_length_mm:
                 return self._reject(f"short after {name}")
+        # the refined line and its visible shaft, before a marker flip below may re-base them
+        refined = (c, d, tip_s, end_s)
         surface_tip = c + tip_s * d
         if not local and m.min_beam_angle_deg is not None:
             mid = surface_tip + 0.5 * min(end_s - tip_s, m.segment_length_mm) * d
@@ -818,7 +824,10 @@ class InstrumentTracker:
         # past the shaft's ends; through a sharp one the visible extent is the shaft's.
         speckle = None if self._speckle is None else self._speckle[1]
         if speckle is None or self._wide(w):
-            bloom, bloom_far = self._half_amplitude_blooms(sampler, c, d, tip_s, end_s, dr)
+            # 6 dB in grey levels: on the display's range where its speckle tells it (psf.estimate_dynamic_range_db),
+            # else on the gate's best template's (a coarse bank: 35 dB was chosen for the 60 dB xtarget_A_4)
+            range_db = dr if self._range_db is None else self._range_db
+            bloom, bloom_far = self._half_amplitude_blooms(sampler, c, d, tip_s, end_s, range_db)
         else:
             bloom, bloom_far = 0.0, 0.0
         if tip_source == "extent":
@@ -853,12 +862,24 @@ class InstrumentTracker:
             # costs 0.42 ms median per update (the update is ~6 ms; the demo's p99 receive-to-pose has little
             # room), though it would lower the servo tank's tracked errors from 0.52 deg / 0.32 mm to 0.41 deg /
             # 0.25 mm (250 volumes, bench track's sequence).
-            bright = fit_ridge_line(sampler, fit.center_mm, fit.direction, fit_from, fit_to, half_width_mm=ribbon,
-                                    iterations=2)
+            # Through a wide PSF it spans the refined line's visible shaft, from that line: the first extent,
+            # seen along a candidate a few degrees off the shaft, can cover only part of the blurred ribbon (on
+            # rod_A_phi20_theta20 the candidates' poses spread over 0.2-4.5 deg with the first extent's span,
+            # 0.6-1.0 deg with this; physics set angle RMS 2.55 -> 2.32 deg). Through a sharp one the first
+            # extent already follows the shaft, and the fit from the leading-peak line over that span measured
+            # better on echoguide's tank (anchor driver 0.40 against 0.46 deg RMS over the refined span).
+            c_r, d_r, t_r, e_r = refined
+            if self._wide(w):
+                bright = fit_ridge_line(sampler, c_r, d_r, t_r + 1.5, min(e_r, t_r + 60.0), half_width_mm=ribbon,
+                                        iterations=2)
+                span = (t_r, e_r)
+            else:
+                bright = fit_ridge_line(sampler, fit.center_mm, fit.direction, fit_from, fit_to, half_width_mm=ribbon,
+                                        iterations=2)
+                span = (fit_from - 1.5, fit_to)
             if bright is not None:
                 c_b, d_b = bright.center_mm, bright.direction
-                # (the fit's own offsets: a marker flip above may since have re-based c, tip_s and d)
-                turned = ribbon_refit(c_b, d_b, fit_from - 1.5, fit_to)
+                turned = ribbon_refit(c_b, d_b, *span)
                 c_b, d_b = (c_b, d_b) if turned is None else turned
                 d_b = d_b if float(d_b @ d) > 0 else -d_b
                 surface_tip = c_b + float((surface_tip - c_b) @ d_b) * d_b
@@ -889,8 +910,8 @@ class InstrumentTracker:
         A blurred step falls to half its amplitude (-6 dB) at the step itself, whatever the blur's shape
         and size: the shaft ends at the outermost points of its visible extent where the line's echo
         (box-filtered over 1.5 mm) is within 6 dB of the shaft's median level along it, ``6 / DR * 255``
-        grey levels on a display linear in dB over ``DR`` (``range_db``, from the gate's best template). An
-        end cut by the field's edge is still at the shaft's level there: 0. This needs no PSF model, so it
+        grey levels on a display linear in dB over ``DR`` (``range_db``: measured from the speckle, else the
+        gate's best template's). An end cut by the field's edge is still at the shaft's level there: 0. This needs no PSF model, so it
         holds where no speckle is in view to measure one, and where a strong echo in water (a target
         string) blooms far past its ends through the PSF's tails.
         """

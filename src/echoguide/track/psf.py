@@ -1,4 +1,4 @@
-"""The scanner's point spread function, measured from a volume's own speckle.
+"""The scanner's point spread function and display range, measured from a volume's own speckle.
 
 Speckle is the PSF's fingerprint: the image of many unresolved scatterers
 has the size of the resolution cell. For an amplitude PSF
@@ -17,6 +17,14 @@ Structures larger than speckle (walls, the instrument's ribbon, the field's
 edge) are removed first by subtracting a local mean, so that the
 autocorrelation is that of the texture. Only imaged, non-zero and
 non-saturated voxels take part.
+
+Speckle also fixes the display's scale. Fully developed speckle has a
+Rayleigh-distributed amplitude, whose logarithm has a standard deviation of
+``20 log10(e) * pi / sqrt(24) = 5.57 dB`` whatever the mean level
+(Burckhardt, IEEE Trans. Sonics Ultrason. 25:1, 1978; Thijssen, Pattern
+Recognit. Lett. 24:659, 2003). On a display linear in dB over ``DR`` dB
+across 255 grey levels, speckle's grey-level spread is ``5.57 / DR * 255``:
+:func:`estimate_dynamic_range_db` inverts that.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["SpeckleSize", "estimate_psf"]
+__all__ = ["SpeckleSize", "estimate_psf", "estimate_dynamic_range_db"]
 
 #: width (mm) of the local mean removed before the autocorrelation (several speckle grains)
 _DETREND_MM = 6.0
@@ -35,6 +43,13 @@ _DETREND_MM = 6.0
 _MAX_LAG = 10
 #: side of the blocks whose autocorrelations are combined by their median (mm)
 _BLOCK_MM = 10.0
+#: standard deviation (dB) of the log-amplitude of fully developed speckle (Rayleigh amplitude)
+SPECKLE_LOG_SD_DB = 20.0 / math.log(10.0) * math.pi / math.sqrt(24.0)
+#: window (mm) of the local grey-level statistics for the display range: a few speckle grains, small
+#: enough to fit in a thin tissue layer
+_RANGE_WINDOW_MM = 4.0
+#: fewest speckle voxels for a display-range estimate
+_RANGE_MIN_VOXELS = 2000
 
 
 @dataclass(frozen=True)
@@ -146,3 +161,52 @@ def _block_correlations(t: np.ndarray, w: np.ndarray, blk, nb) -> np.ndarray:
             shifted[tuple(dst)] = t[tuple(src)]
             out[:, a, lag] = block_sums(t * shifted)[good] / p0[good]
     return out
+
+
+def estimate_dynamic_range_db(voxels: np.ndarray, spacing_mm, *, imaged: np.ndarray | None = None,
+                              full_scale: float = 255.0) -> float | None:
+    """The display's dynamic range (dB over ``full_scale`` grey levels) from the spread of its speckle.
+
+    Parameters
+    ----------
+    voxels : (nz, ny, nx) array on the 0-255 display scale (:func:`~echoguide.track.intensity.tracking_voxels`)
+    spacing_mm : (3,) voxel spacing (x, y, z), mm
+    imaged : (nz, ny, nx) bool array, optional
+        The imaged voxels (a sector's inside); None: all.
+    full_scale : float
+        The display's top grey level.
+
+    Returns
+    -------
+    float, or None where fewer than 2000 voxels lie in uniform speckle (water, a thin layer of tissue).
+
+    Notes
+    -----
+    The grey levels' local mean and standard deviation are taken on windows of about 4 mm
+    (:data:`_RANGE_WINDOW_MM`). Windows count that are texture throughout (at least 98 % of their voxels
+    imaged, non-zero and below full scale) and whose mean lies three standard deviations inside the
+    display, so that neither the floor nor full scale clips the spread much; the few speckle nulls
+    clipped to 0 stay in the window's statistics (leaving them out would keep only the windows without
+    deep nulls, the less spread ones). The median of those windows' spreads ``sd`` gives
+    ``DR = 5.57 dB * full_scale / sd`` (module docstring). Biases: a window of a few speckle grains
+    spreads a little less than the population (the estimate reads high: +4 to +9 % on synthetic
+    Rayleigh speckle shown mid-display at 40-60 dB); speckle that is not fully developed spreads more,
+    and structure inside a window adds spread (both read low; the median over windows limits it).
+    Measured on the physics validation set (2026-12-25): made on 20 of its 37 volumes, from -26 % to
+    +25 % of the true range, median 6 % (``tests/track/test_psf.py``).
+    """
+    v = np.asarray(voxels, dtype=np.float32)
+    sx, sy, sz = (float(x) for x in spacing_mm)
+    texture = (v > 0) & (v < full_scale)
+    if imaged is not None:
+        texture &= imaged
+    if int(texture.sum()) < _RANGE_MIN_VOXELS:
+        return None
+    size = [max(3, int(round(_RANGE_WINDOW_MM / s)) | 1) for s in (sz, sy, sx)]
+    frac = ndimage.uniform_filter(texture.astype(np.float32), size)
+    mean = ndimage.uniform_filter(v, size)
+    sd = np.sqrt(np.maximum(ndimage.uniform_filter(v * v, size) - mean * mean, 0.0))
+    speckle = texture & (frac >= 0.98) & (mean > 3.0 * sd) & (mean + 3.0 * sd < full_scale) & (sd > 0)
+    if int(speckle.sum()) < _RANGE_MIN_VOXELS:
+        return None
+    return float(SPECKLE_LOG_SD_DB * full_scale / np.median(sd[speckle]))

@@ -230,7 +230,7 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25: 0.759 of the 29 instrument volumes (box 0.76, pyramidal 0.75; 0.793 before the ends of a shaft seen through a wide or unmeasured PSF were put at its echo\'s half-amplitude points, which rejects the X strings but also anchor_B_phi10, whose far shaft fades 7 mm short of the field\'s edge: 18-19 mm after the blooms, under the 20 mm a detection asks for); 7 missed: anchor_B_phi10, anchor_B_phi30 (handle gap 6-8 mm) and anchor_B_phi50 (handle gap ~11 mm, markers not identified), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_A_phi50 (handle gap 7.5 mm: its echo ends where the diverging wave no longer insonifies the box, ~5-7 mm inside it), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83); the thesis gate finds 0')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): 0.724 of the 29 instrument volumes (box 0.72, pyramidal 0.75; 0.759 before the extent followed a line to the field\'s edge, which rejects rod_B_phi45 instead of reporting it the wrong way round, its handle end 9 mm inside the field); 8 missed: anchor_B_phi10 (18-19 mm between its half-amplitude ends, under the 20 mm a detection asks for), anchor_B_phi30 (handle gap 6-8 mm) and anchor_B_phi50 (handle gap ~11 mm, markers not identified), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_A_phi50 and rod_B_phi45 (handle gap 7.5-9 mm: the echo ends where the diverging wave no longer insonifies the box), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83); the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
@@ -246,7 +246,22 @@ def test_no_pose_on_volumes_without_an_instrument(results):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (second session): angle RMS 2.32 deg, max 5.23 deg (pyr_anchor_A_phi30), centreline offset max 1.57 mm, over the 22 volumes found (2.55 / 5.26 / 1.49 before the brightest-echo fit spanned the refined line's visible shaft through a wide PSF, 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo, 3.90 / 9.46 / 2.86 before physics17). The error is mostly across the shaft (1.9 deg RMS, against 1.35 deg in elevation), and the echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the same volumes (bench/physics_echo_line.py): likely the coating's speckle through a 2-3 mm lateral PSF")
+def test_no_pose_has_its_tip_at_the_handle_end(results):
+    """Every pose found puts its tip near the true tip, markers or not (no shaft reported the wrong way round).
+
+    Until 2026-12-25 rod_B_phi45 came out with its tip 30.7 mm off, at the handle end: the extent sampled the
+    line only half the box's diagonal either side of a candidate's centre, so from a centre near the handle
+    end the line seemed to reach the field's edge at the tip end. Measured since: the worst tip error over
+    the poses found is 2.16 mm (rod_B_phi00_beside, from its visible extent). A shaft reported the wrong way
+    round has its tip at the far end of its visible shaft, at least 20 mm (the shortest a detection accepts)
+    from the true tip: 5 mm tells the two apart with room for the visible extent's error."""
+    tips = {r.name: r.instrument.tip_mm for r in results if r.instrument_found and r.instrument is not None}
+    assert tips
+    assert max(tips.values()) <= 5.0, max(tips.items(), key=lambda kv: kv[1])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (second session): angle RMS 2.36 deg, max 5.23 deg (pyr_anchor_A_phi30), centreline offset max 1.57 mm, over the 21 volumes found (2.55 / 5.26 / 1.49 over 22 before the brightest-echo fit spanned the refined line's visible shaft through a wide PSF and the extent followed the line to the field's edge, 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo, 3.90 / 9.46 / 2.86 before physics17). The error is mostly across the shaft (2.0 deg RMS, against 1.3 deg in elevation), and the echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the volumes found (bench/physics_echo_line.py): likely the coating's speckle through a 2-3 mm lateral PSF")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0
@@ -254,7 +269,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): tip RMS 1.14 mm (max 1.87) on the marker volumes found (1.10 mm before the brightest-echo fit spanned the refined shaft through a wide PSF, 1.44 mm before the pose was measured on the brightest echo), markers identified on 3 of the 12 marker volumes, roll RMS 20.5 deg; the tip comes from the visible extent where the markers are not identified')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): tip RMS 1.15 mm (max 1.87) on the marker volumes found (1.10 mm at the session\'s start, 1.44 mm before the pose was measured on the brightest echo), markers identified on 3 of the 12 marker volumes, roll RMS 19.4 deg; the tip comes from the visible extent where the markers are not identified')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
@@ -418,7 +433,7 @@ def _display_variants(lv):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 3.4 deg (pyr_rod_B_phi40 at -6 dB) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (4.7 deg / 4.4 mm before the brightest-echo fit spanned the refined shaft through a wide PSF, 9.0 deg / 5.3 mm before physics17)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 3.4 deg (pyr_rod_B_phi40 at -6 dB) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (4.7 deg / 4.4 mm at the session\'s start, 9.0 deg / 5.3 mm before physics17)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

@@ -75,6 +75,11 @@ SEARCHES = ("coarse-to-fine", "exhaustive")
 GATES = ("adaptive", "thesis")
 
 
+#: a visible tip end closer than this to the field's edge (mm) is not told from one cut by the edge:
+#: the extent's box filter (1.5 mm) and a sample either side
+_TIP_IN_FIELD_MM = 2.0
+
+
 @dataclass(frozen=True)
 class InstrumentModel:
     """What the tracker knows a priori about the instrument.
@@ -716,7 +721,7 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, side_mm=side)
             if ext is None:
                 return self._reject("extent")
-        tip_s, end_s, d, firm_s, handle_gap = ext
+        tip_s, end_s, d, firm_s, handle_gap, tip_gap = ext
         if end_s - tip_s < min_length_mm:
             return self._reject("short")  # too short for a shaft entering the field (e.g. a target string)
         # Sub-voxel / sub-degree axis from the ridge of the whole visible shaft (up to 60 mm).
@@ -742,7 +747,7 @@ class InstrumentTracker:
             ext = self._extent(sampler, bg, c, d, prev, keep_orientation=True, side_mm=side)
             if ext is None:
                 return self._reject(f"extent after {name}")
-            tip_s, end_s, d, firm_s, handle_gap = ext
+            tip_s, end_s, d, firm_s, handle_gap, tip_gap = ext
             if end_s - tip_s < min_length_mm:
                 return self._reject(f"short after {name}")
         # the refined line and its visible shaft, before a marker flip below may re-base them
@@ -820,6 +825,12 @@ class InstrumentTracker:
             return self._reject("no markers")
         if handle_gap > m.max_handle_gap_mm and tip_source != "markers":
             return self._reject(f"handle gap {handle_gap:.1f} mm without markers")
+        if not local and tip_gap < _TIP_IN_FIELD_MM:
+            # Both ends of the echo run to the field's edge: no tip in view. A detection needs one (a pose
+            # is a tip to guide); such a line is a streak through the field (a grating lobe at the edge of
+            # the insonified region, a string) or a shaft whose tip is out of view. While tracking, a
+            # shaft followed so far may leave the field tip first.
+            return self._reject("no tip in the field")
         # Through a wide PSF, or one that could not be measured (no speckle in view), the visible echo blooms
         # past the shaft's ends; through a sharp one the visible extent is the shaft's.
         speckle = None if self._speckle is None else self._speckle[1]
@@ -1047,15 +1058,24 @@ class InstrumentTracker:
                     and speckle.along(w) >= self.model.wide_psf_mm)
 
     def _extent(self, sampler, bg, center, d, prev, keep_orientation: bool = False, side_mm: float | None = None):
-        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap):
-        offsets from ``center`` along the returned direction, oriented tip -> handle; the firm tip
-        is where the ridge from the centre was first interrupted (the tip end is less sure beyond
-        it); the handle gap (mm) is how far the visible echo ends before the field's edge. None if the
-        line is not a ridge there."""
+        """Visible shaft along the line: (tip offset, far-end offset, direction, firm tip offset, handle gap,
+        tip gap): offsets from ``center`` along the returned direction, oriented tip -> handle; the firm
+        tip is where the ridge from the centre was first interrupted (the tip end is less sure beyond
+        it); the handle gap and the tip gap (mm) are how far the visible echo ends before the field's
+        edge at either end (the tip gap inf where the tip end runs on into tissue). None if the line is
+        not a ridge there."""
         nz, ny, nx = sampler.voxels.shape
+        # The line from the centre to either edge of the box: from a centre near one face the far face can
+        # lie up to the whole diagonal away. (Half of it, as sampled until 2026-12-25, cut the line short
+        # there, and that end seemed to reach the edge: a wrong handle side, rod_B_phi45 of the physics set
+        # reported with its tip at the handle end.) The samples of the half diagonal's grid are kept and
+        # the grid is continued by whole steps either side: where the old line was not cut short, nothing
+        # changes.
         reach = sampler.half_diagonal_mm
         step = 0.25
         s = np.arange(-reach, reach + step, step)
+        more = step * np.arange(1, len(s) // 2 + 1)
+        s = np.concatenate([s[0] - more[::-1], s, s[-1] + more])
         pts = center[None] + s[:, None] * d[None]
         ijk = sampler.to_ijk(pts)
         inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
@@ -1120,9 +1140,11 @@ class InstrumentTracker:
             # with the incidence angle)
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
+        # how far the tip end's echo stops short of the field's edge (inf where it runs on into tissue)
+        tip_gap_mm = (math.inf if lo_through else to_edge_lo) if handle_plus else (math.inf if hi_through else to_edge_hi)
         if handle_plus:
-            return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm
-        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm
+            return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm, tip_gap_mm
+        return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm, tip_gap_mm
 
     def _markers(self, sampler, surface_tip, d, u, prev, t_s: float, firm_mm: float = 0.0,
                  local: bool = False, visible_mm: float = 0.0) -> mk.MarkerFit | None:

@@ -53,3 +53,25 @@ def test_an_end_cut_by_the_field_edge_does_not_bloom():
     _, bloom_far = InstrumentTracker._half_amplitude_blooms(
         RadonSampler(vol), np.array([0.0, 0.0, 30.0]), np.array([1.0, 0.0, 0.0]), float(seen[0]), float(seen[-1]), 50.0)
     assert seen[-1] >= 29.75 and bloom_far <= 0.5
+
+
+def test_box_interval_matches_sampling_the_line():
+    """_box_interval: the s range where a line lies in the voxel box, against a dense sampling of the line."""
+    from echoguide.track.instrument import _box_interval
+
+    rng = np.random.default_rng(0)
+    hi = (69.0, 33.0, 95.0)
+    s = np.linspace(-300.0, 300.0, 120001)  # 0.005 mm steps
+    for _ in range(50):
+        p0 = rng.uniform(-20.0, 120.0, 3)
+        d = rng.normal(size=3)
+        d[rng.integers(3)] *= rng.choice([0.0, 1.0])  # some lines parallel to a face
+        pts = p0[None] + s[:, None] * d[None]
+        ok = np.all((pts >= 0) & (pts <= np.asarray(hi)), axis=1)
+        lo_s, hi_s = _box_interval(p0, d, hi)
+        if not ok.any():
+            assert lo_s > hi_s or hi_s - lo_s < 0.02
+            continue
+        step = s[1] - s[0]  # the sampled ends lie within one step inside the true ones
+        assert lo_s == pytest.approx(s[ok][0], abs=step + 1e-9)
+        assert hi_s == pytest.approx(s[ok][-1], abs=step + 1e-9)

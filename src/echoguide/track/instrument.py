@@ -1076,6 +1076,19 @@ class InstrumentTracker:
         s = np.arange(-reach, reach + step, step)
         more = step * np.arange(1, len(s) // 2 + 1)
         s = np.concatenate([s[0] - more[::-1], s, s[-1] + more])
+        k = max(1, int(round(1.5 / step)))
+        box = np.ones(k) / k
+        c0 = int(np.argmin(np.abs(s)))
+        half = int(round(0.5 * self.model.segment_length_mm / step))
+        # Only the part of the grid that can be read: the line's interval in the box (solved on the affine
+        # map, two samples of margin) and the level window about the centre, with the box filter's margin.
+        # Outside it nothing is inside the field and nothing is sampled, so the walk sees the same.
+        s_lo, s_hi = _box_interval(sampler.to_ijk(center[None])[0], sampler.vectors_to_ijk(d[None])[0],
+                                   (nx - 1, ny - 1, nz - 1))
+        b0, b1 = (int(np.searchsorted(s, s_lo)) - 2, int(np.searchsorted(s, s_hi)) + 2) if s_lo <= s_hi else (c0, c0)
+        w0 = max(min(b0, c0 - half) - k - 1, 0)
+        w1 = min(max(b1, c0 + half) + k + 1, len(s) - 1) + 1
+        s, c0 = s[w0:w1], c0 - w0
         pts = center[None] + s[:, None] * d[None]
         ijk = sampler.to_ijk(pts)
         inside = np.all((ijk >= 0) & (ijk <= np.array([nx - 1, ny - 1, nz - 1])), axis=1)
@@ -1085,10 +1098,6 @@ class InstrumentTracker:
         # either way the ridge ends there.
         e1, e2 = cross_section_basis(d)
         off = self.model.radius_mm + 2.0 if side_mm is None else side_mm
-        k = max(1, int(round(1.5 / step)))
-        box = np.ones(k) / k
-        c0 = int(np.argmin(np.abs(s)))
-        half = int(round(0.5 * self.model.segment_length_mm / step))
         inside_idx = np.flatnonzero(inside)  # one run: a line meets the box in one interval
         if inside_idx.size == 0 or not inside[c0]:
             return self._reject("centre outside")  # refined past the field's edge: no shaft here
@@ -1283,6 +1292,19 @@ def _longest_on_the_line(best: _Candidate, accepted: list[_Candidate]) -> _Candi
                               and (ev.pose_kw["tip_source"] == "markers" or not marked))]
     longest = max(ev.deblurred_mm for ev in same)
     return max((ev for ev in same if ev.deblurred_mm >= longest - best.sigma_along_mm), key=lambda ev: ev.score)
+
+
+def _box_interval(ijk0: np.ndarray, dijk: np.ndarray, hi) -> tuple[float, float]:
+    """The interval of s (mm) where ``ijk0 + s * dijk`` lies in the box ``[0, hi]`` per axis (lo > hi: none)."""
+    s_lo, s_hi = -math.inf, math.inf
+    for a in range(3):
+        if abs(dijk[a]) < 1e-12:
+            if not 0.0 <= ijk0[a] <= hi[a]:
+                return math.inf, -math.inf
+            continue
+        t0, t1 = -ijk0[a] / dijk[a], (hi[a] - ijk0[a]) / dijk[a]
+        s_lo, s_hi = max(s_lo, min(t0, t1)), min(s_hi, max(t0, t1))
+    return s_lo, s_hi
 
 
 def _extent_walk_python(ridge, q, inside, q_thr: float, c0: int, sign: int, gap: int, bridge: int, resume: int):

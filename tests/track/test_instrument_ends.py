@@ -75,3 +75,12 @@ def test_box_interval_matches_sampling_the_line():
         step = s[1] - s[0]  # the sampled ends lie within one step inside the true ones
         assert lo_s == pytest.approx(s[ok][0], abs=step + 1e-9)
         assert hi_s == pytest.approx(s[ok][-1], abs=step + 1e-9)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 30, 31])
+def test_median_over_rows_is_numpys(n):
+    """_median_over_rows gives np.median(a, axis=0) exactly, odd and even counts."""
+    from echoguide.track.instrument import _median_over_rows
+
+    a = np.random.default_rng(n).normal(size=(n, 40))
+    assert np.array_equal(_median_over_rows(a), np.median(a, axis=0))

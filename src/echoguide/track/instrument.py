@@ -1005,7 +1005,7 @@ class InstrumentTracker:
         pa, pb, bank = m._gate  # the probe-facing pixels compared with the template bank
         s = np.arange(-0.5, 0.5 + 1e-9, 1.0 / 30) * (m.segment_length_mm if length_mm is None else length_mm)
         plane = pa[:, None] * u[None] + pb[:, None] * w[None]
-        img = np.median(sampler.sample_offsets(center[None] + s[:, None] * d[None], plane), axis=0)
+        img = _median_over_rows(sampler.sample_offsets(center[None] + s[:, None] * d[None], plane))
         img = img - img.mean()
         den = float(np.sqrt(img @ img))
         if not den > 0:
@@ -1292,6 +1292,20 @@ def _longest_on_the_line(best: _Candidate, accepted: list[_Candidate]) -> _Candi
                               and (ev.pose_kw["tip_source"] == "markers" or not marked))]
     longest = max(ev.deblurred_mm for ev in same)
     return max((ev for ev in same if ev.deblurred_mm >= longest - best.sigma_along_mm), key=lambda ev: ev.score)
+
+
+def _median_over_rows(a: np.ndarray) -> np.ndarray:
+    """``np.median(a, axis=0)`` of an (n, m) array, the same values in a fifth of the time: partitioning
+    the contiguous transpose's rows (np.median partitions along the strided axis; ~400 against ~70 us for
+    the gate's 31 x 684 cross-section stack, once per tracked volume)."""
+    n = a.shape[0]
+    t = np.ascontiguousarray(np.asarray(a, dtype=np.float64).T)
+    k = n // 2
+    if n % 2:
+        t.partition(k, axis=1)
+        return t[:, k].copy()
+    t.partition([k - 1, k], axis=1)
+    return 0.5 * (t[:, k - 1] + t[:, k])
 
 
 def _box_interval(ijk0: np.ndarray, dijk: np.ndarray, hi) -> tuple[float, float]:

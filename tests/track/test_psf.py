@@ -171,3 +171,15 @@ def test_dynamic_range_on_the_physics_set():
     assert len(made) >= 15
     for name, got, true in made:
         assert got == pytest.approx(true, rel=0.30), name
+
+
+def test_dynamic_range_of_echoguides_heart_volume():
+    """On a beating-heart volume of echoguide's own simulator (55 dB display, its speckle from a different
+    scatterer model than pymust's) the estimate lies within 12 % (measured 53.3 dB, -3 %)."""
+    from echoguide.sim import BeatingHeartScene
+    from echoguide.track.intensity import tracking_voxels
+
+    scene = BeatingHeartScene(seed=2, duration_s=2.0)
+    volume = scene.simulate(0.0, 0).volume
+    got = estimate_dynamic_range_db(tracking_voxels(volume), volume.spacing_mm)
+    assert got == pytest.approx(scene.simulator.acoustics.dynamic_range_db, rel=0.12)

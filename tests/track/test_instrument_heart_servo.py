@@ -88,3 +88,16 @@ def test_local_tracking_holds_the_instrument_in_the_closed_loop_heart(bpm, seed,
     assert np.median(tips) <= 0.5
     assert np.mean(np.array(angs) <= 3.0) >= 0.97, sorted(angs)[-5:]
     assert max(angs) <= 4.0, (max(angs), log[int(np.argmax(angs))][2].t_s)
+
+
+def test_first_detection_takes_the_candidate_whose_markers_are_identified():
+    """At the first volume of the heart servo with seed 3 two candidates on the same shaft pass the gates,
+    one with its markers identified and one without (the visible tip there ends 5 mm short of the true one:
+    tissue touches it), scoring 76.8 and 76.9. Until 2026-12-25 the higher score won and the tip came out
+    5.0 mm off (5.9 mm at the next volume, both trackers of the replays above with seed 3); the markers,
+    the instrument's own signature, now decide on the same line: tip within 1 mm (measured 0.22 mm)."""
+    rig = servo_heart_rig(bpm=60.0, seed=3)
+    out = rig.scene.simulate(0.0, 0)
+    pose = InstrumentTracker(InstrumentModel.from_instrument(rig.scene.instrument)).detect(out.volume)
+    assert pose.found and pose.tip_source == "markers"
+    assert float(np.linalg.norm(pose.tip_mm - out.truth.instrument_tip_mm)) <= 1.0

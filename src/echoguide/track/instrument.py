@@ -1271,22 +1271,32 @@ def _longest_on_the_line(best: _Candidate, accepted: list[_Candidate]) -> _Candi
     score gives the pose; never one without markers in place of one whose markers were identified (they
     are the instrument's own signature, and fix its tip). Only through a wide PSF
     (``InstrumentModel.wide_psf_mm``): through a sharp one every candidate's fit settles on the same axis
-    to a fraction of a degree, and the best score stands.
+    to a fraction of a degree, and the best score stands, unless it has no markers and a candidate on its
+    line has them identified (then the best of those: a visible tip can end short of the true one).
     """
-    if not best.wide:
-        return best
     ends = np.array([[-0.5], [0.0], [0.5]]) * best.length_mm
     pts = best.line.center_mm[None] + ends * best.line.direction[None]
 
-    def holds(ev: _Candidate) -> bool:
+    def on_line(ev: _Candidate, v: np.ndarray) -> tuple[bool, np.ndarray]:
         d = ev.line.direction
-        v = pts - ev.surface_tip_mm[None]
         along = v @ d
         off = v - along[:, None] * d[None]
-        return bool(np.all(np.sqrt((off * off).sum(axis=1)) <= ev.ribbon_mm)
-                    and np.all((along >= -ev.ribbon_mm) & (along <= ev.visible_mm + ev.ribbon_mm)))
+        return bool(np.all(np.sqrt((off * off).sum(axis=1)) <= ev.ribbon_mm)), along
+
+    def holds(ev: _Candidate) -> bool:
+        near, along = on_line(ev, pts - ev.surface_tip_mm[None])
+        return near and bool(np.all((along >= -ev.ribbon_mm) & (along <= ev.visible_mm + ev.ribbon_mm)))
 
     marked = best.pose_kw["tip_source"] == "markers"
+    if not best.wide:
+        if marked:
+            return best
+        # The same shaft (its segment within the other's ribbon) with its markers identified: they are the
+        # instrument's own signature and fix its tip, where the visible tip can end short of the true one
+        # (tissue touching it). Their tip moves the surface tip, so only the line is compared.
+        signed = [ev for ev in accepted if ev.pose_kw["tip_source"] == "markers"
+                  and on_line(ev, pts - ev.line.center_mm[None])[0]]
+        return max(signed, key=lambda ev: ev.score) if signed else best
     same = [ev for ev in accepted
             if ev is best or (ev.deblurred_mm > best.deblurred_mm and holds(ev)
                               and (ev.pose_kw["tip_source"] == "markers" or not marked))]

@@ -261,7 +261,7 @@ def test_no_pose_has_its_tip_at_the_handle_end(results):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (second session): angle RMS 2.36 deg, max 5.23 deg (pyr_anchor_A_phi30), centreline offset max 1.57 mm, over the 21 volumes found (2.55 / 5.26 / 1.49 over 22 before the brightest-echo fit spanned the refined line's visible shaft through a wide PSF and the extent followed the line to the field's edge, 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo, 3.90 / 9.46 / 2.86 before physics17). The error is mostly across the shaft (2.0 deg RMS, against 1.3 deg in elevation), and the echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the volumes found (bench/physics_echo_line.py): likely the coating's speckle through a 2-3 mm lateral PSF")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (second session): angle RMS 2.33 deg, max 5.23 deg (pyr_anchor_A_phi30), centreline offset max 1.57 mm, over the 21 volumes found (2.55 / 5.26 / 1.49 over 22 before the brightest-echo fit spanned the refined line's visible shaft through a wide PSF and the extent followed the line to the field's edge, 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo, 3.90 / 9.46 / 2.86 before physics17). The error is mostly across the shaft (1.9 deg RMS, against 1.4 deg in elevation), and the echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the volumes found (bench/physics_echo_line.py): likely the coating's speckle through a 2-3 mm lateral PSF")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0
@@ -269,7 +269,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): tip RMS 1.15 mm (max 1.87) on the marker volumes found (1.10 mm at the session\'s start, 1.44 mm before the pose was measured on the brightest echo), markers identified on 3 of the 12 marker volumes, roll RMS 19.4 deg; the tip comes from the visible extent where the markers are not identified')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): tip RMS 1.13 mm (max 1.87) on the marker volumes found (1.10 mm at the session\'s start, 1.44 mm before the pose was measured on the brightest echo), markers identified on 4 of the 12 marker volumes, roll RMS 25.7 deg; the tip comes from the visible extent where the markers are not identified')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 

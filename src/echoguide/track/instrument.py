@@ -884,7 +884,7 @@ class InstrumentTracker:
                 bright = fit_ridge_line(sampler, c_r, d_r, t_r + 1.5, min(e_r, t_r + 60.0), half_width_mm=ribbon,
                                         iterations=2)
                 span = (t_r, e_r)
-            else:
+            else:  # (the fit's own offsets: a marker flip above may since have re-based c, tip_s and d)
                 bright = fit_ridge_line(sampler, fit.center_mm, fit.direction, fit_from, fit_to, half_width_mm=ribbon,
                                         iterations=2)
                 span = (fit_from - 1.5, fit_to)
@@ -922,9 +922,9 @@ class InstrumentTracker:
         and size: the shaft ends at the outermost points of its visible extent where the line's echo
         (box-filtered over 1.5 mm) is within 6 dB of the shaft's median level along it, ``6 / DR * 255``
         grey levels on a display linear in dB over ``DR`` (``range_db``: measured from the speckle, else the
-        gate's best template's). An end cut by the field's edge is still at the shaft's level there: 0. This needs no PSF model, so it
-        holds where no speckle is in view to measure one, and where a strong echo in water (a target
-        string) blooms far past its ends through the PSF's tails.
+        gate's best template's). An end cut by the field's edge is still at the shaft's level there: 0.
+        This needs no PSF model, so it holds where no speckle is in view to measure one, and where a strong
+        echo in water (a target string) blooms far past its ends through the PSF's tails.
         """
         step = 0.25
         s = np.arange(tip_s, end_s + 1e-9, step)
@@ -1150,7 +1150,8 @@ class InstrumentTracker:
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         # how far the tip end's echo stops short of the field's edge (inf where it runs on into tissue)
-        tip_gap_mm = (math.inf if lo_through else to_edge_lo) if handle_plus else (math.inf if hi_through else to_edge_hi)
+        tip_gap_mm = ((math.inf if lo_through else to_edge_lo) if handle_plus
+                      else (math.inf if hi_through else to_edge_hi))
         if handle_plus:
             return float(s[lo]), float(s[hi]), d, float(s[lo_firm]), handle_gap_mm, tip_gap_mm
         return -float(s[hi]), -float(s[lo]), -d, -float(s[hi_firm]), handle_gap_mm, tip_gap_mm

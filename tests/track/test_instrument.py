@@ -153,6 +153,8 @@ def test_bad_inputs_raise():
         InstrumentModel(psf_sigma_mm=(0.0, 1.0))
     with pytest.raises(ValueError, match="dynamic_range_db"):
         InstrumentModel(dynamic_range_db=5.0)
+    with pytest.raises(ValueError, match="min_gapped_length_mm"):
+        InstrumentModel(min_gapped_length_mm=10.0)  # shorter than a detection's minimum visible length
     tracker = InstrumentTracker(InstrumentModel())
     with pytest.raises(TypeError, match="Volume"):
         tracker.detect(np.zeros((10, 10, 10), np.uint8))

@@ -230,7 +230,7 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): 0.724 of the 29 instrument volumes (box 0.72, pyramidal 0.75; 0.759 before the extent followed a line to the field\'s edge, which rejects rod_B_phi45 instead of reporting it the wrong way round, its handle end 9 mm inside the field); 8 missed: anchor_B_phi10 (18-19 mm between its half-amplitude ends, under the 20 mm a detection asks for), anchor_B_phi30 (handle gap 6-8 mm) and anchor_B_phi50 (handle gap ~11 mm, markers not identified), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_A_phi50 and rod_B_phi45 (handle gap 7.5-9 mm: the echo ends where the diverging wave no longer insonifies the box), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83); the thesis gate finds 0')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (third session): 0.793 of the 29 instrument volumes (box 0.80, pyramidal 0.75; 0.724 before a detection\'s last pass took a shaft of 30 mm or more whose far end lies inside the field, which finds rod_A_phi50 and rod_B_phi45); 6 missed: anchor_B_phi10 (18-19 mm between its half-amplitude ends, under the 20 mm a detection asks for), anchor_B_phi30 (ridge 0.33-0.38 of the line\'s height, under the 0.38-0.39 asked, 0.6 of an ideal shaft\'s) and anchor_B_phi50 (handle gap ~10 mm, markers not identified, under 30 mm less its blooms), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83 beside walls); the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
@@ -258,6 +258,25 @@ def test_no_pose_has_its_tip_at_the_handle_end(results):
     tips = {r.name: r.instrument.tip_mm for r in results if r.instrument_found and r.instrument is not None}
     assert tips
     assert max(tips.values()) <= 5.0, max(tips.items(), key=lambda kv: kv[1])
+
+
+@pytest.mark.slow
+def test_a_long_shaft_whose_far_end_fades_inside_the_field_is_detected(volumes, results):
+    """rod_A_phi50 and rod_B_phi45 (no markers) show 25-38 mm of shaft whose far end lies 6-12 mm inside the
+    voxel box: the receive aperture's f-number no longer reaches the box's corner there, and the voxels do not
+    say so (water is 0 on both sides of that edge). The detection's last pass takes a shaft whose far end lies
+    inside the field where it is at least min_gapped_length_mm (30 mm) long, the right way round (the end
+    nearer the field's edge is the handle's). Measured 2026-12-25 (third session): 1.99 and 2.44 deg, tips
+    0.37 and 2.08 mm; both were missed before (handle gap). With the pass off (None) neither is found."""
+    by = {r.name: r for r in results}
+    for name in ("rod_A_phi50", "rod_B_phi45"):
+        r = by[name]
+        assert r.instrument_found, name
+        assert r.instrument.angle_deg <= 3.0 and r.instrument.tip_mm <= 3.0, (name, r.instrument)
+    from echoguide.track import InstrumentModel, InstrumentTracker
+    lv = next(v for v in volumes if v.name == "rod_B_phi45")
+    strict = InstrumentTracker(InstrumentModel(diameter_mm=lv.instrument.diameter_mm, min_gapped_length_mm=None))
+    assert not strict.detect(lv.volume).found
 
 
 @pytest.mark.slow

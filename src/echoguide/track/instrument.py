@@ -148,6 +148,15 @@ class InstrumentModel:
     max_handle_gap_mm : the shaft's visible echo must reach within this of the volume's
         boundary on the handle side (an instrument enters the field from outside), unless its markers
         are identified (a shaft's far part can fade below the display's floor before the edge).
+    min_gapped_length_mm : a detection's last pass (when no candidate passes the above) accepts a shaft
+        whose far end lies inside the field, without markers, where its visible echo (less the blur's
+        bloom at both ends) is at least this long. A shaft's far part leaves the imaged region before
+        the voxel box's edge where the receive aperture's f-number or the transmit's angular spread no
+        longer reach (a box corner of a matrix array's diverging wave), and nothing says so in the
+        voxels (water is 0 on both sides of that edge); what lies wholly inside the field and passes
+        the gates is shorter: a target string (the thesis' X: 14 mm), the 20 mm a detection asks for at
+        least. Default: the thesis' segment length, 30 mm. None: never (the handle end must reach the
+        field's edge, or the markers be identified). Not while tracking.
     track_ncc_threshold : NCC gate while tracking, i.e. for a candidate found in the window
         around the previous pose (hysteresis: continuity is evidence too; a leaflet lying
         along the shaft can pull a true instrument's NCC below the detection gate).
@@ -199,6 +208,7 @@ class InstrumentModel:
     max_tip_jump_mm: float = 4.0
     max_tip_speed_mm_s: float = 150.0
     max_handle_gap_mm: float = 5.0
+    min_gapped_length_mm: float | None = 30.0
     track_ncc_threshold: float = 0.75
     track_min_visible_length_mm: float = 15.0
     track_recover_mm: float = 7.0
@@ -234,6 +244,9 @@ class InstrumentModel:
             su, sw = (float(v) for v in self.psf_sigma_mm)
             if not (0.05 <= su <= 5 and 0.05 <= sw <= 10):
                 raise ValueError(f"psf_sigma_mm must be (axial, lateral) sigmas in mm, got {self.psf_sigma_mm}")
+        if self.min_gapped_length_mm is not None and not (self.min_gapped_length_mm >= self.min_visible_length_mm):
+            raise ValueError(f"min_gapped_length_mm must be None or >= min_visible_length_mm "
+                             f"({self.min_visible_length_mm}), got {self.min_gapped_length_mm}")
         if self.dynamic_range_db is not None and not (10 <= self.dynamic_range_db <= 120):
             raise ValueError(f"dynamic_range_db must be in [10, 120], got {self.dynamic_range_db}")
         r, hw, px = self.radius_mm, self.half_width_mm, self.pixel_mm
@@ -463,7 +476,9 @@ class InstrumentTracker:
         self._range_db: float | None = None  # the display's dynamic range from the speckle (dB), with _speckle
         self._bank_cache = None  # (allowed mask bytes, indices, rows) of the gate's template bank
         self._rejected: list[str] = []  # why the last candidates were rejected (debug logging)
-        self._gap_with_markers = False  # _best_pose's second pass: a handle gap is allowed with markers
+        # _best_pose's pass: "edge" (the handle end reaches the field's edge), "markers" (a handle gap is
+        # allowed with the markers identified) or "long" (a gap is allowed on a long shaft, detection only)
+        self._gap_pass = "edge"
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -659,10 +674,14 @@ class InstrumentTracker:
         best = None
         accepted = []
         self._rejected = []
-        # Second pass, only when the first finds nothing and the model has markers: a visible shaft that
-        # ends short of the field's edge (its far part faded) is accepted with its markers identified.
-        for gap_with_markers in (False, True) if self.model.markers is not None else (False,):
-            self._gap_with_markers = gap_with_markers
+        # Later passes, only when the earlier ones find nothing: a visible shaft that ends short of the
+        # field's edge (its far part faded) is accepted with its markers identified (a model with markers),
+        # and, when detecting, where it is longer than min_gapped_length_mm (_evaluate).
+        passes = ("edge",) + (("markers",) if self.model.markers is not None else ())
+        if not local and self.model.min_gapped_length_mm is not None:
+            passes += ("long",)
+        for gap_pass in passes:
+            self._gap_pass = gap_pass
             try:
                 for line in candidates:
                     ev = self._evaluate(sampler, bg, line, prev,
@@ -674,7 +693,7 @@ class InstrumentTracker:
                     if ev is not None and (best is None or ev.score > best.score):
                         best = ev
             finally:
-                self._gap_with_markers = False
+                self._gap_pass = "edge"
             if best is not None:
                 break
         if best is None:
@@ -823,8 +842,6 @@ class InstrumentTracker:
                 roll = (fit_m.roll_rad + math.atan2(float(n_helix @ e2), float(n_helix @ e1))) % (2 * math.pi)
         if require_markers and tip_source != "markers":
             return self._reject("no markers")
-        if handle_gap > m.max_handle_gap_mm and tip_source != "markers":
-            return self._reject(f"handle gap {handle_gap:.1f} mm without markers")
         if not local and tip_gap < _TIP_IN_FIELD_MM:
             # Both ends of the echo run to the field's edge: no tip in view. A detection needs one (a pose
             # is a tip to guide); such a line is a streak through the field (a grating lobe at the edge of
@@ -851,6 +868,12 @@ class InstrumentTracker:
             # be followed) must show its markers: a line that runs off a short visible shaft into
             # tissue beyond its tip (the X, a leaflet) is as long, but has none.
             return self._reject("short without markers")
+        if handle_gap > m.max_handle_gap_mm and tip_source != "markers" and not (
+                self._gap_pass == "long" and deblurred >= m.min_gapped_length_mm):
+            # Both ends inside the field and no markers: a shaft whose far part faded before the field's
+            # edge, or something lying wholly inside the field (a string, a tissue edge). A detection's
+            # last pass takes it for a shaft where it runs on longer than such things do.
+            return self._reject(f"handle gap {handle_gap:.1f} mm without markers")
         if tip_source == "extent" and prev is not None and prev.tip_source in ("markers", "previous"):
             # Without markers the visible tip is a poor guess (tissue touching the tip hides its end or
             # runs on from it): keep the previous tip on the new axis where it lies beyond the visible
@@ -1142,11 +1165,11 @@ class InstrumentTracker:
         # A shaft that runs into bright tissue reaching the field's edge (a wall it crosses) and is
         # not seen again does reach the edge.
         handle_gap_mm = (0.0 if hi_through else to_edge_hi) if handle_plus else (0.0 if lo_through else to_edge_lo)
-        if handle_gap_mm > self.model.max_handle_gap_mm and not self._gap_with_markers:
-            # both ends inside the field: not a shaft entering it (e.g. a target string); in the second
-            # pass of _best_pose, with markers in the model, a pose must then show them (_evaluate): a
-            # shaft's far part can fade below the display's floor before the field's edge (its echo falls
-            # with the incidence angle)
+        if handle_gap_mm > self.model.max_handle_gap_mm and self._gap_pass == "edge":
+            # both ends inside the field: not a shaft entering it (e.g. a target string); in _best_pose's
+            # later passes a pose must then show its markers, or (detecting) be long (_evaluate): a shaft's
+            # far part can fade below the display's floor before the field's edge (its echo falls with the
+            # incidence angle, or the receive aperture no longer reaches there)
             return self._reject(f"handle gap {handle_gap_mm:.1f} mm")
         # (the tip end beyond a bridged stretch is less sure: markers may lie up to the firm end)
         # how far the tip end's echo stops short of the field's edge (inf where it runs on into tissue)

@@ -66,6 +66,7 @@ def write_montages(out_dir, volumes: list[LabelledVolume], results: list[VolumeR
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -95,7 +96,12 @@ def write_montages(out_dir, volumes: list[LabelledVolume], results: list[VolumeR
                 ax.set_ylim(ext[2], ext[3])
                 ax.tick_params(labelsize=6)
                 ax.set_title(f"{lv.name}  ({'x-z' if col == 0 else 'x-y'} MIP, mm)", fontsize=7)
-        axs[0, 0].legend(fontsize=6, loc="lower left")
+        # one legend per page from proxies: a page's first volume may have nothing drawn (no instrument, none found)
+        keys = [Line2D([], [], color="g", ls="-", label="truth"), Line2D([], [], color="r", ls="-", label="echoguide"),
+                Line2D([], [], color="y", ls="--", label="RANSAC"),
+                Line2D([], [], color="c", marker="+", ls="", label="target (truth)"),
+                Line2D([], [], color="m", marker="x", ls="", label="target (found)")]
+        axs[0, 0].legend(handles=keys, fontsize=6, loc="lower left")
         fig.tight_layout()
         path = out_dir / f"montage_{page // per_page + 1:02d}.png"
         fig.savefig(path, dpi=80)

@@ -146,3 +146,29 @@ def test_ridge_contrast_outside_the_field_is_not_a_dark_side():
     v_in = sampler.segment_means(c_in, d, 20.0)
     assert ridge_contrast(sampler, c_in, d, v_in, 20.0, field_only=True, **kw)[0] == \
         ridge_contrast(sampler, c_in, d, v_in, 20.0, **kw)[0]
+
+
+def test_coarse_candidates_on_two_grid_phases():
+    """``phases=2`` adds the position grid shifted by half a step (a body-centred lattice): a bright tube
+    in speckle-like noise is found by both, within the 10 degree lattice and a pooled grid step; any
+    other phase count is refused."""
+    from echoguide.track.search import coarse_candidates
+
+    rng = np.random.default_rng(3)
+    nz, ny, nx = 60, 40, 70
+    z, y, x = np.meshgrid(np.arange(nz) * 0.6, np.arange(ny) * 0.6, np.arange(nx) * 0.6, indexing="ij")
+    p0, d = np.array([8.0, 11.7, 14.0]), np.array([math.cos(0.4), 0.1, -math.sin(0.4)])
+    d /= np.linalg.norm(d)
+    rel = np.stack([x, y, z], axis=-1) - p0
+    dist = np.linalg.norm(rel - (rel @ d)[..., None] * d, axis=-1)
+    along = rel @ d
+    vox = 30 * rng.random((nz, ny, nx)) + 200 * np.exp(-0.5 * (dist / 1.0) ** 2) * ((along > 0) & (along < 30))
+    vol = Volume(np.clip(vox, 0, 255).astype(np.uint8), np.diag([0.6, 0.6, 0.6, 1.0]))
+    for phases in (1, 2):
+        best = coarse_candidates(RadonSampler(vol), 20.0, max_keep=3, phases=phases)[0]
+        u = best.direction / np.linalg.norm(best.direction)
+        assert math.degrees(math.acos(min(abs(float(u @ d)), 1.0))) < 10.0, phases
+        off = best.center_mm - p0
+        assert np.linalg.norm(off - (off @ d) * d) < 2.5, phases
+    with pytest.raises(ValueError, match="phases"):
+        coarse_candidates(RadonSampler(vol), 20.0, phases=3)

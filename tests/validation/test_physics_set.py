@@ -230,7 +230,7 @@ def test_volumes_are_uint8_with_the_labelled_geometry(volumes):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (third session): 0.793 of the 29 instrument volumes (box 0.80, pyramidal 0.75; 0.724 before a detection\'s last pass took a shaft of 30 mm or more whose far end lies inside the field, which finds rod_A_phi50 and rod_B_phi45); 6 missed: anchor_B_phi10 (18-19 mm between its half-amplitude ends, under the 20 mm a detection asks for), anchor_B_phi30 (ridge 0.33-0.38 of the line\'s height, under the 0.38-0.39 asked, 0.6 of an ideal shaft\'s) and anchor_B_phi50 (handle gap ~10 mm, markers not identified, under 30 mm less its blooms), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83 beside walls); the thesis gate finds 0')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (third session): 0.828 of the 29 instrument volumes (box 0.84, pyramidal 0.75; 0.724 at the session\'s start: a detection\'s last pass takes a shaft of 30 mm or more whose far end lies inside the field, which finds rod_A_phi50 and rod_B_phi45, and the coarse search\'s second grid phase finds anchor_B_phi10 with its markers); 5 missed: anchor_B_phi30 (ridge 0.35-0.38 of the line\'s height, under the 0.38-0.39 asked, 0.6 of an ideal shaft\'s), anchor_B_phi50 (handle gap 10 mm, markers not identified, under 30 mm less its blooms), pyr_anchor_B_phi20 (short after fit, ncc 0.80), rod_B_phi30_crossed and rod_B_phi60_beside (ncc 0.5-0.83 beside walls); the thesis gate finds 0')
 def test_instruments_are_detected(summary):
     assert summary["detected_fraction"] >= 0.95
 
@@ -252,7 +252,9 @@ def test_no_pose_has_its_tip_at_the_handle_end(results):
     Until 2026-12-25 rod_B_phi45 came out with its tip 30.7 mm off, at the handle end: the extent sampled the
     line only half the box's diagonal either side of a candidate's centre, so from a centre near the handle
     end the line seemed to reach the field's edge at the tip end. Measured since: the worst tip error over
-    the poses found is 2.16 mm (rod_B_phi00_beside, from its visible extent). A shaft reported the wrong way
+    the poses found is 2.16 mm (rod_B_phi00_beside, from its visible extent); 1.85 mm (rod_B_phi45) since the
+    third session of 2026-12-25 (the coarse search's second grid phase, and shafts whose far end lies inside
+    the field). A shaft reported the wrong way
     round has its tip at the far end of its visible shaft, at least 20 mm (the shortest a detection accepts)
     from the true tip: 5 mm tells the two apart with room for the visible extent's error."""
     tips = {r.name: r.instrument.tip_mm for r in results if r.instrument_found and r.instrument is not None}
@@ -280,7 +282,7 @@ def test_a_long_shaft_whose_far_end_fades_inside_the_field_is_detected(volumes, 
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (second session): angle RMS 2.33 deg, max 5.23 deg (pyr_anchor_A_phi30), centreline offset max 1.57 mm, over the 21 volumes found (2.55 / 5.26 / 1.49 over 22 before the brightest-echo fit spanned the refined line's visible shaft through a wide PSF and the extent followed the line to the field's edge, 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo, 3.90 / 9.46 / 2.86 before physics17). The error is mostly across the shaft (1.9 deg RMS, against 1.4 deg in elevation), and the echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the volumes found (bench/physics_echo_line.py): likely the coating's speckle through a 2-3 mm lateral PSF")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (third session): angle RMS 2.18 deg, max 4.96 deg (pyr_anchor_A_phi30), centreline offset max 1.51 mm, over the 24 volumes found (2.33 / 5.23 / 1.57 over 21 at the session's start, before the coarse search's second grid phase; 2.55 / 5.26 / 1.49 over 22 before the brightest-echo fit spanned the refined line's visible shaft through a wide PSF, 2.80 / 5.65 / 2.34 before a detection measured its pose on the brightest echo, 3.90 / 9.46 / 2.86 before physics17). The error is mostly across the shaft, and the echo's own amplitude-weighted centroid line, iterated from the true axis, is 2.36-2.46 deg RMS from it on the volumes found in the second session (bench/physics_echo_line.py): likely the coating's speckle through a 2-3 mm lateral PSF")
 def test_axis_accuracy(summary):
     assert summary["angle_rms_deg"] <= 1.0
     assert summary["angle_max_deg"] <= 2.0
@@ -288,7 +290,7 @@ def test_axis_accuracy(summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session): tip RMS 1.13 mm (max 1.87) on the marker volumes found (1.10 mm at the session\'s start, 1.44 mm before the pose was measured on the brightest echo), markers identified on 4 of the 12 marker volumes, roll RMS 25.7 deg; the tip comes from the visible extent where the markers are not identified')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (third session): tip RMS 1.007 mm (max 1.83, pyr_anchor_A_phi30 from its markers) on the 9 marker volumes found (1.13 mm over 8 at the session\'s start, 1.44 mm before the pose was measured on the brightest echo), markers identified on 5 of the 12 marker volumes, roll RMS 38.4 deg (anchor_A_phi00: 72 deg); the tip comes from the visible extent where the markers are not identified')
 def test_tip_accuracy_with_markers(summary):
     assert summary["tip_rms_mm"] is not None and summary["tip_rms_mm"] <= 1.0
 
@@ -306,12 +308,14 @@ def test_gates_that_reject_a_line_along_the_beam_and_a_sheet_cut_by_the_field_ed
 @pytest.mark.slow
 def test_markers_read_from_the_surface_profile_through_a_wide_psf(results):
     """An anchor driver whose markers the NCC template misses through a PSF wider than the bands: the profile
-    fallback identifies them, and the tip they give is within the issue's 1 mm (measured 0.42 mm, 0.30 mm
-    since 2026-12-25). anchor_B_phi10 (no speckle in view; tip 0.62 mm from its markers) was the second case
-    until 2026-12-25: its far shaft fades 7 mm short of the field's edge and measures 18-19 mm between its
-    echo's half-amplitude points, under the 20 mm a detection needs (test_instruments_are_detected)."""
+    fallback identifies them, and the tip they give is within the issue's 1 mm (anchor_A_phi40_roll200:
+    0.42 mm, 0.30 mm since 2026-12-25, 0.58 mm since the coarse search's second grid phase). anchor_B_phi10 (no
+    speckle in view; its far shaft fades 7 mm short of the field's edge) was the second case until 2026-12-25,
+    then missed (18-19 mm between its echo's half-amplitude points, under the 20 mm a detection needs); since
+    the second grid phase (2026-12-25, third session) a candidate with its markers identified is found again:
+    tip 0.67 mm."""
     by = {r.name: r for r in results}
-    for name in ("anchor_A_phi40_roll200",):
+    for name in ("anchor_A_phi40_roll200", "anchor_B_phi10_roll135"):
         r = by[name]
         assert r.instrument_found and r.tip_source == "markers", name
         assert r.instrument.tip_mm <= 1.0, (name, r.instrument.tip_mm)
@@ -452,7 +456,7 @@ def _display_variants(lv):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (second session) on 5 volumes x 6 variants: found in one display and not the other 2 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range); up to 3.4 deg (pyr_rod_B_phi40 at -6 dB) and 4.4 mm (anchor_B_phi20_roll330_crossed at +6 dB) apart (4.7 deg / 4.4 mm at the session\'s start, 9.0 deg / 5.3 mm before physics17)')
+@pytest.mark.xfail(strict=True, reason='measured 2026-12-25 (third session) on 5 volumes x 6 variants: found in one display and not the other 3 times (pyr_rod_B_phi40 at +6 dB and a 25 % wider range, rod_B_phi30_crossed, missed in the original, found at a 20 % narrower range); up to 2.9 deg (anchor_B_phi20_roll330_crossed at a 20 % narrower range) and 3.3 mm (pyr_rod_B_phi40 at -6 dB) apart (3.4 deg / 4.4 mm at the session\'s start, 4.7 deg / 4.4 mm a session before, 9.0 deg / 5.3 mm before physics17)')
 def test_pose_is_the_same_for_another_gain_range_or_voxel_size(volumes):
     from echoguide import geometry
     from echoguide.track import InstrumentModel, InstrumentTracker

@@ -611,7 +611,7 @@ class InstrumentTracker:
         if self.search == "exhaustive":
             candidates = [exhaustive_grid_search(sampler, L)]
         else:
-            coarse = coarse_candidates(sampler, L, max_keep=self.model.detect_candidates)
+            coarse = coarse_candidates(sampler, L, max_keep=self.model.detect_candidates, phases=2)
             if prev is not None and self._line_hint is not None:
                 coarse.append(self._line_hint)  # where the shaft was just before the loss
             candidates = [refine_line(sampler, c, L, self._detect_levels) for c in coarse]

@@ -242,7 +242,8 @@ def non_maximum_suppression(lines: list[Line], *, max_keep: int, angle_deg: floa
 def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: float = 10.0,
                       max_positions: int = 7200, refine_positions: int = 400, grid_step: int = 2,
                       max_keep: int = 6, ridge_offset_mm: float = 2.5, center_mm: np.ndarray | None = None,
-                      radius_mm: float | None = None, ridge_offset_across_mm: float | None = None) -> list[Line]:
+                      radius_mm: float | None = None, ridge_offset_across_mm: float | None = None,
+                      phases: int = 1) -> list[Line]:
     """Coarse stage of detection on the pooled volume, in two passes, ranked by ridge contrast.
 
     Positions are every ``grid_step`` pooled voxels (4 original voxels, finer
@@ -262,17 +263,29 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
     first (:meth:`RadonSampler.restrict_coarse`) to save the rest.
     ``ridge_offset_across_mm`` (mm, default ``ridge_offset_mm``): offset of the ridge
     contrast's side lines across the line (see :func:`ridge_contrast`).
+    ``phases``: 1, the position grid from the pooled volume's first voxel; 2, also the grid shifted by
+    half a step along every axis (a body-centred lattice: ``max_positions`` and ``refine_positions`` are
+    then per phase). A grid anchored at one corner makes which positions fall on a shaft depend on how
+    the voxel array is stored (the same volume with its axes reversed gave other candidates, and lost
+    shafts the original found); the second phase halves the largest distance from a shaft to the
+    nearest position.
     """
+    if phases not in (1, 2):
+        raise ValueError(f"phases must be 1 or 2, got {phases}")
     coarse = sampler.coarse()
-    sub = coarse.voxels[::grid_step, ::grid_step, ::grid_step]
-    flat = sub.ravel()
+    offsets = [(0, 0, 0)] + ([(grid_step // 2,) * 3] if phases == 2 and grid_step >= 2 else [])
+    flats, ijks = [], []
+    for o in offsets:
+        sub = coarse.voxels[o[2]::grid_step, o[1]::grid_step, o[0]::grid_step]
+        k, j, i = np.unravel_index(np.arange(sub.size), sub.shape)
+        flats.append(sub.ravel())
+        ijks.append(np.stack([i, j, k], axis=1) * grid_step + np.asarray(o))
+    flat, ijk_all = np.concatenate(flats), np.concatenate(ijks)
+    us_from_ijk = np.linalg.inv(coarse.ijk_from_us)
     if (center_mm is None) != (radius_mm is None):
         raise ValueError("center_mm and radius_mm go together")
     if center_mm is not None:
-        k, j, i = np.unravel_index(np.arange(flat.size), sub.shape)
-        ijk = np.stack([i, j, k], axis=1).astype(float) * grid_step
-        us_from_ijk = np.linalg.inv(coarse.ijk_from_us)
-        pos = ijk @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
+        pos = ijk_all.astype(float) @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
         inside = np.flatnonzero(np.sum((pos - np.asarray(center_mm, dtype=float)[None]) ** 2, axis=1)
                                 <= float(radius_mm) ** 2)
         if inside.size == 0:
@@ -282,12 +295,10 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
         bright = np.flatnonzero(flat > max(float(np.median(flat)), 0.0))
     if bright.size == 0:
         return []
-    if bright.size > max_positions:
-        bright = bright[np.argpartition(flat[bright], bright.size - max_positions)[bright.size - max_positions:]]
-    k, j, i = np.unravel_index(bright, sub.shape)
-    ijk = np.stack([i, j, k], axis=1).astype(float) * grid_step
-    us_from_ijk = np.linalg.inv(coarse.ijk_from_us)
-    centers = ijk @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
+    n_max = max_positions * len(offsets)
+    if bright.size > n_max:
+        bright = bright[np.argpartition(flat[bright], bright.size - n_max)[bright.size - n_max:]]
+    centers = ijk_all[bright].astype(float) @ us_from_ijk[:3, :3].T + us_from_ijk[:3, 3]
 
     def best_ridges(cents, dirs, n_best, step_mm):
         vals = coarse.segment_means_grid(cents, dirs, length_mm, step_mm)
@@ -301,7 +312,7 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
         return ridge[np.arange(len(cents)), b], cand_dirs.reshape(len(cents), n_best, 3)[np.arange(len(cents)), b]
 
     ridge1, _ = best_ridges(centers, hemisphere_directions(2 * spacing_deg), 2, 2.5)
-    keep = np.argsort(-ridge1)[:refine_positions]
+    keep = np.argsort(-ridge1)[:refine_positions * len(offsets)]
     centers = centers[keep]
     ridge, dirs = best_ridges(centers, hemisphere_directions(spacing_deg), 3, 1.5)
     order = np.argsort(-ridge)[: 20 * max_keep]

@@ -68,9 +68,10 @@ def test_realtime_tracking_reports_poses_of_streamed_volumes(in_process):
     # farther than the ~2.8 mm the alternation moves it (3.5 mm). Which update falls in which phase depends on
     # the first detection: updates 1, 3, ... were the good ones before 2026-12-25 (third session), where the
     # first detection put its tip 17.8 mm off; since the coarse search's second grid phase that detection is
-    # 0.5 mm off and updates 0, 2, 4 are the good ones. (The cycle: while tracking, each update's cross-section
-    # PSF is the one the gate fitted on the last pose, and the two poses fit each other's: 0.8 mm / 35 dB and
-    # 0.63 mm / 50 dB, whose ridge side lines end the visible shaft 3 mm apart.)
+    # 0.5 mm off and updates 0, 2, 4 are the good ones. (The cycle: the visible extent's walk toward the tip
+    # stops where the ridge falls below 0.4 of its level, the median over one segment about the search line's
+    # centre, and that centre comes from the last pose's visible shaft: the two poses' centres, 2.6 mm apart
+    # along the shaft, end the walk 3 mm apart.)
     errs = [float(np.linalg.norm(e - sim.truth.instrument_tip_mm)) for e in expected[1:5]]
     assert min(errs[:2]) < 1.0 and max(errs) < 3.5, errs
     m = rt.metrics()

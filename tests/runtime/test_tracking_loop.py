@@ -68,10 +68,10 @@ def test_realtime_tracking_reports_poses_of_streamed_volumes(in_process):
     # farther than the ~2.8 mm the alternation moves it (3.5 mm). Which update falls in which phase depends on
     # the first detection: updates 1, 3, ... were the good ones before 2026-12-25 (third session), where the
     # first detection put its tip 17.8 mm off; since the coarse search's second grid phase that detection is
-    # 0.5 mm off and updates 0, 2, 4 are the good ones. (The cycle: the visible extent's walk toward the tip
-    # stops where the ridge falls below 0.4 of its level, the median over one segment about the search line's
-    # centre, and that centre comes from the last pose's visible shaft: the two poses' centres, 2.6 mm apart
-    # along the shaft, end the walk 3 mm apart.)
+    # 0.5 mm off and updates 0, 2, 4 are the good ones. (The cycle's cause is not pinned down: the two poses'
+    # search lines differ by a fraction of a millimetre across the shaft, and the visible extent's walk toward
+    # the tip ends 3 mm apart on them; the gate's PSF carried between updates, and the line's centre along the
+    # same line, were tried and do not move it.)
     errs = [float(np.linalg.norm(e - sim.truth.instrument_tip_mm)) for e in expected[1:5]]
     assert min(errs[:2]) < 1.0 and max(errs) < 3.5, errs
     m = rt.metrics()

@@ -154,9 +154,9 @@ class InstrumentModel:
         the voxel box's edge where the receive aperture's f-number or the transmit's angular spread no
         longer reach (a box corner of a matrix array's diverging wave), and nothing says so in the
         voxels (water is 0 on both sides of that edge); what lies wholly inside the field and passes
-        the gates is shorter: a target string (the thesis' X: 14 mm), the 20 mm a detection asks for at
-        least. Default: the thesis' segment length, 30 mm. None: never (the handle end must reach the
-        field's edge, or the markers be identified). Not while tracking.
+        the gates is shorter: a target string (the thesis' X has 14 mm strings; the servo tank's X shows
+        20.5 mm through its blur). Default: the thesis' segment length, 30 mm. None: never (the handle end
+        must reach the field's edge, or the markers be identified). Not while tracking.
     track_ncc_threshold : NCC gate while tracking, i.e. for a candidate found in the window
         around the previous pose (hysteresis: continuity is evidence too; a leaflet lying
         along the shaft can pull a true instrument's NCC below the detection gate).

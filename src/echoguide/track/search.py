@@ -265,10 +265,11 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
     contrast's side lines across the line (see :func:`ridge_contrast`).
     ``phases``: 1, the position grid from the pooled volume's first voxel; 2, also the grid shifted by
     half a step along every axis (a body-centred lattice: ``max_positions`` and ``refine_positions`` are
-    then per phase). A grid anchored at one corner makes which positions fall on a shaft depend on how
-    the voxel array is stored (the same volume with its axes reversed gave other candidates, and lost
-    shafts the original found); the second phase halves the largest distance from a shaft to the
-    nearest position.
+    then per phase). Which positions fall near a shaft depends on where the grid is anchored; the second
+    phase halves the largest distance from a line to the nearest position (on the physics set it found
+    one more shaft and lowered the angle error, 2026-12-25). Detection still depends on how the voxel
+    array is stored: the same volume with two of its axes reversed gives other candidates, and can be
+    lost where the original is found (measured on the physics set with either phase count).
     """
     if phases not in (1, 2):
         raise ValueError(f"phases must be 1 or 2, got {phases}")

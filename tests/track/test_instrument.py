@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from echoguide import Volume, geometry
-from echoguide.sim import (Instrument, InstrumentPlacement, ProbeGeometry, SceneFrame, ServoTankScene,
-                           SimulatedSource, Simulator, TankScene, TissuePrimitive, tank_protocol)
+from echoguide.sim import (BeatingHeartScene, Instrument, InstrumentPlacement, ProbeGeometry, SceneFrame,
+                           ServoTankScene, SimulatedSource, Simulator, TankScene, TissuePrimitive, tank_protocol)
 from echoguide.sim.acoustics import Acoustics
 from echoguide.track import InstrumentModel, InstrumentTracker
 
@@ -235,3 +235,20 @@ def test_pyramidal_tank_volumes_are_tracked_like_linear_ones():
         assert pose.found, trial
         assert math.degrees(geometry.line_angle_rad(pose.direction, sim.truth.instrument_direction)) < 1.5
         assert np.linalg.norm(pose.tip_mm - sim.truth.instrument_tip_mm) < 0.5
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (third session): on the beating heart with no instrument "
+                   "in view (seed 0, t = 1.75 s) the anchor driver's detection reports a pose, a 20.0 mm ridge along "
+                   "the elevation axis 1.5 mm above the field's bottom (ncc 0.88, ridge ratio 0.86, tip from the "
+                   "visible extent); the same at the session's start, which also found one at seed 3, t = 0.7 s "
+                   "(4 seeds x 7 times: 1 of 56 detections now, 2 then)")
+def test_no_pose_in_the_beating_heart_without_an_instrument():
+    """Volumes of the beating heart with the instrument out of the scene (the X target, annulus, leaflets and
+    walls in view): detection with the anchor driver's model and a 5 mm rod's reports no pose."""
+    found = []
+    for seed, t_s in ((0, 1.75), (3, 0.7), (1, 0.35)):
+        volume = BeatingHeartScene(seed=seed, duration_s=3.0, instrument_pose=lambda t: None).simulate(t_s, 0).volume
+        for model in (InstrumentModel.from_instrument(Instrument.anchor_driver()), InstrumentModel(diameter_mm=5.0)):
+            if InstrumentTracker(model).detect(volume).found:
+                found.append((seed, t_s, model.diameter_mm))
+    assert found == []

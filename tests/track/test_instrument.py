@@ -237,14 +237,14 @@ def test_pyramidal_tank_volumes_are_tracked_like_linear_ones():
         assert np.linalg.norm(pose.tip_mm - sim.truth.instrument_tip_mm) < 0.5
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (third session): on the beating heart with no instrument "
-                   "in view (seed 0, t = 1.75 s) the anchor driver's detection reports a pose, a 20.0 mm ridge along "
-                   "the elevation axis 1.5 mm above the field's bottom (ncc 0.88, ridge ratio 0.86, tip from the "
-                   "visible extent); the same at the session's start, which also found one at seed 3, t = 0.7 s "
-                   "(4 seeds x 7 times: 1 of 56 detections now, 2 then)")
 def test_no_pose_in_the_beating_heart_without_an_instrument():
     """Volumes of the beating heart with the instrument out of the scene (the X target, annulus, leaflets and
-    walls in view): detection with the anchor driver's model and a 5 mm rod's reports no pose."""
+    walls in view): detection with the anchor driver's model and a 5 mm rod's reports no pose.
+
+    Until 2026-12-25 (third session) the anchor driver's detection reported a pose at seed 0, t = 1.75 s: a
+    20.0 mm ridge along the elevation axis 1.5 mm above the field's bottom, a heart wall whose deeper part the
+    field's edge cuts (ncc 0.88, ridge ratio 0.86), and one at seed 3, t = 0.7 s earlier that session (4 seeds
+    x 7 times: 2 of 56 detections). Now a detection's ridge must have its far side in the field: 0 of 56."""
     found = []
     for seed, t_s in ((0, 1.75), (3, 0.7), (1, 0.35)):
         volume = BeatingHeartScene(seed=seed, duration_s=3.0, instrument_pose=lambda t: None).simulate(t_s, 0).volume

@@ -63,8 +63,8 @@ from echoguide.track.field import cross_section_frame, field_of_view, toward_pro
 from echoguide.track.intensity import tracking_voxels
 from echoguide.track.psf import estimate_dynamic_range_db, estimate_psf
 from echoguide.track.radon import BACKENDS, RadonSampler, check_tracking_volume
-from echoguide.track.search import (Line, _norm, coarse_candidates, exhaustive_grid_search, fit_ridge_line,
-                                    local_candidates, refine_line, ridge_contrast)
+from echoguide.track.search import (Line, _inside_fraction, _norm, coarse_candidates, exhaustive_grid_search,
+                                    fit_ridge_line, local_candidates, refine_line, ridge_contrast)
 from echoguide.volume import Volume
 
 logger = logging.getLogger(__name__)
@@ -815,6 +815,12 @@ class InstrumentTracker:
         need = max(m.min_ridge_ratio, 0.0 if local else m.min_ridge_fraction * ideal)
         if contrast < need * (value - bg.median) or (m.min_contrast is not None and contrast < m.min_contrast):
             return self._reject(f"ridge {contrast / max(value - bg.median, 1e-9):.2f} < {need:.2f}")
+        if not local and _inside_fraction(sampler, (centre - side * u)[None], d[None], length, 0.5)[0] < 0.5:
+            # The ridge's far side (the line its side offset behind the leading surface, along the beam) lies
+            # mostly beyond the field's far edge: the shaft's own rim and shadow are out of view, and a sheet of
+            # tissue the edge cuts is a ridge there too (a heart wall at the bottom of the field, its deeper
+            # part outside). Not a detection; a followed shaft may sink that deep.
+            return self._reject("at the field's far edge")
         tip_source, roll, found = "extent", None, None
         if m.markers is not None:
             u_tip = toward_probe(fov, surface_tip, d)

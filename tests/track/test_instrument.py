@@ -153,8 +153,10 @@ def test_bad_inputs_raise():
         InstrumentModel(psf_sigma_mm=(0.0, 1.0))
     with pytest.raises(ValueError, match="dynamic_range_db"):
         InstrumentModel(dynamic_range_db=5.0)
-    with pytest.raises(ValueError, match="min_gapped_length_mm"):
-        InstrumentModel(min_gapped_length_mm=10.0)  # shorter than a detection's minimum visible length
+    for bad in (-1.0, 0.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="min_gapped_length_mm"):
+            InstrumentModel(min_gapped_length_mm=bad)
+    InstrumentModel(min_visible_length_mm=35.0)  # the default min_gapped_length_mm (30) does not stand in the way
     tracker = InstrumentTracker(InstrumentModel())
     with pytest.raises(TypeError, match="Volume"):
         tracker.detect(np.zeros((10, 10, 10), np.uint8))

@@ -165,10 +165,22 @@ def test_coarse_candidates_on_two_grid_phases():
     vox = 30 * rng.random((nz, ny, nx)) + 200 * np.exp(-0.5 * (dist / 1.0) ** 2) * ((along > 0) & (along < 30))
     vol = Volume(np.clip(vox, 0, 255).astype(np.uint8), np.diag([0.6, 0.6, 0.6, 1.0]))
     for phases in (1, 2):
-        best = coarse_candidates(RadonSampler(vol), 20.0, max_keep=3, phases=phases)[0]
+        sampler = RadonSampler(vol)
+        lines = coarse_candidates(sampler, 20.0, max_keep=6, phases=phases)
+        best = lines[0]
         u = best.direction / np.linalg.norm(best.direction)
         assert math.degrees(math.acos(min(abs(float(u @ d)), 1.0))) < 10.0, phases
         off = best.center_mm - p0
         assert np.linalg.norm(off - (off @ d) * d) < 2.5, phases
+        # every candidate sits on a grid position of the pooled volume: all indices even (the first grid,
+        # step 2), or all odd (the second); the second grid only with phases=2
+        coarse = sampler.coarse()
+        ijk = np.array([coarse.ijk_from_us[:3, :3] @ ln.center_mm + coarse.ijk_from_us[:3, 3] for ln in lines])
+        np.testing.assert_allclose(ijk, np.round(ijk), atol=1e-6)
+        parity = np.round(ijk).astype(int) % 2
+        assert np.all((parity == 0).all(axis=1) | (parity == 1).all(axis=1)), parity
+        assert parity.any() == (phases == 2), (phases, parity)
     with pytest.raises(ValueError, match="phases"):
         coarse_candidates(RadonSampler(vol), 20.0, phases=3)
+    with pytest.raises(ValueError, match="grid_step"):
+        coarse_candidates(RadonSampler(vol), 20.0, phases=2, grid_step=1)

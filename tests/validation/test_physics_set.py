@@ -269,16 +269,17 @@ def test_a_long_shaft_whose_far_end_fades_inside_the_field_is_detected(volumes, 
     say so (water is 0 on both sides of that edge). The detection's last pass takes a shaft whose far end lies
     inside the field where it is at least min_gapped_length_mm (30 mm) long, the right way round (the end
     nearer the field's edge is the handle's). Measured 2026-12-25 (third session): 1.99 and 2.44 deg, tips
-    0.37 and 2.08 mm; both were missed before (handle gap). With the pass off (None) neither is found."""
+    0.37 and 2.08 mm; 1.99 and 1.01 deg, 0.37 and 1.85 mm since the coarse search's second grid phase; both
+    were missed before (handle gap). With the pass off (None) neither is found."""
     by = {r.name: r for r in results}
     for name in ("rod_A_phi50", "rod_B_phi45"):
         r = by[name]
         assert r.instrument_found, name
         assert r.instrument.angle_deg <= 3.0 and r.instrument.tip_mm <= 3.0, (name, r.instrument)
     from echoguide.track import InstrumentModel, InstrumentTracker
-    lv = next(v for v in volumes if v.name == "rod_B_phi45")
-    strict = InstrumentTracker(InstrumentModel(diameter_mm=lv.instrument.diameter_mm, min_gapped_length_mm=None))
-    assert not strict.detect(lv.volume).found
+    for lv in (v for v in volumes if v.name in ("rod_A_phi50", "rod_B_phi45")):
+        strict = InstrumentTracker(InstrumentModel(diameter_mm=lv.instrument.diameter_mm, min_gapped_length_mm=None))
+        assert not strict.detect(lv.volume).found, lv.name
 
 
 @pytest.mark.slow

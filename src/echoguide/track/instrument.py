@@ -147,7 +147,8 @@ class InstrumentModel:
         (tissue beside the shaft near its tip can hide the ridge but not the markers).
     max_handle_gap_mm : the shaft's visible echo must reach within this of the volume's
         boundary on the handle side (an instrument enters the field from outside), unless its markers
-        are identified (a shaft's far part can fade below the display's floor before the edge).
+        are identified (a shaft's far part can fade below the display's floor before the edge), or, when
+        detecting, the shaft is long (``min_gapped_length_mm``).
     min_gapped_length_mm : a detection's last pass (when no candidate passes the above) accepts a shaft
         whose far end lies inside the field, without markers, where its visible echo (less the blur's
         bloom at both ends) is at least this long. A shaft's far part leaves the imaged region before
@@ -244,9 +245,9 @@ class InstrumentModel:
             su, sw = (float(v) for v in self.psf_sigma_mm)
             if not (0.05 <= su <= 5 and 0.05 <= sw <= 10):
                 raise ValueError(f"psf_sigma_mm must be (axial, lateral) sigmas in mm, got {self.psf_sigma_mm}")
-        if self.min_gapped_length_mm is not None and not (self.min_gapped_length_mm >= self.min_visible_length_mm):
-            raise ValueError(f"min_gapped_length_mm must be None or >= min_visible_length_mm "
-                             f"({self.min_visible_length_mm}), got {self.min_gapped_length_mm}")
+        if self.min_gapped_length_mm is not None and not (0 < self.min_gapped_length_mm < math.inf):
+            raise ValueError(f"min_gapped_length_mm must be None or a positive length (mm), "
+                             f"got {self.min_gapped_length_mm}")
         if self.dynamic_range_db is not None and not (10 <= self.dynamic_range_db <= 120):
             raise ValueError(f"dynamic_range_db must be in [10, 120], got {self.dynamic_range_db}")
         r, hw, px = self.radius_mm, self.half_width_mm, self.pixel_mm

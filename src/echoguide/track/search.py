@@ -264,17 +264,21 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
     ``ridge_offset_across_mm`` (mm, default ``ridge_offset_mm``): offset of the ridge
     contrast's side lines across the line (see :func:`ridge_contrast`).
     ``phases``: 1, the position grid from the pooled volume's first voxel; 2, also the grid shifted by
-    half a step along every axis (a body-centred lattice: ``max_positions`` and ``refine_positions`` are
-    then per phase). Which positions fall near a shaft depends on where the grid is anchored; the second
-    phase halves the largest distance from a line to the nearest position (on the physics set it found
-    one more shaft and lowered the angle error, 2026-12-25). Detection still depends on how the voxel
+    ``grid_step // 2`` pooled voxels along every axis (a body-centred lattice; ``grid_step`` must then be
+    at least 2), with ``max_positions`` and ``refine_positions`` doubled and pooled over both grids.
+    Which positions fall near a shaft depends on where the grid is anchored; the second phase brings the
+    worst distance from an axis-aligned line to the nearest position from 0.71 to 0.5 grid steps (lines
+    along a lattice diagonal gain nothing); on the physics set it found one more shaft and lowered the
+    angle error (2026-12-25). Detection still depends on how the voxel
     array is stored: the same volume with two of its axes reversed gives other candidates, and can be
     lost where the original is found (measured on the physics set with either phase count).
     """
     if phases not in (1, 2):
         raise ValueError(f"phases must be 1 or 2, got {phases}")
+    if phases == 2 and grid_step < 2:
+        raise ValueError(f"phases=2 needs grid_step >= 2, got {grid_step}")
     coarse = sampler.coarse()
-    offsets = [(0, 0, 0)] + ([(grid_step // 2,) * 3] if phases == 2 and grid_step >= 2 else [])
+    offsets = [(0, 0, 0)] + ([(grid_step // 2,) * 3] if phases == 2 else [])
     flats, ijks = [], []
     for o in offsets:
         sub = coarse.voxels[o[2]::grid_step, o[1]::grid_step, o[0]::grid_step]

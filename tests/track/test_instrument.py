@@ -254,3 +254,26 @@ def test_no_pose_in_the_beating_heart_without_an_instrument():
             if InstrumentTracker(model).detect(volume).found:
                 found.append((seed, t_s, model.diameter_mm))
     assert found == []
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (third session): on the servo tank with the instrument "
+                   "out of the scene and the X target in view (seeds 0-2, t = 0, 0.25, 0.5, 0.75 s), detection "
+                   "reports a pose along one of the X's strings (z = 49-51 mm, direction (+-0.7, +-0.7, 0)) in 9 of 12 "
+                   "volumes with the anchor driver's model (its markers 'identified' on the string) and 3 of 12 with a "
+                   "5 mm rod's (tip from the visible extent); 11 and 3 of 12 at the session's start. Through this sharp "
+                   "PSF the 14 mm strings show 20.5-30.8 mm of visible extent; measuring a detection's length between "
+                   "the half-amplitude points through any PSF gave 0 of 24, but lost the pyramidal tank's phi 20 pose "
+                   "(visible 20.0 mm, less 0.75 + 0.5 mm that the box filter's zero padding at the sampled ends makes)")
+def test_no_pose_on_the_x_target_without_an_instrument():
+    """The thesis' servo tank with the instrument out of view: the X target's crossed strings (thin lines in
+    water, 14 mm long) are not the instrument, whatever the model; a pose there would send the robot after
+    the target's string."""
+    found = []
+    for seed in range(3):
+        scene = ServoTankScene(lambda t: None, seed=seed)
+        for t_s in (0.0, 0.25, 0.5, 0.75):
+            volume = scene.simulate(t_s, 0).volume
+            for model in (InstrumentModel.from_instrument(Instrument.anchor_driver()), InstrumentModel(diameter_mm=5.0)):
+                if InstrumentTracker(model).detect(volume).found:
+                    found.append((seed, t_s, model.diameter_mm))
+    assert found == []

@@ -683,8 +683,10 @@ class InstrumentTracker:
             passes += ("long",)
         for gap_pass in passes:
             self._gap_pass = gap_pass
+            gapped = []  # the candidates a handle gap rejected: the only ones a later pass can judge otherwise
             try:
                 for line in candidates:
+                    seen = len(self._rejected)
                     ev = self._evaluate(sampler, bg, line, prev,
                                         self.model.ncc_threshold if ncc_threshold is None else ncc_threshold,
                                         self.model.min_visible_length_mm if min_length_mm is None else min_length_mm,
@@ -693,10 +695,14 @@ class InstrumentTracker:
                         accepted.append(ev)
                     if ev is not None and (best is None or ev.score > best.score):
                         best = ev
+                    if ev is None and any(r.startswith("handle gap") for r in self._rejected[seen:]):
+                        gapped.append(line)
             finally:
                 self._gap_pass = "edge"
             if best is not None:
                 break
+            # (the pass only changes the two handle-gap checks: a candidate that met neither is judged the same)
+            candidates = gapped
         if best is None:
             return InstrumentPose("lost", float(t_s))
         best = _longest_on_the_line(best, accepted)

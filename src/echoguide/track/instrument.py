@@ -958,8 +958,10 @@ class InstrumentTracker:
         and size: the shaft ends at the outermost points of its visible extent where the line's echo
         (box-filtered over 1.5 mm) is within 6 dB of the shaft's median level along it, ``6 / DR * 255``
         grey levels on a display linear in dB over ``DR`` (``range_db``: measured from the speckle, else the
-        gate's best template's). An end cut by the field's edge is still at the shaft's level there: 0.
-        This needs no PSF model, so it holds where no speckle is in view to measure one, and where a strong
+        gate's best template's). An end cut by the field's edge is still at the shaft's level there, and
+        blooms by no more than the box filter's reach: the filter pads the sampled extent with zeros, so
+        the last samples at either end fall below the threshold whatever the echo does (0.5-0.75 mm
+        measured on the pyramidal tank, 2026-12-25). This needs no PSF model, so it holds where no speckle is in view to measure one, and where a strong
         echo in water (a target string) blooms far past its ends through the PSF's tails.
         """
         step = 0.25

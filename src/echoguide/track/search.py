@@ -269,9 +269,9 @@ def coarse_candidates(sampler: RadonSampler, length_mm: float, *, spacing_deg: f
     Which positions fall near a shaft depends on where the grid is anchored; the second phase brings the
     worst distance from an axis-aligned line to the nearest position from 0.71 to 0.5 grid steps (lines
     along a lattice diagonal gain nothing); on the physics set it found one more shaft and lowered the
-    angle error (2026-12-25). Detection still depends on how the voxel
-    array is stored: the same volume with two of its axes reversed gives other candidates, and can be
-    lost where the original is found (measured on the physics set with either phase count).
+    angle error (2026-12-25). Detection still depends on how the voxel array is stored: the same volume
+    with two of its axes reversed gives other candidates, and can be lost where the original is found
+    (measured on the physics set with either phase count).
     """
     if phases not in (1, 2):
         raise ValueError(f"phases must be 1 or 2, got {phases}")
